@@ -36,10 +36,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
     parser.add_argument("--fresh", action="store_true", help="delete the previous run folder first")
     args = parser.parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s", datefmt="%H:%M:%S")
+    logging.basicConfig(
+        level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s", datefmt="%H:%M:%S"
+    )
 
     from semloc.evaluation.evaluate import format_recall_table
-    from semloc.pipeline.cli import build_pipeline_config, demo_dataset
+    from semloc.pipeline.presets import build_pipeline_config, demo_dataset
     from semloc.pipeline.run import run_pipeline
 
     t0 = time.perf_counter()
@@ -67,9 +69,13 @@ def main(argv: list[str] | None = None) -> int:
     model = __import__("json").loads((result.stages["mapping"].dir / "stats.json").read_text())
     print()
     print(f"## Pipeline: synth-{args.preset} ({n_r} references, {n_q} queries), config {result.run_dir.name}")
-    print(f"machine: {platform.machine()} {platform.system()}, python {sys.version.split()[0]}, {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}")
-    print(f"features {conf.features.model} {conf.features.variant} {conf.features.max_keypoints} kp @ {conf.features.resize_max} px, "
-          f"matcher {conf.matching.model}, {conf.reference_pairs.num_pairs} reference pairs, top-{conf.retrieval.num_loc} {conf.retrieval.method}")
+    print(
+        f"machine: {platform.machine()} {platform.system()}, python {sys.version.split()[0]}, {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}"
+    )
+    print(
+        f"features {conf.features.model} {conf.features.variant} {conf.features.max_keypoints} kp @ {conf.features.resize_max} px, "
+        f"matcher {conf.matching.model}, {conf.reference_pairs.num_pairs} reference pairs, top-{conf.retrieval.num_loc} {conf.retrieval.method}"
+    )
     print()
     print("| stage | seconds |")
     print("|---|---|")
@@ -79,10 +85,14 @@ def main(argv: list[str] | None = None) -> int:
     print()
     print(f"- benchmark generation/reuse: {t_generate:.1f} s")
     print(f"- localization only: {60.0 * n_q / max(sec['localization'], 1e-9):.0f} queries/min")
-    print(f"- query side (extract share + retrieval + matching + localization): {60.0 * n_q / max(query_side, 1e-9):.1f} queries/min")
+    print(
+        f"- query side (extract share + retrieval + matching + localization): {60.0 * n_q / max(query_side, 1e-9):.1f} queries/min"
+    )
     print(f"- peak memory (max RSS): {_peak_rss_mb():.0f} MiB")
-    print(f"- model: {model['num_points3D']} points, mean track length {model['mean_track_length']:.2f}, "
-          f"mean reprojection error {model['mean_reprojection_error']:.2f} px")
+    print(
+        f"- model: {model['num_points3D']} points, mean track length {model['mean_track_length']:.2f}, "
+        f"mean reprojection error {model['mean_reprojection_error']:.2f} px"
+    )
     cached = [n for n in result.skipped]
     if cached:
         print(f"- stages reused from an earlier run (their recorded times are shown): {', '.join(cached)}")

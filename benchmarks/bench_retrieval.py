@@ -32,7 +32,7 @@ def bench_speed(dim: int = 128, k: int = 64) -> None:
     from semloc.retrieval.vlad import PCAWhitening, kmeans, normalize_vlad, vlad_residuals
 
     rng = np.random.default_rng(0)
-    print(f"| step | size | seconds |\n|---|---|---|")
+    print("| step | size | seconds |\n|---|---|---|")
     for n in (25_000, 100_000):
         x = rng.normal(size=(n, dim)).astype(np.float32)
         x /= np.linalg.norm(x, axis=1, keepdims=True)
@@ -55,8 +55,24 @@ def bench_speed(dim: int = 128, k: int = 64) -> None:
     print(f"| PCA apply | 1000×{g} | {_timed(lambda: pca(queries)):.3f} |")
 
 
-PHOTOS = ["astronaut", "coffee", "chelsea", "rocket", "camera", "brick", "grass", "gravel", "coins", "page",
-          "clock", "text", "moon", "horse", "cat", "eagle"]
+PHOTOS = [
+    "astronaut",
+    "coffee",
+    "chelsea",
+    "rocket",
+    "camera",
+    "brick",
+    "grass",
+    "gravel",
+    "coins",
+    "page",
+    "clock",
+    "text",
+    "moon",
+    "horse",
+    "cat",
+    "eagle",
+]
 
 
 def bench_photos(tmp: Path) -> None:
@@ -89,8 +105,10 @@ def bench_photos(tmp: Path) -> None:
             ranked: dict[str, list[str]] = {}
             for q, r in pairs:
                 ranked.setdefault(q, []).append(r)
-            hit = [ranked[q].index(q.replace("query/", "db/")) + 1 if q.replace("query/", "db/") in ranked[q] else 99
-                   for q in queries]
+            hit = [
+                ranked[q].index(q.replace("query/", "db/")) + 1 if q.replace("query/", "db/") in ranked[q] else 99
+                for q in queries
+            ]
             r1, r5 = np.mean([h <= 1 for h in hit]), np.mean([h <= 5 for h in hit])
             print(f"| {method} | {k} | {pca or '-'} | {100 * r1:.0f}% | {100 * r5:.0f}% | {dt:.1f} |")
 
@@ -112,8 +130,10 @@ def bench_dataset(root: Path, features: Path, d_m: float, theta: float, num_clus
         for cond in ds.conditions() + ["all"]:
             sub = {q.name: q.pose for q in ds.queries if cond in ("all", q.condition)}
             rec = retrieval_recall(pairs, sub, refs, d_m, theta)
-            print(f"| {method} | {cond} | {rec['num_queries']} | {100 * rec['recall@1']:.1f} | "
-                  f"{100 * rec['recall@5']:.1f} | {100 * rec['recall@10']:.1f} | {dt:.1f} |")
+            print(
+                f"| {method} | {cond} | {rec['num_queries']} | {100 * rec['recall@1']:.1f} | "
+                f"{100 * rec['recall@5']:.1f} | {100 * rec['recall@10']:.1f} | {dt:.1f} |"
+            )
 
 
 def main() -> None:

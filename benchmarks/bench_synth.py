@@ -40,8 +40,16 @@ def nearest_reference(query: ImageRecord, refs: list[ImageRecord], max_angle: fl
     return refs[int(np.argmin(dist))]
 
 
-def gt_inliers(fq: Features, fr: Features, m0: np.ndarray, q: ImageRecord, r: ImageRecord, dq: np.ndarray,
-               dr: np.ndarray, threshold: float) -> np.ndarray:
+def gt_inliers(
+    fq: Features,
+    fr: Features,
+    m0: np.ndarray,
+    q: ImageRecord,
+    r: ImageRecord,
+    dq: np.ndarray,
+    dr: np.ndarray,
+    threshold: float,
+) -> np.ndarray:
     """Boolean mask over the matched query keypoints: consistent with the true geometry."""
     idx = np.nonzero(m0 >= 0)[0]
     if len(idx) == 0:
@@ -74,8 +82,9 @@ def dynamic_groups(feats: Features, labels: np.ndarray) -> dict[str, int]:
 
 def run(ds: LocalizationDataset, keypoints: int, per_condition: int, threshold: float, resize: int) -> dict:
     # the aliked-n16 / lightglue-aliked presets with the requested size
-    extractor = build_extractor(ExtractorConfig(model="aliked", variant="aliked-n16", max_keypoints=keypoints,
-                                                resize_max=resize, nms_radius=2))
+    extractor = build_extractor(
+        ExtractorConfig(model="aliked", variant="aliked-n16", max_keypoints=keypoints, resize_max=resize, nms_radius=2)
+    )
     matcher = build_matcher(MatcherConfig(model="lightglue", features="aliked"))
     cache: dict[str, Features] = {}
     t_extract, n_extract, t_match, n_match = 0.0, 0, 0.0, 0
@@ -113,9 +122,14 @@ def run(ds: LocalizationDataset, keypoints: int, per_condition: int, threshold: 
             stats["images"] += 1
             for k in ("total", "human", "vehicle"):
                 stats[k] += g[k]
-        rows[cond] = {"queries": len(pick), "inliers_mean": float(np.mean(inl)), "inliers_median": float(np.median(inl)),
-                      "matches_mean": float(np.mean(nm)), "distance_mean": float(np.mean(dist)),
-                      "inlier_ratio": float(np.sum(inl) / max(np.sum(nm), 1))}
+        rows[cond] = {
+            "queries": len(pick),
+            "inliers_mean": float(np.mean(inl)),
+            "inliers_median": float(np.median(inl)),
+            "matches_mean": float(np.mean(nm)),
+            "distance_mean": float(np.mean(dist)),
+            "inlier_ratio": float(np.sum(inl) / max(np.sum(nm), 1)),
+        }
         kp_rows[cond] = stats
         logger.info("%s: %s", cond, rows[cond])
     # references used as pairs: the map side of the table
@@ -127,18 +141,28 @@ def run(ds: LocalizationDataset, keypoints: int, per_condition: int, threshold: 
             for k in ("total", "human", "vehicle"):
                 ref_stats[k] += g[k]
     kp_rows["reference (day)"] = ref_stats
-    return {"inliers": rows, "keypoints": kp_rows, "s_per_extract": t_extract / max(n_extract, 1),
-            "s_per_match": t_match / max(n_match, 1)}
+    return {
+        "inliers": rows,
+        "keypoints": kp_rows,
+        "s_per_extract": t_extract / max(n_extract, 1),
+        "s_per_match": t_match / max(n_match, 1),
+    }
 
 
 def print_tables(res: dict) -> None:
-    print("\n| condition | queries | GT inliers (mean) | GT inliers (median) | matches (mean) | inlier ratio | distance to ref (m) |")
+    print(
+        "\n| condition | queries | GT inliers (mean) | GT inliers (median) | matches (mean) | inlier ratio | distance to ref (m) |"
+    )
     print("|---|---|---|---|---|---|---|")
     for cond, r in res["inliers"].items():
-        print(f"| {cond} | {r['queries']} | {r['inliers_mean']:.0f} | {r['inliers_median']:.0f} | {r['matches_mean']:.0f} "
-              f"| {r['inlier_ratio']:.2f} | {r['distance_mean']:.1f} |")
-    print("\n| images | condition | keypoints total | static | dynamic | avg/img total | avg/img static | avg/img dynamic "
-          "| dynamic share | major dynamic group |")
+        print(
+            f"| {cond} | {r['queries']} | {r['inliers_mean']:.0f} | {r['inliers_median']:.0f} | {r['matches_mean']:.0f} "
+            f"| {r['inlier_ratio']:.2f} | {r['distance_mean']:.1f} |"
+        )
+    print(
+        "\n| images | condition | keypoints total | static | dynamic | avg/img total | avg/img static | avg/img dynamic "
+        "| dynamic share | major dynamic group |"
+    )
     print("|---|---|---|---|---|---|---|---|---|---|")
     tot = {"images": 0, "total": 0, "human": 0, "vehicle": 0}
     for cond, s in res["keypoints"].items():
@@ -155,8 +179,10 @@ def _row(name: str, s: dict) -> None:
     static = s["total"] - dyn
     major = "vehicle" if s["vehicle"] >= s["human"] else "human"
     share = dyn / max(s["total"], 1)
-    print(f"| {s['images']} | {name} | {s['total']} | {static} | {dyn} | {s['total'] / n:.0f} | {static / n:.0f} "
-          f"| {dyn / n:.0f} | {100 * share:.1f}% | {major} |")
+    print(
+        f"| {s['images']} | {name} | {s['total']} | {static} | {dyn} | {s['total'] / n:.0f} | {static / n:.0f} "
+        f"| {dyn / n:.0f} | {100 * share:.1f}% | {major} |"
+    )
 
 
 def main() -> None:
@@ -174,8 +200,10 @@ def main() -> None:
 
         t = time.perf_counter()
         rep = generate_benchmark(args.preset, args.dataset)
-        print(f"generated {rep.frames_rendered} frames in {time.perf_counter() - t:.0f} s "
-              f"({rep.seconds_per_frame:.2f} s/frame rendering, world {rep.seconds_world:.1f} s)")
+        print(
+            f"generated {rep.frames_rendered} frames in {time.perf_counter() - t:.0f} s "
+            f"({rep.seconds_per_frame:.2f} s/frame rendering, world {rep.seconds_world:.1f} s)"
+        )
     ds = load_synth_dataset(args.dataset)
     print(f"{ds.name}: {len(ds.references)} references, {len(ds.queries)} queries, conditions {ds.conditions()}")
     print_tables(run(ds, args.keypoints, args.per_condition, args.threshold, args.resize))

@@ -8,13 +8,10 @@ os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 
 # torchvision (through torch's triton import) segfaults when first imported after an EGL context
 # exists; load it before any fixture renders the synthetic benchmark
-import torchvision  # noqa: E402,F401
-
 from pathlib import Path
 
-import cv2
-import numpy as np
 import pytest
+import torchvision  # noqa: E402,F401
 
 from semloc.testing import homography_pair, save_png
 
@@ -73,7 +70,9 @@ def killed_experiment(tmp_path_factory, tiny_benchmark) -> dict:
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     proc = subprocess.Popen(
         [sys.executable, "-m", "semloc.cli", "-q", "experiment", "run", str(exp_file), "--output", str(folder)],
-        env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+        env=env,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
     )
     deadline = time.time() + 300
     finished: list[Path] = []

@@ -27,28 +27,36 @@ def write(path: Path, text: str) -> Path:
 
 
 def write_query_lists(root: Path) -> None:
-    write(root / "queries/day_time_queries_with_intrinsics.txt",
-          "query/day/milestone/2010-10-30_17-47-25_73.jpg SIMPLE_RADIAL 1600 1200 1469.2 800 600 -0.0353\n"
-          "query/day/nexus4/IMG_20130210_163145.jpg SIMPLE_RADIAL 1600 1200 1300.0 800 600 0.01\n")
-    write(root / "queries/night_time_queries_with_intrinsics.txt",
-          "query/night/nexus5x/IMG_20161227_173116.jpg SIMPLE_RADIAL 1600 1200 1400.0 800 600 0.02\n")
+    write(
+        root / "queries/day_time_queries_with_intrinsics.txt",
+        "query/day/milestone/2010-10-30_17-47-25_73.jpg SIMPLE_RADIAL 1600 1200 1469.2 800 600 -0.0353\n"
+        "query/day/nexus4/IMG_20130210_163145.jpg SIMPLE_RADIAL 1600 1200 1300.0 800 600 0.01\n",
+    )
+    write(
+        root / "queries/night_time_queries_with_intrinsics.txt",
+        "query/night/nexus5x/IMG_20161227_173116.jpg SIMPLE_RADIAL 1600 1200 1400.0 800 600 0.02\n",
+    )
 
 
 @pytest.fixture()
 def aachen_v10(tmp_path) -> Path:
     root = tmp_path / "aachen"
     # NVM_V3: name focal qw qx qy qz cx cy cz radial 0 — quaternion world→camera, c the camera centre
-    write(root / "3D-models/aachen_cvpr2018_db.nvm",
-          "NVM_V3\n\n2\n"
-          "db/1000.jpg 1400.5 1 0 0 0 0 0 0 0.01 0\n"
-          f"db/1001.jpg 1380 {S} 0 0 {S} 5 -2 1.5 -0.02 0\n"
-          "\n3\n"
-          "1 2 10 255 0 0 2 0 0 10.5 -3.25 1 4 -20 8\n"
-          "0 1 12 0 255 0 1 1 7 3 3\n"
-          "-1 0 8 0 0 255 0\n\n0\n")
-    write(root / "3D-models/database_intrinsics.txt",
-          "db/1000.jpg SIMPLE_RADIAL 1600 1200 1400.5 800 600 0.01\n"
-          "db/1001.jpg SIMPLE_RADIAL 1200 1600 1380 600 800 -0.02\n")
+    write(
+        root / "3D-models/aachen_cvpr2018_db.nvm",
+        "NVM_V3\n\n2\n"
+        "db/1000.jpg 1400.5 1 0 0 0 0 0 0 0.01 0\n"
+        f"db/1001.jpg 1380 {S} 0 0 {S} 5 -2 1.5 -0.02 0\n"
+        "\n3\n"
+        "1 2 10 255 0 0 2 0 0 10.5 -3.25 1 4 -20 8\n"
+        "0 1 12 0 255 0 1 1 7 3 3\n"
+        "-1 0 8 0 0 255 0\n\n0\n",
+    )
+    write(
+        root / "3D-models/database_intrinsics.txt",
+        "db/1000.jpg SIMPLE_RADIAL 1600 1200 1400.5 800 600 0.01\n"
+        "db/1001.jpg SIMPLE_RADIAL 1200 1600 1380 600 800 -0.02\n",
+    )
     write_query_lists(root)
     (root / "images/images_upright/db").mkdir(parents=True)
     return root
@@ -84,7 +92,9 @@ def test_aachen_errors_name_the_file(aachen_v10):
     with pytest.raises(DatasetFormatError, match="truncated"):
         load_dataset(aachen_v10)
     nvm.write_text("NVM_V3\n\n1\ndb/9.jpg 1400.5 1 0 0 0 0 0 0 0.01 0\n0\n")
-    with pytest.raises(DatasetFormatError, match=r"database_intrinsics.txt: no intrinsics for reference image db/9.jpg"):
+    with pytest.raises(
+        DatasetFormatError, match=r"database_intrinsics.txt: no intrinsics for reference image db/9.jpg"
+    ):
         load_dataset(aachen_v10)
     write(aachen_v10 / "queries/night_time_queries_with_intrinsics.txt", "query/night/a.jpg PINHOLE 10 10 1 2 3\n")
     nvm.write_text("NVM_V3\n\n0\n\n0\n")
@@ -95,13 +105,18 @@ def test_aachen_errors_name_the_file(aachen_v10):
 def test_aachen_v11_colmap_text_model(tmp_path):
     root = tmp_path / "aachen_v1.1"
     model = root / "3D-models/aachen_v_1_1"
-    write(model / "cameras.txt", "# CAMERA_ID MODEL WIDTH HEIGHT PARAMS\n1 SIMPLE_RADIAL 1600 1200 1400 800 600 0.01\n"
-                                 "2 PINHOLE 1280 720 900 900 640 360\n")
+    write(
+        model / "cameras.txt",
+        "# CAMERA_ID MODEL WIDTH HEIGHT PARAMS\n1 SIMPLE_RADIAL 1600 1200 1400 800 600 0.01\n"
+        "2 PINHOLE 1280 720 900 900 640 360\n",
+    )
     # IMAGE_ID QW QX QY QZ TX TY TZ CAMERA_ID NAME, then a (here empty) line of 2D points
-    write(model / "images.txt",
-          "# image list\n"
-          "1 1 0 0 0 1 2 3 1 db/1000.jpg\n\n"
-          f"2 {S} 0 0 {S} 0 0 5 2 sequences/gopro3_undistorted/frame_001.png\n\n")
+    write(
+        model / "images.txt",
+        "# image list\n"
+        "1 1 0 0 0 1 2 3 1 db/1000.jpg\n\n"
+        f"2 {S} 0 0 {S} 0 0 5 2 sequences/gopro3_undistorted/frame_001.png\n\n",
+    )
     write(model / "points3D.txt", "")
     write_query_lists(root)
     ds = load_dataset(root)
@@ -128,9 +143,10 @@ def fourseasons(tmp_path) -> Path:
     for ts in REF_TS:
         write(root / f"reference/undistorted_images/cam0/{ts}.png", "")
     # training: ground-truth relative poses T_query_from_ref (tx ty tz qx qy qz qw)
-    write(root / f"reference/RelocalizationFilesTrain/relocalizationFile_{TRAIN}.txt",
-          f"{REF_TS[0]} 1585000000100000000 0 0 -2 0 0 0 1\n"
-          f"{REF_TS[2]} 1585000000200000000 0.5 0 0 0 0 {S} {S}\n")
+    write(
+        root / f"reference/RelocalizationFilesTrain/relocalizationFile_{TRAIN}.txt",
+        f"{REF_TS[0]} 1585000000100000000 0 0 -2 0 0 0 1\n{REF_TS[2]} 1585000000200000000 0.5 0 0 0 0 {S} {S}\n",
+    )
     write(root / "training/Calibration/undistorted_calib_0.txt", calib.replace("501.5", "480"))
     (root / "training/undistorted_images/cam0").mkdir(parents=True)
     # test0: no poses; query 3 is in the hard and easy splits with different reference frames
@@ -178,8 +194,11 @@ def test_fourseasons_stereo_references(fourseasons, tmp_path):
     cam1 = ds.record(f"reference/undistorted_images/cam1/{REF_TS[0]}.png")
     np.testing.assert_allclose(cam1.pose.center, [10.3, 0, 0], atol=1e-12)
     assert cam1.camera.params[0] == 505
-    (path,) = relative_submission(load_dataset(fourseasons, sequences=["training"], stereo=True),
-                                  {q.name: q.pose for q in ds.queries if q.sequence == "training"}, tmp_path)
+    (path,) = relative_submission(
+        load_dataset(fourseasons, sequences=["training"], stereo=True),
+        {q.name: q.pose for q in ds.queries if q.sequence == "training"},
+        tmp_path,
+    )
     for got in read_relocalization(path):  # still relative to the cam0 reference frames
         assert np.linalg.norm(got.relative.t) in (pytest.approx(2.0), pytest.approx(0.5))
 
@@ -203,8 +222,20 @@ def test_fourseasons_relative_submission_round_trip(fourseasons, tmp_path):
     # the CLI on the submission folder against the GT folder (test splits without poses are skipped)
     from semloc.cli import main
 
-    assert main(["evaluate", "--results", str(tmp_path / "shifted"), "--gt", str(fourseasons / "reference"),
-                 "--output", str(tmp_path / "eval")]) == 0
+    assert (
+        main(
+            [
+                "evaluate",
+                "--results",
+                str(tmp_path / "shifted"),
+                "--gt",
+                str(fourseasons / "reference"),
+                "--output",
+                str(tmp_path / "eval"),
+            ]
+        )
+        == 0
+    )
     assert "| all | 2 | 50.0 | 100.0 | 100.0 |" in (tmp_path / "eval" / "recall.md").read_text()
 
 
@@ -212,7 +243,9 @@ def test_fourseasons_errors(fourseasons):
     with pytest.raises(DatasetFormatError, match="Pinhole"):
         write(fourseasons / "x/undistorted_calib_0.txt", "KannalaBrandt 1 2 3 4\n10 10\n")
         read_calibration(fourseasons / "x/undistorted_calib_0.txt")
-    write(fourseasons / f"reference/RelocalizationFilesTrain/relocalizationFile_{TRAIN}.txt", "999 1585000000100000000\n")
+    write(
+        fourseasons / f"reference/RelocalizationFilesTrain/relocalizationFile_{TRAIN}.txt", "999 1585000000100000000\n"
+    )
     with pytest.raises(DatasetFormatError, match="reference timestamp 999"):
         load_dataset(fourseasons)
     with pytest.raises(DatasetFormatError, match="nosuch"):
@@ -244,7 +277,19 @@ def test_cli_evaluate_against_a_dataset(fourseasons, tmp_path, capsys):
     first = sorted(est)[0]
     est[first] = Pose(est[first].R, est[first].t + [0, 0.3, 0])  # 30 cm off: fails 0.1 / 0.2 m
     write_submission(tmp_path / "res.txt", est, name_style="basename")
-    assert main(["evaluate", "--results", str(tmp_path / "res.txt"), "--dataset", str(fourseasons),
-                 "--output", str(tmp_path / "eval")]) == 0
+    assert (
+        main(
+            [
+                "evaluate",
+                "--results",
+                str(tmp_path / "res.txt"),
+                "--dataset",
+                str(fourseasons),
+                "--output",
+                str(tmp_path / "eval"),
+            ]
+        )
+        == 0
+    )
     out = capsys.readouterr().out
     assert "(4seasons)" in out and "| training | 2 | 50.0 | 50.0 | 100.0 |" in out

@@ -120,8 +120,19 @@ def test_cli_evaluate(example, tmp_path, capsys):
     write_submission(tmp_path / "results.txt", est)
     write_submission(tmp_path / "gt.txt", {k: v for k, v in gt.items() if v is not None})
     (tmp_path / "conditions.txt").write_text("".join(f"{k} {v}\n" for k, v in conditions.items()))
-    rc = main(["evaluate", "--results", str(tmp_path / "results.txt"), "--gt", str(tmp_path / "gt.txt"),
-               "--conditions", str(tmp_path / "conditions.txt"), "--output", str(tmp_path / "out")])
+    rc = main(
+        [
+            "evaluate",
+            "--results",
+            str(tmp_path / "results.txt"),
+            "--gt",
+            str(tmp_path / "gt.txt"),
+            "--conditions",
+            str(tmp_path / "conditions.txt"),
+            "--output",
+            str(tmp_path / "out"),
+        ]
+    )
     assert rc == 0
     out = capsys.readouterr().out
     assert "| night | 2 | 0.0 | 0.0 | 50.0 |" in out

@@ -19,7 +19,9 @@ def test_expand_grid_and_explicit_configurations():
     exp = load_experiment(
         {
             "grid": {"features.max_keypoints": [512, 1024], "matching.match_threshold": [0.1, 0.2]},
-            "configurations": [{"name": "day-tuned", "set": {"features.resize_max": 1600, "features.resize_force": True}}],
+            "configurations": [
+                {"name": "day-tuned", "set": {"features.resize_max": 1600, "features.resize_force": True}}
+            ],
             "include_base": True,
         }
     )
@@ -41,12 +43,19 @@ def test_experiment_file_errors_name_the_key():
     with pytest.raises(ConfigError, match="runs"):
         load_experiment({"runs": 0})
     with pytest.raises(ConfigError, match="identical"):
-        expand(load_experiment({"configurations": [{"name": "a", "set": {"x": 1}}, {"name": "b", "set": {"x": 1}}]}), {})
+        expand(
+            load_experiment({"configurations": [{"name": "a", "set": {"x": 1}}, {"name": "b", "set": {"x": 1}}]}), {}
+        )
 
 
 def test_record_roundtrip_and_thresholds(tmp_path):
     rec = RunRecord(
-        "c-1", "c", 3, {"k": 1}, {}, [(0.25, 2.0), (0.1, None)],
+        "c-1",
+        "c",
+        3,
+        {"k": 1},
+        {},
+        [(0.25, 2.0), (0.1, None)],
         [QueryOutcome("a.png", "day", 0.2, 1.0), QueryOutcome("b.png", "night", float("inf"), float("inf"), True)],
     )
     back = load_record(rec.save(tmp_path / "r.json"))
@@ -69,7 +78,9 @@ def test_sweep_reuses_features_resumes_after_kill_and_ranks(killed_experiment):
         assert path.stat().st_mtime_ns == mtime
     # features extracted once for all configurations and seeds (only matcher and RANSAC vary)
     assert len(list((folder / "work" / "features").glob("*/stage.json"))) == 1
-    computed = [load_record(p).artifacts["computed_stages"].split(",") for p in folder.glob("configs/*/run-*/result.json")]
+    computed = [
+        load_record(p).artifacts["computed_stages"].split(",") for p in folder.glob("configs/*/run-*/result.json")
+    ]
     assert sum("features" in c for c in computed) == 1
     # a RANSAC-only change reuses the query matches: 2 matchers -> 2 query-matching stages
     assert len(list((folder / "work" / "query_matches").glob("*/stage.json"))) == 2
@@ -82,7 +93,7 @@ def test_sweep_reuses_features_resumes_after_kill_and_ranks(killed_experiment):
     a = k["analysis"]
     assert sorted(a["ranking"]["order"]) == sorted(a["configs"])
     assert len(a["configs"]) == 4
-    for cid, s in a["configs"].items():
+    for _cid, s in a["configs"].items():
         assert set(s["recall"]) == {"day", "night"}
         for c in s["recall"].values():
             assert len(c["runs"]) == 2

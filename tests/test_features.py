@@ -108,7 +108,9 @@ def test_shapes_dtypes_and_info(extractions, model):
     assert feats.descriptors.dtype == np.float32 and feats.descriptors.shape == (n, DIMS[model])
     np.testing.assert_allclose(np.linalg.norm(feats.descriptors, axis=1), 1.0, atol=1e-3)
     assert feats.image_size == (640, 480)
-    assert (feats.keypoints >= 0).all() and (feats.keypoints[:, 0] <= 639).all() and (feats.keypoints[:, 1] <= 479).all()
+    assert (
+        (feats.keypoints >= 0).all() and (feats.keypoints[:, 0] <= 639).all() and (feats.keypoints[:, 1] <= 479).all()
+    )
     info = build_extractor(_conf(model)).info()
     assert info["family"] == model and info["descriptor_dim"] == DIMS[model]
 
@@ -200,7 +202,9 @@ def test_sift_rootsift_and_options(small_photo):
     assert (root.descriptors >= 0).all()
     plain = build_extractor(_conf("sift", max_keypoints=100, options={"root": False}))(small_photo)
     np.testing.assert_allclose(root.keypoints, plain.keypoints)
-    np.testing.assert_allclose(root.descriptors, np.sqrt(plain.descriptors / plain.descriptors.sum(1, keepdims=True)), atol=1e-5)
+    np.testing.assert_allclose(
+        root.descriptors, np.sqrt(plain.descriptors / plain.descriptors.sum(1, keepdims=True)), atol=1e-5
+    )
     with pytest.raises(ConfigError, match="contrast_treshold"):
         build_extractor(_conf("sift", options={"contrast_treshold": 0.1}))
 
@@ -208,8 +212,13 @@ def test_sift_rootsift_and_options(small_photo):
 def test_sift_keypoints_unbiased():
     """Gaussian blobs at known sub-pixel centres are found there (OpenCV's default is +0.25 px)."""
     yy, xx = np.mgrid[0:200, 0:240].astype(np.float32)
-    centres = np.array([(x + 0.3 * (i % 3 - 1), y + 0.3 * (j % 3 - 1)) for i, x in enumerate(range(30, 220, 40))
-                        for j, y in enumerate(range(30, 180, 40))])
+    centres = np.array(
+        [
+            (x + 0.3 * (i % 3 - 1), y + 0.3 * (j % 3 - 1))
+            for i, x in enumerate(range(30, 220, 40))
+            for j, y in enumerate(range(30, 180, 40))
+        ]
+    )
     img = sum(np.exp(-((xx - cx) ** 2 + (yy - cy) ** 2) / (2 * 3.0**2)) for cx, cy in centres)
     img = (img * 0.8 + 0.08).astype(np.float32)
     feats = build_extractor(_conf("sift", max_keypoints=-1, resize_max=0))(img)
@@ -226,7 +235,9 @@ def test_registry_lists_extractors():
 def test_config_yaml_and_overrides(tmp_path):
     path = tmp_path / "ext.yaml"
     path.write_text("model: disk\nmax_keypoints: 1000\ngrayscale: false\noptions: {a: 1}\n")
-    conf = load_config(ExtractorConfig, path, ["max_keypoints=256", "grayscale=yes", "detection_threshold=1", "options.b=2"])
+    conf = load_config(
+        ExtractorConfig, path, ["max_keypoints=256", "grayscale=yes", "detection_threshold=1", "options.b=2"]
+    )
     assert conf.model == "disk" and conf.max_keypoints == 256 and conf.grayscale is True
     assert isinstance(conf.detection_threshold, float) and conf.detection_threshold == 1.0
     assert conf.options == {"a": 1, "b": 2}
@@ -234,8 +245,13 @@ def test_config_yaml_and_overrides(tmp_path):
 
 @pytest.mark.parametrize(
     "override,key",
-    [("max_keypoint=10", "max_keypoint"), ("max_keypoints=many", "max_keypoints"),
-     ("grayscale=perhaps", "grayscale"), ("resize_max=2.5", "resize_max"), ("nms_radius", "nms_radius")],
+    [
+        ("max_keypoint=10", "max_keypoint"),
+        ("max_keypoints=many", "max_keypoints"),
+        ("grayscale=perhaps", "grayscale"),
+        ("resize_max=2.5", "resize_max"),
+        ("nms_radius", "nms_radius"),
+    ],
 )
 def test_config_errors_name_the_key(override, key):
     with pytest.raises(ConfigError, match=key):
@@ -289,8 +305,21 @@ def test_cli_config_and_set(tiny_folder, tmp_path):
     yaml_path = tmp_path / "c.yaml"
     yaml_path.write_text("resize_max: 100\nmax_keypoints: 80\n")
     out = tmp_path / "f.h5"
-    rc = cli_main(["extract", "--images", str(tiny_folder), "--output", str(out), "--preset", "sift",
-                   "--config", str(yaml_path), "--set", "max_keypoints=50"])
+    rc = cli_main(
+        [
+            "extract",
+            "--images",
+            str(tiny_folder),
+            "--output",
+            str(out),
+            "--preset",
+            "sift",
+            "--config",
+            str(yaml_path),
+            "--set",
+            "max_keypoints=50",
+        ]
+    )
     assert rc == 0
     conf = features_info(out)["conf"]
     assert conf["resize_max"] == 100 and conf["max_keypoints"] == 50 and conf["grayscale"] is True
@@ -300,14 +329,36 @@ def test_cli_config_and_set(tiny_folder, tmp_path):
 def test_cli_names_file(tiny_folder, tmp_path):
     (tmp_path / "names.txt").write_text("sub/b.png\n\n")
     out = tmp_path / "f.h5"
-    rc = cli_main(["extract", "--images", str(tiny_folder), "--output", str(out), "--preset", "sift",
-                   "--names", str(tmp_path / "names.txt")])
+    rc = cli_main(
+        [
+            "extract",
+            "--images",
+            str(tiny_folder),
+            "--output",
+            str(out),
+            "--preset",
+            "sift",
+            "--names",
+            str(tmp_path / "names.txt"),
+        ]
+    )
     assert rc == 0 and list_entries(out) == ["sub/b.png"]
 
 
 def test_cli_bad_key_is_an_error(tiny_folder, tmp_path, caplog):
     with caplog.at_level(logging.ERROR):
-        rc = cli_main(["extract", "--images", str(tiny_folder), "--output", str(tmp_path / "f.h5"),
-                       "--preset", "sift", "--set", "max_keypoint=5"])
+        rc = cli_main(
+            [
+                "extract",
+                "--images",
+                str(tiny_folder),
+                "--output",
+                str(tmp_path / "f.h5"),
+                "--preset",
+                "sift",
+                "--set",
+                "max_keypoint=5",
+            ]
+        )
     assert rc == 2 and "max_keypoint" in caplog.text
     assert not (tmp_path / "f.h5").exists()

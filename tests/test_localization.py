@@ -17,7 +17,6 @@ from semloc.io.poses import read_submission
 from semloc.localization import LocalizationConfig, localize, read_log
 from semloc.localization.localize import covisibility_clusters
 from semloc.mapping import MappingConfig, triangulate
-
 from test_mapping import look_at, synthetic_scene
 
 
@@ -25,7 +24,9 @@ from test_mapping import look_at, synthetic_scene
 def model(tmp_path_factory):
     root = tmp_path_factory.mktemp("loc")
     scene = synthetic_scene(root, num_images=6, num_points=500, outlier_ratio=0.1, seed=2)
-    model_dir = triangulate(scene["records"], root, scene["features"], scene["matches"], scene["pairs"], MappingConfig(), root / "sfm")
+    model_dir = triangulate(
+        scene["records"], root, scene["features"], scene["matches"], scene["pairs"], MappingConfig(), root / "sfm"
+    )
     scene["model"] = model_dir
     return scene
 
@@ -88,7 +89,9 @@ def test_no_matches_and_degenerate_queries_fall_back(model, tmp_path):
     recs, feats, matches, pairs = write_query(model, tmp_path, queries, outlier_ratio=0.0)
     recs.append(ImageRecord("q/unretrieved.png", recs[0].camera, truth))
     with H5Store(feats) as fs:
-        fs.put("q/unretrieved.png", features_to_arrays(Features(np.zeros((0, 2)), [], np.zeros((0, 4)), (640, 480)), False))
+        fs.put(
+            "q/unretrieved.png", features_to_arrays(Features(np.zeros((0, 2)), [], np.zeros((0, 4)), (640, 480)), False)
+        )
     poses = localize(recs, model["model"], feats, matches, pairs, LocalizationConfig(), tmp_path / "out", seed=0)
     log = read_log(tmp_path / "out" / "log.jsonl")
     assert set(read_submission(poses)) == {r.name for r in recs}
@@ -104,7 +107,9 @@ def test_no_matches_and_degenerate_queries_fall_back(model, tmp_path):
 def test_planar_scene_does_not_crash(tmp_path):
     """All 3D points on one facade plane: the pose is either right or a flagged fallback."""
     scene = synthetic_scene(tmp_path, num_images=5, num_points=400, outlier_ratio=0.1, seed=4, planar=True)
-    model_dir = triangulate(scene["records"], tmp_path, scene["features"], scene["matches"], scene["pairs"], MappingConfig(), tmp_path / "m")
+    model_dir = triangulate(
+        scene["records"], tmp_path, scene["features"], scene["matches"], scene["pairs"], MappingConfig(), tmp_path / "m"
+    )
     scene["model"] = model_dir
     truth = _query_pose(-0.5)
     recs, feats, matches, pairs = write_query(scene, tmp_path, {"q/plane.png": (truth, None, None)})

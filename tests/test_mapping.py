@@ -57,7 +57,7 @@ def synthetic_scene(
         observations[name] = (ids, kp)
     feats = tmp_path / "features.h5"
     with H5Store(feats) as store:
-        for name, (ids, kp) in observations.items():
+        for name, (_ids, kp) in observations.items():
             f = Features(kp, np.ones(len(kp)), rng.normal(size=(len(kp), 8)), (640, 480))
             store.put(name, features_to_arrays(f, as_half=False))
     pairs = pairs_from_poses(records, tmp_path / "pairs.txt", num_pairs=5, max_angle=60)
@@ -71,8 +71,15 @@ def synthetic_scene(
             wrong = rng.random(len(m0)) < outlier_ratio
             m0[wrong] = rng.integers(0, len(ids1), wrong.sum())
             store.put(names_to_pair(n0, n1), {"matches0": m0, "matching_scores0": np.ones(len(m0), np.float32)})
-    return {"records": records, "points": points, "observations": observations, "features": feats,
-            "matches": matches, "pairs": pairs, "root": tmp_path}
+    return {
+        "records": records,
+        "points": points,
+        "observations": observations,
+        "features": feats,
+        "matches": matches,
+        "pairs": pairs,
+        "root": tmp_path,
+    }
 
 
 @pytest.fixture(scope="module")
@@ -143,7 +150,9 @@ def test_epipolar_errors_zero_for_true_correspondences(scene):
 def test_triangulation_without_poses_is_a_clear_error(scene, tmp_path):
     recs = [ImageRecord(r.name, r.camera, None) for r in scene["records"]]
     with pytest.raises(ValueError, match="poses"):
-        triangulate(recs, scene["root"], scene["features"], scene["matches"], scene["pairs"], MappingConfig(), tmp_path / "m")
+        triangulate(
+            recs, scene["root"], scene["features"], scene["matches"], scene["pairs"], MappingConfig(), tmp_path / "m"
+        )
 
 
 def test_sfm_from_scratch_recovers_cameras_up_to_similarity(tmp_path):
@@ -154,7 +163,9 @@ def test_sfm_from_scratch_recovers_cameras_up_to_similarity(tmp_path):
     conf = MappingConfig(method="sfm")
     from semloc.mapping import build_model
 
-    model = build_model(records, scene["root"], scene["features"], scene["matches"], scene["pairs"], conf, tmp_path / "sfm", seed=3)
+    model = build_model(
+        records, scene["root"], scene["features"], scene["matches"], scene["pairs"], conf, tmp_path / "sfm", seed=3
+    )
     rec = pycolmap.Reconstruction(str(model))
     assert rec.num_reg_images() == 6
     names = [r.name for r in scene["records"]]

@@ -179,8 +179,9 @@ def test_sinkhorn_dense_duplicates_are_not_rivals():
     kpts = rng.uniform(20, 600, size=(n, 2))
 
     def with_twins(noise: float) -> Features:  # each keypoint plus a duplicate detection 1 px away
-        d = np.concatenate([desc + rng.normal(scale=noise, size=desc.shape),
-                            desc + rng.normal(scale=0.05, size=desc.shape)])
+        d = np.concatenate(
+            [desc + rng.normal(scale=noise, size=desc.shape), desc + rng.normal(scale=0.05, size=desc.shape)]
+        )
         return Features(np.concatenate([kpts, kpts + 1.0]), np.ones(2 * n), d, (640, 480))
 
     f0, f1 = with_twins(0.0), with_twins(0.02)
@@ -188,8 +189,10 @@ def test_sinkhorn_dense_duplicates_are_not_rivals():
     assert (m0 >= 0).mean() >= 0.9 and np.all(m0[m0 >= 0] % n == np.flatnonzero(m0 >= 0) % n)
     # the mechanism: with rivals 1 px away ignored, the dustbin sits at the level of unrelated
     # descriptors, not at the near-duplicates' similarity
-    sim = torch.nn.functional.normalize(torch.from_numpy(f0.descriptors), dim=1) @ torch.nn.functional.normalize(
-        torch.from_numpy(f1.descriptors), dim=1).T
+    sim = (
+        torch.nn.functional.normalize(torch.from_numpy(f0.descriptors), dim=1)
+        @ torch.nn.functional.normalize(torch.from_numpy(f1.descriptors), dim=1).T
+    )
     k0, k1 = torch.from_numpy(f0.keypoints), torch.from_numpy(f1.keypoints)
     assert auto_dustbin_score(sim, k0, k1, radius=4.0) < 0.6
     assert auto_dustbin_score(sim, k0, k1, radius=0.0) > 0.95
@@ -303,8 +306,21 @@ def test_cli_match_list_and_run(sift_file, homography_images, tmp_path):
     out = tmp_path / "m.h5"
     from semloc.cli import main
 
-    rc = main(["match", "--pairs", str(pairs), "--features", str(sift_file), "--output", str(out),
-               "--preset", "sinkhorn-fast", "--set", "match_threshold=0.4"])
+    rc = main(
+        [
+            "match",
+            "--pairs",
+            str(pairs),
+            "--features",
+            str(sift_file),
+            "--output",
+            str(out),
+            "--preset",
+            "sinkhorn-fast",
+            "--set",
+            "match_threshold=0.4",
+        ]
+    )
     assert rc == 0
     matches, scores = read_matches(out, a0, a1)
     assert len(matches) >= MIN_MATCHES and scores.min() > 0.4
@@ -350,8 +366,9 @@ def test_superglue_state_dict_layout():
 def _superpoint_features(tmp_path, image: np.ndarray) -> Features:
     torch.manual_seed(1)
     weights = save_state_dict(SuperPointNet(), tmp_path / "superpoint_random.pth")
-    conf = extractor_preset("superpoint", {"weights": str(weights), "max_keypoints": 128, "resize_max": 320,
-                                           "detection_threshold": 0.0})
+    conf = extractor_preset(
+        "superpoint", {"weights": str(weights), "max_keypoints": 128, "resize_max": 320, "detection_threshold": 0.0}
+    )
     feats = build_extractor(conf)(image)
     assert feats.descriptors.shape == (len(feats), 256) and len(feats) > 50
     return feats
@@ -392,11 +409,16 @@ def test_superglue_loads_checkpoint_and_matches(tmp_path, photo_pair):
 def test_superglue_small_descriptor_option(tmp_path):
     path = tmp_path / "sg128.pth"
     torch.save(random_superglue(descriptor_dim=128, gnn_layers=2).state_dict(), path)
-    matcher = build_matcher(MatcherConfig(model="superglue", weights=str(path),
-                                          options={"descriptor_dim": 128, "gnn_layers": 2, "families": ["disk"]}))
+    matcher = build_matcher(
+        MatcherConfig(
+            model="superglue", weights=str(path), options={"descriptor_dim": 128, "gnn_layers": 2, "families": ["disk"]}
+        )
+    )
     rng = np.random.default_rng(0)
-    feats = [Features(rng.uniform(0, 600, (n, 2)), rng.uniform(0, 1, n), rng.normal(size=(n, 128)), (640, 480))
-             for n in (40, 55)]
+    feats = [
+        Features(rng.uniform(0, 600, (n, 2)), rng.uniform(0, 1, n), rng.normal(size=(n, 128)), (640, 480))
+        for n in (40, 55)
+    ]
     m0, s0 = matcher(*feats)
     check_output(m0, s0, 40, 55)
 

@@ -61,7 +61,9 @@ def test_covisibility_pairs_from_a_model(tmp_path):
     from test_mapping import synthetic_scene
 
     scene = synthetic_scene(tmp_path, num_images=5, num_points=300, seed=3)
-    model = triangulate(scene["records"], tmp_path, scene["features"], scene["matches"], scene["pairs"], MappingConfig(), tmp_path / "m")
+    model = triangulate(
+        scene["records"], tmp_path, scene["features"], scene["matches"], scene["pairs"], MappingConfig(), tmp_path / "m"
+    )
     pairs = read_pairs(pairs_from_covisibility(model, tmp_path / "covis.txt", num_pairs=2))
     names = sorted(r.name for r in scene["records"])
     assert len(pairs) == 2 * len(names)

@@ -79,12 +79,16 @@ def test_downstream_change_shares_upstream_stages(tiny_pipeline_run):
     matcher = plan_stages(replace(conf, ["matching.mutual=false"]), dataset, "out")
     changed = [n for n in base if base[n].hash != matcher[n].hash]
     assert changed == ["reference_matches", "mapping", "query_matches", "localization"]
-    filt = plan_stages(replace(conf, ["semantics.filter.side=query", "semantics.segmentation.provider=labels"]), dataset, "out")
+    filt = plan_stages(
+        replace(conf, ["semantics.filter.side=query", "semantics.segmentation.provider=labels"]), dataset, "out"
+    )
     assert {"segmentation", "filter"} <= set(filt)
     for name in ("features", "reference_matches", "mapping", "query_pairs"):
         assert filt[name].hash == base[name].hash, name
     assert filt["query_matches"].hash != base["query_matches"].hash
-    masked = plan_stages(replace(conf, ["semantics.mask_groups=[human]", "semantics.segmentation.provider=labels"]), dataset, "out")
+    masked = plan_stages(
+        replace(conf, ["semantics.mask_groups=[human]", "semantics.segmentation.provider=labels"]), dataset, "out"
+    )
     assert masked["features"].hash != base["features"].hash
 
 
@@ -92,7 +96,15 @@ def test_cli_run_reuses_the_finished_stages(tiny_pipeline_run, capsys):
     from semloc.cli import main
 
     result = tiny_pipeline_run["result"]
-    args = ["run", "--dataset", str(tiny_pipeline_run["root"]), "--output", str(result.output_dir), "--config", "synth-tiny"]
+    args = [
+        "run",
+        "--dataset",
+        str(tiny_pipeline_run["root"]),
+        "--output",
+        str(result.output_dir),
+        "--config",
+        "synth-tiny",
+    ]
     for override in tiny_pipeline_run["overrides"]:
         args += ["--set", override]
     assert main(args) == 0
@@ -125,7 +137,7 @@ def test_presets_load(name):
 
 def test_unknown_config_key_is_a_clear_error():
     from semloc.config import ConfigError
-    from semloc.pipeline.cli import build_pipeline_config
+    from semloc.pipeline.presets import build_pipeline_config
 
     with pytest.raises(ConfigError, match="localization.ransac_max_eror"):
         build_pipeline_config("synth-tiny", ["localization.ransac_max_eror=3"])
@@ -138,9 +150,14 @@ def test_query_side_semantic_filtering_reuses_the_reference_model(tiny_pipeline_
     import h5py
 
     base, dataset = tiny_pipeline_run["result"], tiny_pipeline_run["dataset"]
-    conf = replace(tiny_pipeline_run["conf"], [
-        "semantics.segmentation.provider=labels", "semantics.filter.side=query", f"semantics.filter.mode={mode}",
-    ])
+    conf = replace(
+        tiny_pipeline_run["conf"],
+        [
+            "semantics.segmentation.provider=labels",
+            "semantics.filter.side=query",
+            f"semantics.filter.mode={mode}",
+        ],
+    )
     result = run_pipeline(dataset, conf, base.output_dir)
     reused = ["features", "reference_pairs", "reference_matches", "mapping", "query_pairs"]
     if mode == "weight":  # every keypoint is kept: the unfiltered matches are reused too
@@ -166,9 +183,14 @@ def test_reference_side_weights_reach_the_localization(tiny_pipeline_run):
     """reference-weight: matching and mapping are the unfiltered run's; the localization reads the
     reference weights of the filtered file and down-weights the 3D points seen on dynamic objects."""
     base, dataset = tiny_pipeline_run["result"], tiny_pipeline_run["dataset"]
-    conf = replace(tiny_pipeline_run["conf"], [
-        "semantics.segmentation.provider=labels", "semantics.filter.side=reference", "semantics.filter.mode=weight",
-    ])
+    conf = replace(
+        tiny_pipeline_run["conf"],
+        [
+            "semantics.segmentation.provider=labels",
+            "semantics.filter.side=reference",
+            "semantics.filter.mode=weight",
+        ],
+    )
     result = run_pipeline(dataset, conf, base.output_dir)
     for name in ("features", "reference_matches", "mapping", "query_pairs", "query_matches"):
         assert result.stages[name].skipped and result.stages[name].dir == base.stages[name].dir, name
@@ -227,6 +249,8 @@ def test_demo_compare_filtering_prints_both_recall_rows(tiny_pipeline_run, tmp_p
 def test_demo_rejects_a_bad_filtering_variant_before_any_work(tmp_path, caplog):
     from semloc.cli import main
 
-    assert main(["demo", "--preset", "tiny", "--output", str(tmp_path / "d"), "--compare-filtering", "query-erase"]) != 0
+    assert (
+        main(["demo", "--preset", "tiny", "--output", str(tmp_path / "d"), "--compare-filtering", "query-erase"]) != 0
+    )
     assert "--compare-filtering: variant 'query-erase'" in caplog.text
     assert not (tmp_path / "d").exists()

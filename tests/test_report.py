@@ -34,9 +34,17 @@ def test_report_is_offline_and_complete(experiment_report, killed_experiment):
         assert (page.parent / ref).is_file(), f"missing {ref}"
     assert not re.search(r"https?://", html)
     assert "<script" not in html.lower() and "@import" not in html and "url(" not in html
-    for section in ("At a glance", "Results and ranking", "Significance", "Recall vs error threshold",
-                    "Parameter sweeps", "Matches and inliers per query", "Keypoint statistics", "Why queries fail",
-                    "Failure gallery"):
+    for section in (
+        "At a glance",
+        "Results and ranking",
+        "Significance",
+        "Recall vs error threshold",
+        "Parameter sweeps",
+        "Matches and inliers per query",
+        "Keypoint statistics",
+        "Why queries fail",
+        "Failure gallery",
+    ):
         assert section in html
     names = {s["label"] for s in killed_experiment["analysis"]["configs"].values()}
     assert all(n in html for n in names)
@@ -86,9 +94,18 @@ def test_report_renders_in_headless_chromium(experiment_report, tmp_path):
     shot = tmp_path / "shot.png"
     profile = tempfile.mkdtemp(dir=tmp_path)
     cmd = [
-        CHROMIUM, "--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
-        "--disable-component-update", "--disable-sync", "--no-first-run", f"--user-data-dir={profile}",
-        f"--screenshot={shot}", "--window-size=1280,2000", page.resolve().as_uri(),
+        CHROMIUM,
+        "--headless",
+        "--no-sandbox",
+        "--disable-gpu",
+        "--disable-background-networking",
+        "--disable-component-update",
+        "--disable-sync",
+        "--no-first-run",
+        f"--user-data-dir={profile}",
+        f"--screenshot={shot}",
+        "--window-size=1280,2000",
+        page.resolve().as_uri(),
     ]
     proc = subprocess.run(cmd, capture_output=True, timeout=120)
     assert proc.returncode == 0, proc.stderr.decode()[-2000:]
@@ -114,8 +131,10 @@ def test_sweep_series_puts_the_base_on_every_one_factor_row():
         "base": cfg({}, values),
         "kp512": cfg({"features.max_keypoints": 512}, {**values, "features.max_keypoints": 512}),
         "kp2048": cfg({"features.max_keypoints": 2048}, {**values, "features.max_keypoints": 2048}),
-        "up": cfg({"features.resize_max": 1024, "features.resize_force": True},
-                  {**values, "features.resize_max": 1024, "features.resize_force": True}),
+        "up": cfg(
+            {"features.resize_max": 1024, "features.resize_force": True},
+            {**values, "features.resize_max": 1024, "features.resize_force": True},
+        ),
     }
     rows = {keys: (vals, ids) for keys, vals, ids in sweep_series(configs)}
     assert rows[("features.max_keypoints",)] == ([512, 1024, 2048], [["kp512"], ["base"], ["kp2048"]])
@@ -123,9 +142,7 @@ def test_sweep_series_puts_the_base_on_every_one_factor_row():
     assert vals == [(True, 1024), (False, 640)] and ids == [["up"], ["base"]]
     assert len(rows) == 2
 
-    grid = {
-        f"{a}-{b}": cfg({"x": a, "y": b}, {"x": a, "y": b}) for a in (1, 2) for b in (10, 20)
-    }
+    grid = {f"{a}-{b}": cfg({"x": a, "y": b}, {"x": a, "y": b}) for a in (1, 2) for b in (10, 20)}
     rows = {keys: (vals, ids) for keys, vals, ids in sweep_series(grid)}
     assert rows[("x",)] == ([1, 2], [["1-10", "1-20"], ["2-10", "2-20"]])
     assert rows[("y",)][0] == [10, 20]

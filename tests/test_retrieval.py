@@ -168,8 +168,9 @@ def test_checkpoint_export_archive_with_image_input(photo_features, tmp_path):
     program = torch.export.export(TinyNet().eval(), (torch.rand(1, 3, 64, 80),), dynamic_shapes=({2: h, 3: w},))
     torch.export.save(program, str(tmp_path / "tiny.pt2"))
     d = photo_features
-    conf = RetrievalConfig(method="checkpoint", checkpoint=str(tmp_path / "tiny.pt2"), checkpoint_input="image",
-                           image_resize=96, num_loc=1)
+    conf = RetrievalConfig(
+        method="checkpoint", checkpoint=str(tmp_path / "tiny.pt2"), checkpoint_input="image", image_resize=96, num_loc=1
+    )
     with pytest.raises(Exception, match="images="):
         retrieve(d["features"], d["refs"], d["queries"], conf, tmp_path / "noimg")
     pairs = retrieve(d["features"], d["refs"], d["queries"], conf, tmp_path / "out", images=d["images"])
@@ -215,15 +216,44 @@ def test_cli_retrieve(photo_features, tmp_path, capsys):
     d = photo_features
     (tmp_path / "refs.txt").write_text("\n".join(d["refs"]) + "\n")
     (tmp_path / "queries.txt").write_text("\n".join(d["queries"]) + "\n")
-    rc = main(["retrieve", "--features", str(d["features"]), "--output", str(tmp_path / "out"),
-               "--refs", str(tmp_path / "refs.txt"), "--queries", str(tmp_path / "queries.txt"),
-               "--set", "num_clusters=8", "--set", "num_loc=2"])
+    rc = main(
+        [
+            "retrieve",
+            "--features",
+            str(d["features"]),
+            "--output",
+            str(tmp_path / "out"),
+            "--refs",
+            str(tmp_path / "refs.txt"),
+            "--queries",
+            str(tmp_path / "queries.txt"),
+            "--set",
+            "num_clusters=8",
+            "--set",
+            "num_loc=2",
+        ]
+    )
     assert rc == 0
     pairs = tmp_path / "out" / "pairs-query-vlad2.txt"
     assert str(pairs) in capsys.readouterr().out and len(read_pairs(pairs)) == 2 * len(PHOTOS)
-    assert main(["retrieve", "--features", str(d["features"]), "--output", str(tmp_path / "o2"),
-                 "--refs", str(tmp_path / "refs.txt"), "--queries", str(tmp_path / "queries.txt"),
-                 "--set", "method=sift"]) == 2
+    assert (
+        main(
+            [
+                "retrieve",
+                "--features",
+                str(d["features"]),
+                "--output",
+                str(tmp_path / "o2"),
+                "--refs",
+                str(tmp_path / "refs.txt"),
+                "--queries",
+                str(tmp_path / "queries.txt"),
+                "--set",
+                "method=sift",
+            ]
+        )
+        == 2
+    )
 
 
 def test_recall_by_condition():
@@ -265,8 +295,9 @@ def test_train_netvlad_on_posed_images(photo_features, tmp_path):
 
     d = photo_features
     poses = _poses(d["refs"] + d["queries"])  # each photo and its warped copy share a place; photos 20 m apart
-    conf = NetVLADTrainConfig(num_clusters=8, iterations=25, learning_rate=3e-3, margin=1.0,
-                              max_descriptors_per_image=256, seed=1)
+    conf = NetVLADTrainConfig(
+        num_clusters=8, iterations=25, learning_rate=3e-3, margin=1.0, max_descriptors_per_image=256, seed=1
+    )
     ckpt = train_netvlad(d["features"], poses, conf, tmp_path / "netvlad.pth")
     report = json.loads((tmp_path / "netvlad.pth.json").read_text())
     loss = report["loss"]
@@ -275,6 +306,11 @@ def test_train_netvlad_on_posed_images(photo_features, tmp_path):
     again = train_netvlad(d["features"], poses, conf, tmp_path / "again.pth")
     assert json.loads((tmp_path / "again.pth.json").read_text())["loss"] == loss  # seeded: reproducible
     assert again.exists()
-    pairs = retrieve(d["features"], d["refs"], d["queries"],
-                     RetrievalConfig(method="checkpoint", checkpoint=str(ckpt), num_loc=1), tmp_path / "out")
+    pairs = retrieve(
+        d["features"],
+        d["refs"],
+        d["queries"],
+        RetrievalConfig(method="checkpoint", checkpoint=str(ckpt), num_loc=1),
+        tmp_path / "out",
+    )
     assert sum(_top1(pairs)[q] == q.replace("query/", "db/") for q in d["queries"]) >= 9

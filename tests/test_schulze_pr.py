@@ -45,8 +45,16 @@ def _profile(orders_with_counts, candidates):
 # Schulze, "Free Riding and Vote Management under Proportional Representation by the Single
 # Transferable Vote" (schulze2.pdf), section 6.2: the proportional-ranking example, 504 voters.
 SPR_504 = [
-    (6, "adbce"), (12, "adecb"), (72, "adebc"), (6, "aebdc"), (30, "bdcea"),
-    (48, "beadc"), (24, "bedca"), (168, "caebd"), (108, "dbeca"), (30, "eabdc"),
+    (6, "adbce"),
+    (12, "adecb"),
+    (72, "adebc"),
+    (6, "aebdc"),
+    (30, "bdcea"),
+    (48, "beadc"),
+    (24, "bedca"),
+    (168, "caebd"),
+    (108, "dbeca"),
+    (30, "eabdc"),
 ]
 
 
@@ -164,10 +172,26 @@ def test_published_proportional_ranking_a34_with_truncated_ballots():
 
 # schulze2.pdf §5.5 (p. 38): Schulze STV, 600 voters, 3 seats → {a, d, e}.
 STV_600 = [
-    (60, "abcde"), (45, "acebd"), (30, "adbec"), (15, "aedcb"), (12, "baedc"), (48, "bcdea"),
-    (39, "bdace"), (21, "becad"), (27, "cadbe"), (9, "cbaed"), (51, "cdeab"), (33, "cebda"),
-    (42, "daceb"), (18, "dbeca"), (6, "dcbae"), (54, "deabc"), (57, "eabcd"), (36, "ebdac"),
-    (24, "ecadb"), (3, "edcba"),
+    (60, "abcde"),
+    (45, "acebd"),
+    (30, "adbec"),
+    (15, "aedcb"),
+    (12, "baedc"),
+    (48, "bcdea"),
+    (39, "bdace"),
+    (21, "becad"),
+    (27, "cadbe"),
+    (9, "cbaed"),
+    (51, "cdeab"),
+    (33, "cebda"),
+    (42, "daceb"),
+    (18, "dbeca"),
+    (6, "dcbae"),
+    (54, "deabc"),
+    (57, "eabcd"),
+    (36, "ebdac"),
+    (24, "ecadb"),
+    (3, "edcba"),
 ]
 
 # Schulze3 data set A04: 2 seats → {A, I} (truncated ballots again).
@@ -237,8 +261,11 @@ def test_schulze_stv_andrea_brad_carter_links_by_hand():
     """
     names = ["Andrea", "Brad", "Carter"]
     ballots = [
-        (12, ["Andrea", "Brad", "Carter"]), (26, ["Andrea", "Carter", "Brad"]),
-        (12, ["Andrea", "Carter", "Brad"]), (13, ["Carter", "Andrea", "Brad"]), (27, ["Brad"]),
+        (12, ["Andrea", "Brad", "Carter"]),
+        (26, ["Andrea", "Carter", "Brad"]),
+        (12, ["Andrea", "Carter", "Brad"]),
+        (13, ["Carter", "Andrea", "Brad"]),
+        (27, ["Brad"]),
     ]
     s, w = _profile(ballots, names)
     res = schulze_stv(names, s, 2, w)
@@ -259,10 +286,22 @@ def test_schulze_stv_andrea_brad_carter_links_by_hand():
 # Schulze, calcul02 ("the calculation of the strengths of the vote managements"): a completed
 # profile of four members (1 = the voters rank that member above the excluded candidate).
 CALCUL02 = {
-    (1, 1, 1, 1): 36.597383, (1, 1, 1, 3): 5.481150, (1, 1, 3, 1): 13.27913, (1, 1, 3, 3): 4.859413,
-    (1, 3, 1, 1): 35.425375, (1, 3, 1, 3): 5.490934, (1, 3, 3, 1): 22.855333, (1, 3, 3, 3): 19.835570,
-    (3, 1, 1, 1): 22.928716, (3, 1, 1, 3): 5.538309, (3, 1, 3, 1): 13.130227, (3, 1, 3, 3): 6.056291,
-    (3, 3, 1, 1): 23.992772, (3, 3, 1, 3): 16.699207, (3, 3, 3, 1): 98.165759, (3, 3, 3, 3): 129.66443,
+    (1, 1, 1, 1): 36.597383,
+    (1, 1, 1, 3): 5.481150,
+    (1, 1, 3, 1): 13.27913,
+    (1, 1, 3, 3): 4.859413,
+    (1, 3, 1, 1): 35.425375,
+    (1, 3, 1, 3): 5.490934,
+    (1, 3, 3, 1): 22.855333,
+    (1, 3, 3, 3): 19.835570,
+    (3, 1, 1, 1): 22.928716,
+    (3, 1, 1, 3): 5.538309,
+    (3, 1, 3, 1): 13.130227,
+    (3, 1, 3, 3): 6.056291,
+    (3, 3, 1, 1): 23.992772,
+    (3, 3, 1, 3): 16.699207,
+    (3, 3, 3, 1): 98.165759,
+    (3, 3, 3, 3): 129.66443,
 }
 
 
@@ -319,7 +358,7 @@ def test_place_one_is_the_schulze_winner_on_strict_ballots():
     place 1 are exactly the rank-1 candidates of ``stats.schulze`` (all links and winning links
     give the same relation here)."""
     rng = np.random.default_rng(7)
-    for trial in range(40):
+    for _trial in range(40):
         n = int(rng.integers(3, 7))
         s, w = _random_profile(rng, int(rng.integers(3, 16)), n, ties=False)
         names = [f"c{i}" for i in range(n)]
@@ -336,7 +375,7 @@ def test_place_one_with_ties_and_nan_uses_completed_pairwise_strengths():
     """With ties/NaN, proportional completion turns ``d[x, y]`` into ``N d[x, y] / (d[x, y] +
     d[y, x])`` (``N/2`` when nobody separates x and y); place 1 is the Schulze winner of those."""
     rng = np.random.default_rng(8)
-    for trial in range(40):
+    for _trial in range(40):
         n = int(rng.integers(3, 7))
         s, w = _random_profile(rng, int(rng.integers(2, 14)), n, ties=True)
         names = [f"c{i}" for i in range(n)]

@@ -89,8 +89,14 @@ def test_groups_combinations_and_config():
     assert len(combos) == 15 and len(set(combos)) == 15
     assert cs.combination_name(("vehicle", "sky", "human")) == "hsv"
     assert cs.parse_groups("hv") == ["human", "vehicle"] == cs.parse_groups("human,v")
-    conf = load_config(SemanticsConfig, {"mask_groups": "ns", "groups": {"poles": ["pole", "polegroup"]},
-                                          "filter": {"groups": "poles,h", "side": "both"}})
+    conf = load_config(
+        SemanticsConfig,
+        {
+            "mask_groups": "ns",
+            "groups": {"poles": ["pole", "polegroup"]},
+            "filter": {"groups": "poles,h", "side": "both"},
+        },
+    )
     assert conf.mask_groups == ["nature", "sky"] and conf.filter.groups == ["poles", "human"]
     assert conf.enabled and conf.all_groups()["poles"] == ("pole", "polegroup")
     with pytest.raises(ConfigError, match="unknown group 'x'"):
@@ -123,18 +129,20 @@ def test_palette_and_train_id_conversions():
 def test_label_keypoints_borders_margin_and_clamping():
     mask = np.zeros((20, 30), bool)
     mask[5:10, 10:20] = True  # rows 5..9, cols 10..19 dynamic; pixel (r, c) covers [c-.5, c+.5)
-    kpts = np.array([
-        [10.0, 5.0],    # top-left pixel centre of the mask -> dynamic
-        [9.6, 7.0],     # rounds to col 10 -> dynamic
-        [9.5, 7.0],     # exactly on the border between cols 9 and 10: half up -> col 10 -> dynamic
-        [9.49, 7.0],    # col 9 -> static
-        [19.49, 9.49],  # bottom-right pixel -> dynamic
-        [19.5, 7.0],    # border between cols 19 and 20 -> col 20 -> static
-        [15.0, 4.5],    # border between rows 4 and 5 -> row 5 -> dynamic
-        [15.0, 10.5],   # row 11 -> static
-        [-3.0, -2.0],   # outside the image: clamped to (0, 0) -> static
-        [45.0, 7.0],    # clamped to col 29 -> static
-    ])
+    kpts = np.array(
+        [
+            [10.0, 5.0],  # top-left pixel centre of the mask -> dynamic
+            [9.6, 7.0],  # rounds to col 10 -> dynamic
+            [9.5, 7.0],  # exactly on the border between cols 9 and 10: half up -> col 10 -> dynamic
+            [9.49, 7.0],  # col 9 -> static
+            [19.49, 9.49],  # bottom-right pixel -> dynamic
+            [19.5, 7.0],  # border between cols 19 and 20 -> col 20 -> static
+            [15.0, 4.5],  # border between rows 4 and 5 -> row 5 -> dynamic
+            [15.0, 10.5],  # row 11 -> static
+            [-3.0, -2.0],  # outside the image: clamped to (0, 0) -> static
+            [45.0, 7.0],  # clamped to col 29 -> static
+        ]
+    )
     expected = [True, True, True, False, True, False, True, False, False, False]
     assert label_keypoints(kpts, mask).tolist() == expected
     # a 2 px margin grows the mask: col 8 and row 11 become dynamic, col 7 stays static
@@ -176,11 +184,20 @@ def test_labels_of_keypoints_extracted_from_a_resized_image(tmp_path):
     Image.fromarray((np.full((h, w, 3), 0.5) * 255).astype(np.uint8)).save(tmp_path / "a.png")
     # resized 100×50 (scale 2): original x = 2u + 0.5, so u = 20 -> x = 40.5, exactly on the border of
     # cols 40|41 (read as 41), u = 40 -> x = 80.5 (read as 81, outside); likewise in y
-    resized = np.array([
-        [20.0, 20.0], [19.9, 20.0], [39.9, 20.0], [40.0, 20.0],  # left / right borders in x
-        [30.0, 14.5], [30.0, 14.45], [30.0, 29.95], [30.0, 30.0],  # top / bottom borders in y
-        [10.0, 10.0], [45.0, 25.0],
-    ])
+    resized = np.array(
+        [
+            [20.0, 20.0],
+            [19.9, 20.0],
+            [39.9, 20.0],
+            [40.0, 20.0],  # left / right borders in x
+            [30.0, 14.5],
+            [30.0, 14.45],
+            [30.0, 29.95],
+            [30.0, 30.0],  # top / bottom borders in y
+            [10.0, 10.0],
+            [45.0, 25.0],
+        ]
+    )
     conf = ExtractorConfig(model="placed", max_keypoints=-1, resize_max=100, remove_borders=2, as_half=False)
     out = extract(tmp_path, conf, tmp_path / "f.h5", extractor=_PlacedKeypoints(conf, resized))
     feats = read_features(out, "a.png")
@@ -244,9 +261,18 @@ def _tiny_segformer(path: Path, id2label: dict | None = None, num_labels: int = 
 
     torch.manual_seed(0)
     conf = SegformerConfig(
-        num_encoder_blocks=2, depths=[1, 1], sr_ratios=[2, 1], hidden_sizes=[8, 16], patch_sizes=[7, 3],
-        strides=[4, 2], num_attention_heads=[1, 1], mlp_ratios=[2, 2], decoder_hidden_size=16,
-        num_labels=num_labels, id2label=id2label, label2id={v: k for k, v in (id2label or {}).items()} or None,
+        num_encoder_blocks=2,
+        depths=[1, 1],
+        sr_ratios=[2, 1],
+        hidden_sizes=[8, 16],
+        patch_sizes=[7, 3],
+        strides=[4, 2],
+        num_attention_heads=[1, 1],
+        mlp_ratios=[2, 2],
+        decoder_hidden_size=16,
+        num_labels=num_labels,
+        id2label=id2label,
+        label2id={v: k for k, v in (id2label or {}).items()} or None,
     )
     SegformerForSemanticSegmentation(conf).save_pretrained(path)
     return path
@@ -312,7 +338,8 @@ def test_onnx_provider_with_class_mapping(tmp_path):
     assert out.shape == (41, 60) and set(np.unique(out).tolist()) <= {11, 26, 24}
     fixed = _tiny_onnx(tmp_path / "fixed.onnx", 3, fixed=(32, 48))  # fixed input size: image resized to it
     out = build_segmenter(SegmentationConfig(provider="onnx", checkpoint=str(fixed), class_mapping=str(mapping)))(
-        "a.png", image)
+        "a.png", image
+    )
     assert out.shape == (41, 60)
     mapping.write_text(json.dumps(["building", "cat", "car"]))
     with pytest.raises(SegmentationError, match="index 1: unknown Cityscapes class 'cat'"):
@@ -321,11 +348,13 @@ def test_onnx_provider_with_class_mapping(tmp_path):
     with pytest.raises(SegmentationError, match=r"3 outputs: unmapped indices \[2\]"):
         build_segmenter(SegmentationConfig(provider="onnx", checkpoint=str(model), class_mapping=str(mapping)))
     with pytest.raises(SegmentationError, match="onnx model file not found"):
-        build_segmenter(SegmentationConfig(provider="onnx", checkpoint=str(tmp_path / "x.onnx"),
-                                           class_mapping=str(mapping)))
+        build_segmenter(
+            SegmentationConfig(provider="onnx", checkpoint=str(tmp_path / "x.onnx"), class_mapping=str(mapping))
+        )
     with pytest.raises(SegmentationError, match="class mapping file not found"):
-        build_segmenter(SegmentationConfig(provider="onnx", checkpoint=str(model),
-                                           class_mapping=str(tmp_path / "none.yaml")))
+        build_segmenter(
+            SegmentationConfig(provider="onnx", checkpoint=str(model), class_mapping=str(tmp_path / "none.yaml"))
+        )
 
 
 # -- masks file, masking, filtering ----------------------------------------------------------------------
@@ -334,8 +363,23 @@ def test_onnx_provider_with_class_mapping(tmp_path):
 @pytest.fixture(scope="module")
 def masks_file(scene, tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("masks") / "masks.h5"
-    cmd = [sys.executable, "-m", "semloc.cli", "-q", "segment", "--images", str(scene["images"]), "--output",
-           str(out), "--provider", "labels", "--labels", str(scene["labels"]), "--group", "buildings=building"]
+    cmd = [
+        sys.executable,
+        "-m",
+        "semloc.cli",
+        "-q",
+        "segment",
+        "--images",
+        str(scene["images"]),
+        "--output",
+        str(out),
+        "--provider",
+        "labels",
+        "--labels",
+        str(scene["labels"]),
+        "--group",
+        "buildings=building",
+    ]
     subprocess.run(cmd, check=True)
     return out
 
@@ -380,8 +424,9 @@ def sift_features(scene, tmp_path_factory) -> Path:
 def test_filter_features_drop_and_weight(scene, masks_file, sift_features, tmp_path):
     query = scene["names"][:2]
     dropped = filter_features(sift_features, masks_file, FilterConfig(side="query"), query, tmp_path / "drop.h5")
-    weighted = filter_features(sift_features, masks_file, FilterConfig(side="query", mode="weight", weight=0.25),
-                               query, tmp_path / "weight.h5")
+    weighted = filter_features(
+        sift_features, masks_file, FilterConfig(side="query", mode="weight", weight=0.25), query, tmp_path / "weight.h5"
+    )
     assert read_attrs(dropped)["semloc_features"] == read_attrs(sift_features)["semloc_features"]
     total_dyn = 0
     for name in scene["names"]:
@@ -447,7 +492,8 @@ def test_noisy_provider_drops_whole_instances(tmp_path):
     Image.fromarray(inst).save(tmp_path / "instances" / "a.png")
     image = np.zeros((40, 60, 3), np.float32)
     seg = lambda s: build_segmenter(  # noqa: E731
-        SegmentationConfig(provider="noisy", labels_dir=str(tmp_path / "labels"), noise_seed=s, noise_drop_prob=0.5))
+        SegmentationConfig(provider="noisy", labels_dir=str(tmp_path / "labels"), noise_seed=s, noise_drop_prob=0.5)
+    )
     assert seg(0).instance_dir == tmp_path / "instances"
     car_pixels = {int((seg(s)("a.png", image) == CAR).sum()) for s in range(12)}
     assert car_pixels == {0, 400, 800}  # none, one or both instances dropped, never a partial car
@@ -457,8 +503,9 @@ def test_reference_point_weights_take_the_smallest_observation(scene, masks_file
     from semloc.semantics.filtering import reference_point_weights
 
     refs = scene["names"][:2]
-    weighted = filter_features(sift_features, masks_file, FilterConfig(side="reference", mode="weight", weight=0.2),
-                               refs, tmp_path / "w.h5")
+    weighted = filter_features(
+        sift_features, masks_file, FilterConfig(side="reference", mode="weight", weight=0.2), refs, tmp_path / "w.h5"
+    )
     n0, n1 = (len(read_features(sift_features, n)) for n in refs)
 
     class Model:  # the two reference images observe 3D points 0..9; point 0 is seen by both

@@ -28,8 +28,10 @@ def test_masking_experiment_and_table():
     assert exp.base["semantics"]["segmentation"]["provider"] == "labels" and exp.runs == 2
     assert exp.preset == "" and masking_experiment("data/x", preset="synth-small").preset == "synth-small"
     records = [
-        _record("none", 0, [0.1, 0.4, 9.0]), _record("none", 1, [0.1, 3.0, 9.0]),
-        _record("h", 0, [0.1, 0.1, 1.0]), _record("h", 1, [0.1, 0.1, 9.0]),
+        _record("none", 0, [0.1, 0.4, 9.0]),
+        _record("none", 1, [0.1, 3.0, 9.0]),
+        _record("h", 0, [0.1, 0.1, 1.0]),
+        _record("h", 1, [0.1, 0.1, 9.0]),
         _record("n", 0, [9.0, 9.0, 9.0]),
     ]
     rows = masking_rows(records)
@@ -50,9 +52,18 @@ def test_sweep_csv_and_plots(tmp_path):
     for dyn in (1.0, 0.0):
         for static in (1.0, 0.5, 0.05):
             base = static * (0.8 if dyn else 0.9)
-            records.append({"static": static, "dynamic": dyn, "run": 0, "seed": 4, "kept_keypoints": 10,
-                            "total_keypoints": 20, "threshold_labels": labels,
-                            "recall": {"all": {t: min(1.0, base + 0.05 * i) for i, t in enumerate(labels)}}})
+            records.append(
+                {
+                    "static": static,
+                    "dynamic": dyn,
+                    "run": 0,
+                    "seed": 4,
+                    "kept_keypoints": 10,
+                    "total_keypoints": 20,
+                    "threshold_labels": labels,
+                    "recall": {"all": {t: min(1.0, base + 0.05 * i) for i, t in enumerate(labels)}},
+                }
+            )
     rows = list(csv.DictReader(io.StringIO(sweep_csv(records))))
     assert [(r["static_pct"], r["dynamic_pct"]) for r in rows[:3]] == [("100", "100"), ("50", "100"), ("5", "100")]
     assert rows[3]["dynamic_pct"] == "0" and rows[3]["seed"] == "4" and float(rows[3]["recall_0.1m"]) == 90.0
@@ -111,8 +122,13 @@ def e2e(sem_dataset, tmp_path_factory):
 def comparison(e2e):
     from semloc.semantics.compare import compare_filtering
 
-    results = compare_filtering(e2e["dataset"], e2e["conf"], e2e["work"] / "compare",
-                                ["none", "query-drop", "reference-drop"], pipeline_dir=e2e["cache"])
+    results = compare_filtering(
+        e2e["dataset"],
+        e2e["conf"],
+        e2e["work"] / "compare",
+        ["none", "query-drop", "reference-drop"],
+        pipeline_dir=e2e["cache"],
+    )
     return {r.variant: r for r in results}
 
 
@@ -147,9 +163,24 @@ def test_reference_filtering_removes_dynamic_3d_points(comparison):
 def test_compare_cli_prints_the_recall_table(e2e, comparison, tmp_path):
     """The CLI on the same output folder reuses every stage and prints the table."""
     conf_path = save_yaml(e2e["conf"], tmp_path / "pipeline.yaml")
-    cmd = [sys.executable, "-m", "semloc.cli", "-q", "semantics", "compare", "--dataset", str(e2e["dataset"].root),
-           "--output", str(e2e["work"] / "compare"), "--pipeline-output", str(e2e["cache"]), "--config", str(conf_path),
-           "--variants", "none,query-drop"]
+    cmd = [
+        sys.executable,
+        "-m",
+        "semloc.cli",
+        "-q",
+        "semantics",
+        "compare",
+        "--dataset",
+        str(e2e["dataset"].root),
+        "--output",
+        str(e2e["work"] / "compare"),
+        "--pipeline-output",
+        str(e2e["cache"]),
+        "--config",
+        str(conf_path),
+        "--variants",
+        "none,query-drop",
+    ]
     out = subprocess.run(cmd, check=True, capture_output=True, text=True).stdout
     lines = [line for line in out.splitlines() if line.startswith("| none") or line.startswith("| query-drop")]
     assert len(lines) == 2 and "recall [%]" in out
@@ -167,7 +198,11 @@ def test_filtering_sweep_end_to_end(e2e, comparison):
     files = run_filtering_sweep(e2e["dataset"], e2e["conf"], sweep, out, pipeline)
     rows = read_sweep_csv(files["csv"])
     assert [(r["static_pct"], r["dynamic_pct"], r["seed"]) for r in rows] == [
-        ("100", "100", "5"), ("50", "100", "5"), ("100", "0", "5"), ("50", "0", "5")]
+        ("100", "100", "5"),
+        ("50", "100", "5"),
+        ("100", "0", "5"),
+        ("50", "0", "5"),
+    ]
     kept = {(r["static_pct"], r["dynamic_pct"]): int(r["kept_keypoints"]) for r in rows}
     total = int(rows[0]["total_keypoints"])
     assert kept[("100", "100")] == total > kept[("100", "0")] > kept[("50", "0")]

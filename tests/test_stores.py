@@ -266,8 +266,19 @@ def test_kill9_mid_run_then_rerun_finishes(tmp_path):
     images = tmp_path / "images"
     names = _make_images(images, 20, (320, 240))
     out = tmp_path / "feats.h5"
-    cmd = _semloc_command() + ["-q", "extract", "--images", str(images), "--output", str(out),
-                               "--preset", "sift", "--commit-every", "3", *KILL_CONF]
+    cmd = _semloc_command() + [
+        "-q",
+        "extract",
+        "--images",
+        str(images),
+        "--output",
+        str(out),
+        "--preset",
+        "sift",
+        "--commit-every",
+        "3",
+        *KILL_CONF,
+    ]
 
     def during_commit():
         leftovers = _temp_files(out)  # of an earlier killed commit; the new run removes them

@@ -20,8 +20,20 @@ from semloc.testing import homography_pair
 
 PUBLIC_KEYS = [
     f"{layer}.{p}"
-    for layer in ["conv1a", "conv1b", "conv2a", "conv2b", "conv3a", "conv3b", "conv4a", "conv4b",
-                  "convPa", "convPb", "convDa", "convDb"]
+    for layer in [
+        "conv1a",
+        "conv1b",
+        "conv2a",
+        "conv2b",
+        "conv3a",
+        "conv3b",
+        "conv4a",
+        "conv4b",
+        "convPa",
+        "convPb",
+        "convDa",
+        "convDb",
+    ]
     for p in ("weight", "bias")
 ]
 
@@ -37,8 +49,15 @@ def random_checkpoint(tmp_path_factory):
 
 
 def _conf(path, **kw) -> ExtractorConfig:
-    base = dict(model="superpoint", weights=str(path), grayscale=True, max_keypoints=300, resize_max=320,
-                nms_radius=3, remove_borders=4)
+    base = dict(
+        model="superpoint",
+        weights=str(path),
+        grayscale=True,
+        max_keypoints=300,
+        resize_max=320,
+        nms_radius=3,
+        remove_borders=4,
+    )
     base.update(kw)
     return ExtractorConfig(**base)
 
@@ -74,7 +93,9 @@ def test_extractor_loads_public_format_and_returns_original_pixels(random_checkp
     assert 0 < len(feats) <= 300
     assert feats.descriptors.shape == (len(feats), 256)
     np.testing.assert_allclose(np.linalg.norm(feats.descriptors, axis=1), 1.0, atol=1e-4)
-    assert np.all(feats.keypoints >= 0) and np.all(feats.keypoints[:, 0] <= 399) and np.all(feats.keypoints[:, 1] <= 299)
+    assert (
+        np.all(feats.keypoints >= 0) and np.all(feats.keypoints[:, 0] <= 399) and np.all(feats.keypoints[:, 1] <= 299)
+    )
     assert np.all(np.diff(feats.scores) <= 1e-7)  # best first
     assert ext.info()["family"] == "superpoint" and ext.info()["descriptor_dim"] == 256
 
@@ -143,7 +164,7 @@ def test_heatmap_keypoints_nms_threshold_border():
     d = (xy[:, None] - xy[None]).abs().max(-1).values + torch.eye(len(xy)) * 100
     assert float(d.min()) > 3  # no two maxima within the NMS window
     for (x, y), s in zip(xy.long(), scores):
-        window = heat[max(0, y - 3): y + 4, max(0, x - 3): x + 4]
+        window = heat[max(0, y - 3) : y + 4, max(0, x - 3) : x + 4]
         assert float(window.max()) == float(s)
 
 
@@ -153,8 +174,17 @@ def test_packaged_semloc_weights_match_a_homography_pair(variant):
     from semloc.matching.nn import nearest_neighbours
     from semloc.testing import match_precision
 
-    ext = SuperPoint(ExtractorConfig(model="superpoint", variant=variant, grayscale=True, max_keypoints=512,
-                                     resize_max=640, nms_radius=3, detection_threshold=0.001))
+    ext = SuperPoint(
+        ExtractorConfig(
+            model="superpoint",
+            variant=variant,
+            grayscale=True,
+            max_keypoints=512,
+            resize_max=640,
+            nms_radius=3,
+            detection_threshold=0.001,
+        )
+    )
     img0, img1, H = homography_pair("astronaut", seed=0)
     f0, f1 = ext(img0), ext(img1)
     assert len(f0) > 100 and len(f1) > 100

@@ -56,8 +56,15 @@ def test_same_seed_same_bytes_other_seed_other_city(tmp_path):
     from semloc.synth.world import build_world
 
     wa, wc = (build_world(load_config(SynthConfig, MICRO, [f"seed={s}"]).world, s) for s in (3, 4))
-    heights = lambda w: sorted(round(float(p.positions[:, 2].max()), 3) for o in w.objects if o.label == "building"  # noqa: E731
-                               for p in o.parts[:1])
+
+    def heights(w):
+        return sorted(
+            round(float(p.positions[:, 2].max()), 3)
+            for o in w.objects
+            if o.label == "building"  # noqa: E731
+            for p in o.parts[:1]
+        )
+
     assert heights(wa) != heights(wc)
 
 
@@ -68,7 +75,13 @@ def test_resume_rerenders_missing_frames_identically(tiny_benchmark, tmp_path):
     shutil.copytree(tiny_benchmark, copy)
     victims = ["q_night_car/00001", "ref_walk/00004"]
     for v in victims:
-        for sub, ext in (("meta", "json"), ("images", "png"), ("labels", "png"), ("depth", "png"), ("instances", "png")):
+        for sub, ext in (
+            ("meta", "json"),
+            ("images", "png"),
+            ("labels", "png"),
+            ("depth", "png"),
+            ("instances", "png"),
+        ):
             (copy / sub / f"{v}.{ext}").unlink()
     (copy / "poses.txt").unlink()
     report = generate_benchmark("tiny", copy, seed=0)
@@ -136,13 +149,13 @@ def test_labels_are_valid_and_each_object_carries_its_class(tiny_benchmark):
 
 def test_rendered_object_pixels_carry_its_class():
     """A car and a pedestrian rendered at known poses: their projected centres carry car/person + instance."""
+    from semloc.geometry import Camera
     from semloc.synth.config import DynamicConfig, default_conditions
     from semloc.synth.dynamic import ModelLibrary, _pose
     from semloc.synth.geometry import SceneObject
     from semloc.synth.paths import rotation_from_angles
     from semloc.synth.render import SceneRenderer
     from semloc.synth.textures import TextureBank
-    from semloc.geometry import Camera
 
     bank = TextureBank(0)
     lib = ModelLibrary(DynamicConfig(car_models=1, person_models=1), bank, 0)
@@ -190,8 +203,10 @@ def test_reprojection_with_depth_is_exact(tiny_benchmark, pair):
     ds = load_synth_dataset(tiny_benchmark)
     a = ds.record(pair[0])
     if pair[1] is None:  # the reference nearest to the query
-        b = min(ds.references, key=lambda r: np.linalg.norm(r.pose.center - a.pose.center)
-                + 5 * (1 - float(r.pose.R[2] @ a.pose.R[2])))
+        b = min(
+            ds.references,
+            key=lambda r: np.linalg.norm(r.pose.center - a.pose.center) + 5 * (1 - float(r.pose.R[2] @ a.pose.R[2])),
+        )
     else:
         b = ds.record(pair[1])
     da, db = read_depth(ds, a.name), read_depth(ds, b.name)
@@ -209,8 +224,12 @@ def test_reprojection_with_depth_is_exact(tiny_benchmark, pair):
     cell = np.stack([db[y0, x0], db[y0, x0 + 1], db[y0 + 1, x0], db[y0 + 1, x0 + 1]], 1)
     smooth = (cell.min(1) > 0) & (cell.max(1) - cell.min(1) < 0.05 * cell.min(1))
     fx, fy = uv[:, 0] - x0, uv[:, 1] - y0
-    zb = (cell[:, 0] * (1 - fx) * (1 - fy) + cell[:, 1] * fx * (1 - fy) + cell[:, 2] * (1 - fx) * fy
-          + cell[:, 3] * fx * fy)
+    zb = (
+        cell[:, 0] * (1 - fx) * (1 - fy)
+        + cell[:, 1] * fx * (1 - fy)
+        + cell[:, 2] * (1 - fx) * fy
+        + cell[:, 3] * fx * fy
+    )
     visible = smooth & (np.abs(zb - z) < 0.01 * z + 0.02)  # not occluded in B
     assert visible.sum() > 0.2 * len(z) and visible.sum() > 1000
     # labels agree where B's 3×3 neighbourhood is one class
@@ -221,8 +240,9 @@ def test_reprojection_with_depth_is_exact(tiny_benchmark, pair):
     assert agree > 0.97, f"labels agree on only {agree:.3f} of the visible points"
     # pixel error: back-project B's interpolated depth at the reprojection and project back into A
     Kb = b.camera.K()
-    rays = np.stack([(uv[visible, 0] - Kb[0, 2]) / Kb[0, 0], (uv[visible, 1] - Kb[1, 2]) / Kb[1, 1],
-                     np.ones(int(visible.sum()))], 1)
+    rays = np.stack(
+        [(uv[visible, 0] - Kb[0, 2]) / Kb[0, 0], (uv[visible, 1] - Kb[1, 2]) / Kb[1, 1], np.ones(int(visible.sum()))], 1
+    )
     Xb = b.pose.inverse().transform(rays * zb[visible, None])
     back, _ = project(a.camera, a.pose, Xb)
     err = np.linalg.norm(back - px[visible], axis=1)
@@ -237,8 +257,12 @@ def test_cli_generate_and_preview(tmp_path):
     cfg = tmp_path / "micro.yaml"
     cfg.write_text(yaml.safe_dump(MICRO))
     out = tmp_path / "ds"
-    assert main(["-q", "synth", "--preset", "tiny", "--config", str(cfg), "--set", "world.blocks_x=0",
-                 "--output", str(out)]) == 2  # invalid value: a clear error, exit status 2
+    assert (
+        main(
+            ["-q", "synth", "--preset", "tiny", "--config", str(cfg), "--set", "world.blocks_x=0", "--output", str(out)]
+        )
+        == 2
+    )  # invalid value: a clear error, exit status 2
     assert main(["-q", "synth", "--preset", "tiny", "--config", str(cfg), "--seed", "5", "--output", str(out)]) == 0
     ds = load_synth_dataset(out)
     assert len(ds.references) == 2 and len(ds.queries) == 1 and ds.meta["seed"] == 5

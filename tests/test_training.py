@@ -12,7 +12,12 @@ from semloc.features.base import ExtractorConfig
 from semloc.features.superpoint import SuperPoint, SuperPointNet, fold_batchnorm, save_state_dict
 from semloc.io.h5 import read_entry
 from semloc.testing import skimage_photo
-from semloc.training.adaptation import AdaptationConfig, export_pseudo_labels, filter_pseudo_labels, homographic_adaptation
+from semloc.training.adaptation import (
+    AdaptationConfig,
+    export_pseudo_labels,
+    filter_pseudo_labels,
+    homographic_adaptation,
+)
 from semloc.training.data import ImageSourceConfig
 from semloc.training.evaluate import harris, heatmap_points, random_detector
 from semloc.training.hpatches import generate_hpatches_like, read_hpatches
@@ -51,7 +56,9 @@ def test_polygon_junctions_are_the_drawn_vertices(homographic):
         s = sample_at(conf, 3, i)
         pts = s.points
         # the warp is drawn after the shape, so the unwarped sample has the same polygon
-        if len(pts) != len(sample_at(unwarped, 3, i).points) or not np.all((pts > 8) & (pts < np.array([conf.width, conf.height]) - 9)):
+        if len(pts) != len(sample_at(unwarped, 3, i).points) or not np.all(
+            (pts > 8) & (pts < np.array([conf.width, conf.height]) - 9)
+        ):
             continue  # a vertex left the frame after the warp
         bg = float(np.median(np.concatenate([s.image[0], s.image[-1], s.image[:, 0], s.image[:, -1]])))
         # order the vertices around their centroid to get the polygon's interior angles
@@ -67,8 +74,15 @@ def test_polygon_junctions_are_the_drawn_vertices(homographic):
 
 def test_other_primitives_have_consistent_points():
     conf = ShapesConfig(**CLEAN, homographic=False)
-    for prim, expect_points in [("ellipses", False), ("noise", False), ("checkerboard", True), ("star", True),
-                                ("lines", True), ("cube", True), ("multiple_polygons", True)]:
+    for prim, expect_points in [
+        ("ellipses", False),
+        ("noise", False),
+        ("checkerboard", True),
+        ("star", True),
+        ("lines", True),
+        ("cube", True),
+        ("multiple_polygons", True),
+    ]:
         c = ShapesConfig(**{**conf.__dict__, "primitives": [prim]})
         counts = []
         for i in range(6):
@@ -77,7 +91,7 @@ def test_other_primitives_have_consistent_points():
             assert s.image.shape == (conf.height, conf.width) and s.image.dtype == np.float32
             for p in s.points:  # every junction touches at least two clearly different grey levels
                 x, y = np.round(p).astype(int)
-                win = s.image[max(0, y - 5): y + 6, max(0, x - 5): x + 6]
+                win = s.image[max(0, y - 5) : y + 6, max(0, x - 5) : x + 6]
                 assert win.max() - win.min() > 0.15, (prim, i, p)
         assert (sum(counts) > 0) == expect_points, prim
         if prim == "checkerboard":
@@ -115,8 +129,15 @@ def test_detector_loss_decreases_on_tiny_run():
 
 
 def test_magicpoint_training_resumes_and_exports(tmp_path):
-    conf = MagicPointConfig(output=str(tmp_path / "mp"), shapes=ShapesConfig(height=48, width=64), steps=2,
-                            batch_size=2, val_size=3, val_every=2, checkpoint_every=1)
+    conf = MagicPointConfig(
+        output=str(tmp_path / "mp"),
+        shapes=ShapesConfig(height=48, width=64),
+        steps=2,
+        batch_size=2,
+        val_size=3,
+        val_every=2,
+        checkpoint_every=1,
+    )
     weights = train_magicpoint(conf)
     conf.steps = 3
     train_magicpoint(conf)
@@ -172,7 +193,8 @@ def test_hpatches_generator_and_reader(tmp_path):
         assert np.abs(warped - img)[valid].mean() < 0.12
     # reading at another size adapts the homographies
     half = read_hpatches(root, size=(80, 60))[1]
-    S = np.diag([0.5, 0.5, 1.0]); S[:2, 2] = -0.25
+    S = np.diag([0.5, 0.5, 1.0])
+    S[:2, 2] = -0.25
     np.testing.assert_allclose(half.homographies[0], S @ v_seq.homographies[0] @ np.linalg.inv(S), atol=1e-6)
     (root / "v_coffee" / "H_1_3").unlink()
     with pytest.raises(FileNotFoundError, match="H_1_3"):
@@ -197,12 +219,19 @@ def labelled_folder(tmp_path_factory):
 def test_pseudo_label_export_drops_dynamic_points_and_resumes(tmp_path, labelled_folder):
     torch.manual_seed(0)
     weights = save_state_dict(SuperPointNet(descriptor=False), tmp_path / "mp.pth")
-    sources = ImageSourceConfig(height=64, width=80, crops_per_image=1, skimage_photos=[],
-                                folders=[str(labelled_folder / "images")], label_folders=[str(labelled_folder / "labels")])
+    sources = ImageSourceConfig(
+        height=64,
+        width=80,
+        crops_per_image=1,
+        skimage_photos=[],
+        folders=[str(labelled_folder / "images")],
+        label_folders=[str(labelled_folder / "labels")],
+    )
     ada = AdaptationConfig(num_homographies=2, threshold=0.0, max_keypoints=200)
     plain = export_pseudo_labels(weights, tmp_path / "plain.h5", sources, ada)
-    dropped = export_pseudo_labels(weights, tmp_path / "dropped.h5", sources,
-                                   AdaptationConfig(**{**ada.__dict__, "drop_dynamic": True}))
+    dropped = export_pseudo_labels(
+        weights, tmp_path / "dropped.h5", sources, AdaptationConfig(**{**ada.__dict__, "drop_dynamic": True})
+    )
     key = "images/coffee.png#0"
     full = read_entry(plain, key)["points"]
     kept = read_entry(dropped, key)["points"]
@@ -236,16 +265,41 @@ def test_descriptor_loss_prefers_matching_descriptors():
 
 def test_superpoint_training_runs_and_loads_as_extractor(tmp_path, labelled_folder):
     torch.manual_seed(0)
-    mp = MagicPointConfig(output=str(tmp_path / "mp"), shapes=ShapesConfig(height=48, width=64), steps=1,
-                          batch_size=2, val_size=2, val_every=1)
+    mp = MagicPointConfig(
+        output=str(tmp_path / "mp"),
+        shapes=ShapesConfig(height=48, width=64),
+        steps=1,
+        batch_size=2,
+        val_size=2,
+        val_every=1,
+    )
     mp_weights = train_magicpoint(mp)
-    sources = ImageSourceConfig(height=64, width=80, crops_per_image=1, skimage_photos=["camera"],
-                                folders=[str(labelled_folder / "images")], label_folders=[str(labelled_folder / "labels")])
-    pseudo = export_pseudo_labels(mp_weights, tmp_path / "pl.h5", sources, AdaptationConfig(num_homographies=2, threshold=0.0))
-    conf = SuperPointTrainConfig(output=str(tmp_path / "sp"), pseudo_labels=str(pseudo), init=str(tmp_path / "mp" / "checkpoint.pt"),
-                                 sources=sources, crop_height=48, crop_width=64, steps=2, batch_size=2, mask_dynamic=True)
+    sources = ImageSourceConfig(
+        height=64,
+        width=80,
+        crops_per_image=1,
+        skimage_photos=["camera"],
+        folders=[str(labelled_folder / "images")],
+        label_folders=[str(labelled_folder / "labels")],
+    )
+    pseudo = export_pseudo_labels(
+        mp_weights, tmp_path / "pl.h5", sources, AdaptationConfig(num_homographies=2, threshold=0.0)
+    )
+    conf = SuperPointTrainConfig(
+        output=str(tmp_path / "sp"),
+        pseudo_labels=str(pseudo),
+        init=str(tmp_path / "mp" / "checkpoint.pt"),
+        sources=sources,
+        crop_height=48,
+        crop_width=64,
+        steps=2,
+        batch_size=2,
+        mask_dynamic=True,
+    )
     weights = train_superpoint(conf)
-    ext = SuperPoint(ExtractorConfig(model="superpoint", weights=str(weights), grayscale=True, max_keypoints=50, resize_max=0))
+    ext = SuperPoint(
+        ExtractorConfig(model="superpoint", weights=str(weights), grayscale=True, max_keypoints=50, resize_max=0)
+    )
     feats = ext(cv2.resize(skimage_photo("coffee"), (96, 72)))
     assert feats.descriptors.shape == (len(feats), 256) and len(feats) > 0
 
@@ -267,7 +321,9 @@ def test_train_cli_preview(tmp_path):
     from semloc.cli import main
 
     out = tmp_path / "preview.png"
-    assert main(["-q", "train", "shapes-preview", "--set", f"output={out}", "--set", "count=4", "--set", "columns=2"]) == 0
+    assert (
+        main(["-q", "train", "shapes-preview", "--set", f"output={out}", "--set", "count=4", "--set", "columns=2"]) == 0
+    )
     img = cv2.imread(str(out))
     assert img.shape == (240, 320, 3)
 
@@ -278,10 +334,25 @@ def test_run_evaluation_writes_tables(tmp_path, labelled_folder):
     torch.manual_seed(0)
     weights = save_state_dict(SuperPointNet(descriptor=False), tmp_path / "mp.pth")
     hp = generate_hpatches_like(tmp_path / "hp", photos=["coffee"], size=(160, 120))
-    conf = EvaluationConfig(shapes_images=4, models={"random-net": str(weights)}, hpatches=str(hp), extractors=["sift"],
-                            rep_keypoints=50, dynamic_images=str(labelled_folder / "images"),
-                            dynamic_labels=str(labelled_folder / "labels"), dynamic_keypoints=50, output=str(tmp_path / "ev"))
+    conf = EvaluationConfig(
+        shapes_images=4,
+        models={"random-net": str(weights)},
+        hpatches=str(hp),
+        extractors=["sift"],
+        rep_keypoints=50,
+        dynamic_images=str(labelled_folder / "images"),
+        dynamic_labels=str(labelled_folder / "labels"),
+        dynamic_keypoints=50,
+        output=str(tmp_path / "ev"),
+    )
     text = run_evaluation(conf).read_text()
-    for needle in ("| random-net |", "| Harris |", "| sift |", "IS, NMS=4", "VS, NMS=8", "dynamic share",
-                   "| labelled dynamic area | 0.500 |"):
+    for needle in (
+        "| random-net |",
+        "| Harris |",
+        "| sift |",
+        "IS, NMS=4",
+        "VS, NMS=8",
+        "dynamic share",
+        "| labelled dynamic area | 0.500 |",
+    ):
         assert needle in text, needle

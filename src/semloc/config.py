@@ -11,8 +11,6 @@ annotated type, so a typo such as ``--set features.max_keypoint=10`` fails loudl
 
 from __future__ import annotations
 
-from semloc.errors import SemlocError
-
 import dataclasses
 import hashlib
 import json
@@ -22,6 +20,8 @@ from pathlib import Path
 from typing import Any, TypeVar, Union, get_args, get_origin, get_type_hints
 
 import yaml
+
+from semloc.errors import SemlocError
 
 T = TypeVar("T")
 
@@ -285,10 +285,21 @@ def field(default: Any = dataclasses.MISSING, *, help: str = "", **kwargs: Any) 
     if isinstance(default, (list, dict, set)) or dataclasses.is_dataclass(default):
         value = default
         return dataclasses.field(
-            default_factory=lambda: json.loads(json.dumps(to_dict(value)))
-            if not dataclasses.is_dataclass(value)
-            else dataclasses.replace(value),
+            default_factory=lambda: (
+                json.loads(json.dumps(to_dict(value)))
+                if not dataclasses.is_dataclass(value)
+                else dataclasses.replace(value)
+            ),
             metadata={"help": help},
             **kwargs,
         )
     return dataclasses.field(default=default, metadata={"help": help}, **kwargs)
+
+
+def config_help(cls: type, title: str = "config keys") -> str:
+    rows = describe(cls)
+    width = max((len(r[0]) for r in rows), default=10)
+    lines = [f"{title} (--set KEY=VALUE):"]
+    for key, tname, default, help_ in rows:
+        lines.append(f"  {key:<{width}}  {tname:<10} default {default:<14} {help_}")
+    return "\n".join(lines)

@@ -30,14 +30,17 @@ def qvec_to_rotmat(q: np.ndarray) -> np.ndarray:
 def rotmat_to_qvec(R: np.ndarray) -> np.ndarray:
     """3×3 rotation matrix → unit quaternion (w, x, y, z) with w >= 0."""
     R = np.asarray(R, np.float64)
-    K = np.array(
-        [
-            [R[0, 0] - R[1, 1] - R[2, 2], 0, 0, 0],
-            [R[1, 0] + R[0, 1], R[1, 1] - R[0, 0] - R[2, 2], 0, 0],
-            [R[2, 0] + R[0, 2], R[2, 1] + R[1, 2], R[2, 2] - R[0, 0] - R[1, 1], 0],
-            [R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1], R[0, 0] + R[1, 1] + R[2, 2]],
-        ]
-    ) / 3.0
+    K = (
+        np.array(
+            [
+                [R[0, 0] - R[1, 1] - R[2, 2], 0, 0, 0],
+                [R[1, 0] + R[0, 1], R[1, 1] - R[0, 0] - R[2, 2], 0, 0],
+                [R[2, 0] + R[0, 2], R[2, 1] + R[1, 2], R[2, 2] - R[0, 0] - R[1, 1], 0],
+                [R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1], R[0, 0] + R[1, 1] + R[2, 2]],
+            ]
+        )
+        / 3.0
+    )
     vals, vecs = np.linalg.eigh(K)
     x, y, z, w = vecs[:, np.argmax(vals)]
     q = np.array([w, x, y, z])
@@ -66,22 +69,22 @@ class Pose:
         self.t = np.asarray(self.t, np.float64).reshape(3)
 
     @classmethod
-    def from_qt(cls, qvec_wxyz, tvec) -> "Pose":
+    def from_qt(cls, qvec_wxyz, tvec) -> Pose:
         return cls(qvec_to_rotmat(qvec_wxyz), tvec)
 
     @classmethod
-    def from_matrix(cls, T: np.ndarray) -> "Pose":
+    def from_matrix(cls, T: np.ndarray) -> Pose:
         T = np.asarray(T, np.float64)
         return cls(T[:3, :3], T[:3, 3])
 
     @classmethod
-    def from_center(cls, R: np.ndarray, center: np.ndarray) -> "Pose":
+    def from_center(cls, R: np.ndarray, center: np.ndarray) -> Pose:
         """From world→camera rotation and camera centre in world coordinates."""
         R = np.asarray(R, np.float64)
         return cls(R, -R @ np.asarray(center, np.float64))
 
     @classmethod
-    def identity(cls) -> "Pose":
+    def identity(cls) -> Pose:
         return cls(np.eye(3), np.zeros(3))
 
     @property
@@ -97,10 +100,10 @@ class Pose:
         T[:3, :3], T[:3, 3] = self.R, self.t
         return T
 
-    def inverse(self) -> "Pose":
+    def inverse(self) -> Pose:
         return Pose(self.R.T, -self.R.T @ self.t)
 
-    def __mul__(self, other: "Pose") -> "Pose":
+    def __mul__(self, other: Pose) -> Pose:
         return Pose(self.R @ other.R, self.R @ other.t + self.t)
 
     def transform(self, X: np.ndarray) -> np.ndarray:
@@ -112,7 +115,7 @@ class Pose:
         return pycolmap.Rigid3d(pycolmap.Rotation3d(wxyz_to_xyzw(self.qvec)), self.t)
 
     @classmethod
-    def from_pycolmap(cls, rigid) -> "Pose":
+    def from_pycolmap(cls, rigid) -> Pose:
         return cls(np.asarray(rigid.rotation.matrix()), np.asarray(rigid.translation))
 
 
@@ -138,7 +141,7 @@ class Camera:
         self.width, self.height = int(self.width), int(self.height)
 
     @classmethod
-    def pinhole(cls, fx: float, fy: float, cx: float, cy: float, width: int, height: int) -> "Camera":
+    def pinhole(cls, fx: float, fy: float, cx: float, cy: float, width: int, height: int) -> Camera:
         return cls("PINHOLE", width, height, np.array([fx, fy, cx, cy]))
 
     def K(self) -> np.ndarray:

@@ -12,10 +12,11 @@ import (``modules=``) so that ``get`` and ``names`` work without the caller impo
 
 from __future__ import annotations
 
-from semloc.errors import SemlocError
-
 import importlib
-from typing import Callable, Generic, TypeVar
+from collections.abc import Callable
+from typing import Generic, TypeVar
+
+from semloc.errors import SemlocError
 
 T = TypeVar("T")
 
@@ -57,9 +58,7 @@ class Registry(Generic[T]):
             return self._items[name]
         self._load()
         if name not in self._items:
-            raise RegistryError(
-                f"unknown {self.kind} '{name}'; available: {', '.join(sorted(self._items))}"
-            )
+            raise RegistryError(f"unknown {self.kind} '{name}'; available: {', '.join(sorted(self._items))}")
         return self._items[name]
 
     def names(self) -> list[str]:

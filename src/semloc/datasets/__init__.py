@@ -1,8 +1,8 @@
 """Dataset readers: the built-in benchmark, Aachen Day-Night v1.0/v1.1, 4Seasons.
 
-    from semloc.datasets import load_dataset
-    ds = load_dataset("datasets/aachen")          # kind detected from the folder's files
-    ds.references, ds.queries                     # ImageRecord(name, camera, pose, sequence, condition)
+from semloc.datasets import load_dataset
+ds = load_dataset("datasets/aachen")          # kind detected from the folder's files
+ds.references, ds.queries                     # ImageRecord(name, camera, pose, sequence, condition)
 """
 
 from __future__ import annotations

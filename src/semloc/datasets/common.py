@@ -2,10 +2,9 @@
 
 from __future__ import annotations
 
-from semloc.errors import SemlocError
-
 from pathlib import Path
 
+from semloc.errors import SemlocError
 from semloc.geometry import Camera
 
 #: number of parameters of each COLMAP camera model
@@ -34,7 +33,9 @@ def parse_camera_fields(fields: list[str], where: str) -> Camera:
         raise DatasetFormatError(f"{where}: expected 'MODEL width height params...', got {' '.join(fields)!r}")
     model = fields[0].upper()
     if model not in CAMERA_MODEL_PARAMS:
-        raise DatasetFormatError(f"{where}: unknown camera model {fields[0]!r}; known: {', '.join(CAMERA_MODEL_PARAMS)}")
+        raise DatasetFormatError(
+            f"{where}: unknown camera model {fields[0]!r}; known: {', '.join(CAMERA_MODEL_PARAMS)}"
+        )
     try:
         width, height = int(fields[1]), int(fields[2])
         params = [float(p) for p in fields[3:]]

@@ -66,7 +66,9 @@ def read_calibration(path: str | Path) -> Camera:
     if len(lines) < 2 or len(lines[0]) < 5 or len(lines[1]) < 2:
         raise DatasetFormatError(f"{path}: expected 'Pinhole fx fy cx cy 0' and 'width height' lines")
     if lines[0][0].lower() != "pinhole":
-        raise DatasetFormatError(f"{path}:1: only the undistorted Pinhole calibration is supported, got {lines[0][0]!r}")
+        raise DatasetFormatError(
+            f"{path}:1: only the undistorted Pinhole calibration is supported, got {lines[0][0]!r}"
+        )
     try:
         fx, fy, cx, cy = (float(v) for v in lines[0][1:5])
         width, height = int(lines[1][0]), int(lines[1][1])
@@ -220,9 +222,7 @@ def load_fourseasons(root: str | Path, sequences: list[str] | None = None, stere
     )
 
 
-def relative_submission(
-    dataset: LocalizationDataset, estimates: dict[str, Pose], output_dir: str | Path
-) -> list[Path]:
+def relative_submission(dataset: LocalizationDataset, estimates: dict[str, Pose], output_dir: str | Path) -> list[Path]:
     """Write one 4Seasons relative-pose submission per relocalization file of ``dataset``.
 
     Each line is ``ref_ts q_ts tx ty tz qx qy qz qw`` with ``T_query_from_ref`` computed from the

@@ -1,12 +1,12 @@
 """Reader of the rendered benchmark written by ``semloc synth`` (layout: docs/benchmark.md).
 
-    ds = load_synth_dataset("data/synth-tiny")
-    ds.references[0].name         # "ref_car/00000.png" (relative to ds.image_dir)
-    ds.queries[0].condition       # "day" / "night" / "winter" / ...
-    read_labels(ds, name)         # uint8 Cityscapes labelIds
-    read_depth(ds, name)          # float32 metres (0 = sky / invalid)
-    read_instances(ds, name)      # uint16 ids (0 = none)
-    image_stats(ds)[name]         # {"human": share, "vehicle": ..., "sky": ..., "nature": ..., "dynamic": ...}
+ds = load_synth_dataset("data/synth-tiny")
+ds.references[0].name         # "ref_car/00000.png" (relative to ds.image_dir)
+ds.queries[0].condition       # "day" / "night" / "winter" / ...
+read_labels(ds, name)         # uint8 Cityscapes labelIds
+read_depth(ds, name)          # float32 metres (0 = sky / invalid)
+read_instances(ds, name)      # uint16 ids (0 = none)
+image_stats(ds)[name]         # {"human": share, "vehicle": ..., "sky": ..., "nature": ..., "dynamic": ...}
 """
 
 from __future__ import annotations
@@ -96,8 +96,13 @@ def load_synth_dataset(root: str | Path, sequences: list[str] | None = None) -> 
     meta = dict(info)
     meta.update(depth_dir=root / "depth", instance_dir=root / "instances", depth_scale=float(info["depth_scale"]))
     return LocalizationDataset(
-        name=info.get("name", root.name), root=root, image_dir=root / "images", references=refs, queries=queries,
-        label_dir=root / "labels", meta=meta,
+        name=info.get("name", root.name),
+        root=root,
+        image_dir=root / "images",
+        references=refs,
+        queries=queries,
+        label_dir=root / "labels",
+        meta=meta,
     )
 
 

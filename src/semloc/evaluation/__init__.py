@@ -1,8 +1,8 @@
 """Localization evaluation: recall at (m, °) thresholds per condition, median errors, per-query CSV.
 
-    from semloc.evaluation import EvaluationConfig, evaluate, format_recall_table
-    metrics = evaluate(estimates, gt, conditions, EvaluationConfig.aachen(), output_dir)
-    print(format_recall_table(metrics))
+from semloc.evaluation import EvaluationConfig, evaluate, format_recall_table
+metrics = evaluate(estimates, gt, conditions, EvaluationConfig.aachen(), output_dir)
+print(format_recall_table(metrics))
 """
 
 from semloc.evaluation.evaluate import (

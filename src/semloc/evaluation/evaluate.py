@@ -51,12 +51,12 @@ class EvaluationConfig:
             raise ValueError(f"translation_error: {self.translation_error!r} is not center or translation")
 
     @classmethod
-    def aachen(cls) -> "EvaluationConfig":
+    def aachen(cls) -> EvaluationConfig:
         """visuallocalization.net thresholds (0.25 m, 2°), (0.5 m, 5°), (5 m, 10°)."""
         return cls(thresholds=[list(t) for t in AACHEN_THRESHOLDS])
 
     @classmethod
-    def fourseasons(cls, relative: bool = False) -> "EvaluationConfig":
+    def fourseasons(cls, relative: bool = False) -> EvaluationConfig:
         """4Seasons: translation only at 0.10 / 0.20 / 0.50 m (``relative``: on ``T_query_from_ref`` translations)."""
         return cls(
             thresholds=[list(t) for t in FOURSEASONS_THRESHOLDS],
@@ -159,8 +159,16 @@ def evaluate(
         else:
             dt, dr = query_errors(estimates[est], gt[n], conf.translation_error)  # type: ignore[arg-type]
         extra = {f"x_{k}" if k in _ROW_KEYS else k: v for k, v in (details or {}).get(n, {}).items()}
-        rows.append({"name": n, "condition": conditions.get(n, ""), "estimated": est is not None, "t_err": dt, "r_err": dr,
-                     **extra})
+        rows.append(
+            {
+                "name": n,
+                "condition": conditions.get(n, ""),
+                "estimated": est is not None,
+                "t_err": dt,
+                "r_err": dr,
+                **extra,
+            }
+        )
     groups = {ALL: rows}
     for cond in sorted({r["condition"] for r in rows if r["condition"]}):
         groups[cond] = [r for r in rows if r["condition"] == cond]
@@ -182,9 +190,7 @@ def evaluate(
         metrics["median_rotation_deg"][cond] = _median(r)
         metrics["num_queries"][cond] = len(group)
         metrics["num_missing"][cond] = int(sum(not g["estimated"] for g in group))
-    metrics["queries"] = [
-        {**row, "t_err": _finite(row["t_err"]), "r_err": _finite(row["r_err"])} for row in rows
-    ]
+    metrics["queries"] = [{**row, "t_err": _finite(row["t_err"]), "r_err": _finite(row["r_err"])} for row in rows]
     if output_dir is not None:
         metrics["files"] = write_evaluation(metrics, rows, conf, Path(output_dir))
     return metrics
@@ -205,8 +211,15 @@ def errors_csv(rows: list[dict], conf: EvaluationConfig) -> str:
         t, r = row["t_err"], row["r_err"]
         ok = [int(t <= th[0] and (th[1] <= 0 or r <= th[1])) for th in conf.thresholds]
         writer.writerow(
-            [row["name"], row["condition"], int(row["estimated"]), f"{t:.6g}" if math.isfinite(t) else "inf",
-             f"{r:.6g}" if math.isfinite(r) else "inf", *ok, *(_cell(row.get(k)) for k in extras)]
+            [
+                row["name"],
+                row["condition"],
+                int(row["estimated"]),
+                f"{t:.6g}" if math.isfinite(t) else "inf",
+                f"{r:.6g}" if math.isfinite(r) else "inf",
+                *ok,
+                *(_cell(row.get(k)) for k in extras),
+            ]
         )
     return buf.getvalue()
 
@@ -254,7 +267,9 @@ def format_recall_table(metrics: dict, title: str | None = None) -> str:
         n, miss = metrics["num_queries"][c], metrics["num_missing"][c]
         count = f"{n}" + (f" ({miss} missing)" if miss else "")
         lines.append(
-            "| " + " | ".join([c, count, *rec, "-" if mt is None else f"{mt:.3f}", "-" if mr is None else f"{mr:.2f}"]) + " |"
+            "| "
+            + " | ".join([c, count, *rec, "-" if mt is None else f"{mt:.3f}", "-" if mr is None else f"{mr:.2f}"])
+            + " |"
         )
     return "\n".join(lines)
 
@@ -280,7 +295,9 @@ def read_conditions(path: str | Path) -> dict[str, str]:
     return out
 
 
-def read_relocalization_dirs(results: str | Path, gt: str | Path) -> tuple[dict[str, Pose], dict[str, Pose], dict[str, str]]:
+def read_relocalization_dirs(
+    results: str | Path, gt: str | Path
+) -> tuple[dict[str, Pose], dict[str, Pose], dict[str, str]]:
     """4Seasons: (estimates, GT, conditions) from a folder of relative-pose submissions and the
     relocalization ground-truth files (a folder searched recursively, or one file).
 

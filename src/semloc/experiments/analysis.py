@@ -15,9 +15,10 @@ from __future__ import annotations
 
 import json
 import logging
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -124,7 +125,11 @@ def config_stats(
                     present += 1
             if present < len(names):
                 logger.warning(
-                    "%s seed %d lacks %d %s queries; they count as not localized", r.label, r.seed, len(names) - present, cond
+                    "%s seed %d lacks %d %s queries; they count as not localized",
+                    r.label,
+                    r.seed,
+                    len(names) - present,
+                    cond,
                 )
         ci = bootstrap_ci(success.mean(axis=1), level=level, n_resamples=n_resamples, seed=seed)
         per_cond[cond] = ConditionStats(names, [r.seed for r in records], success, list(ci))
@@ -243,9 +248,7 @@ def analyze(
     for r in records:
         by_config.setdefault(r.config_id, []).append(r)
     wanted = list(conditions or [])
-    stats = {
-        cid: config_stats(rs, thr, wanted, n_resamples, level, bootstrap_seed) for cid, rs in by_config.items()
-    }
+    stats = {cid: config_stats(rs, thr, wanted, n_resamples, level, bootstrap_seed) for cid, rs in by_config.items()}
     if labels:
         for cid, s in stats.items():
             s.label = labels.get(cid, s.label)
@@ -372,7 +375,8 @@ def summary_markdown(analysis: dict, title: str = "") -> str:
     if title:
         lines += [f"## {title}", ""]
     method = {"schulze": "the Schulze (beatpath) method"}.get(
-        analysis.get("ranking_method", "schulze"), "Schulze proportional ranking")
+        analysis.get("ranking_method", "schulze"), "Schulze proportional ranking"
+    )
     lines.append(f"Recall [%] at {thr}, mean over runs; ranked by {method} over all thresholds.")
     lines.append("")
     head = "| Rank | Method | " + " | ".join(f"{c} [%]" for c in conds) + " | Wilcoxon p vs #1 | per-query (McNemar) |"
@@ -399,11 +403,16 @@ def summary_markdown(analysis: dict, title: str = "") -> str:
             rec = analysis["configs"][cid]["recall"].get(cond)
             if rec is not None:
                 ci = " / ".join(f"{c['low']:.1f}–{c['high']:.1f}" for c in rec["ci"])
-                lines.append(f"| {ranking['ranks'][cid]} | {analysis['configs'][cid]['label']} | {fmt_triplet(rec['mean'])} | {ci} |")
+                lines.append(
+                    f"| {ranking['ranks'][cid]} | {analysis['configs'][cid]['label']} | {fmt_triplet(rec['mean'])} | {ci} |"
+                )
     fa = analysis["significance"].get("friedman_all")
     if fa:
-        lines += ["", f"Friedman over all {len(fa['configs'])} configurations: chi2 = {fa['statistic']:.2f}, "
-                  f"p = {fa['pvalue']:.3g} ({fa['n']} blocks of condition × threshold × run)."]
+        lines += [
+            "",
+            f"Friedman over all {len(fa['configs'])} configurations: chi2 = {fa['statistic']:.2f}, "
+            f"p = {fa['pvalue']:.3g} ({fa['n']} blocks of condition × threshold × run).",
+        ]
     lines += [
         "",
         f"Significance at alpha = {analysis['alpha']}: Wilcoxon = one-sided signed-rank over paired "
@@ -452,8 +461,13 @@ def write_combined_submission(exp_dir: str | Path, analysis: dict, records: list
         keys = wanted | {Path(n).name for n in wanted}
         picked = [ln for ln in poses.read_text().splitlines() if ln.strip() and ln.split()[0] in keys]
         lines.extend(picked)
-        sources[cond] = {"config_id": cid, "label": analysis["configs"][cid]["label"], "seed": run.seed,
-                         "poses": str(poses), "queries": len(picked)}
+        sources[cond] = {
+            "config_id": cid,
+            "label": analysis["configs"][cid]["label"],
+            "seed": run.seed,
+            "poses": str(poses),
+            "queries": len(picked),
+        }
     out = Path(exp_dir) / "combined"
     atomic_write_text(out / "sources.json", json.dumps({"note": COMBINED_NOTE, "sources": sources}, indent=1))
     return atomic_write_text(out / "poses.txt", "\n".join(lines) + "\n")

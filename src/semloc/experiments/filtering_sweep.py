@@ -24,9 +24,10 @@ import io
 import json
 import logging
 import shutil
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import h5py
 import numpy as np
@@ -79,16 +80,23 @@ def _context(dataset: LocalizationDataset, conf, output_dir: Path, pipeline_dir:
     result = run_pipeline(dataset, conf, pipeline_dir)
     stages = result.stages
     feats = stages["filter"].outputs["features"] if "filter" in stages else stages["features"].outputs["features"]
-    masks = stages["segmentation"].outputs["masks"] if "segmentation" in stages else dataset_masks(
-        dataset, conf.semantics, output_dir)
-    return SweepContext(Path(feats), Path(masks), stages["mapping"].outputs["model"], stages["query_pairs"].outputs["pairs"])
+    masks = (
+        stages["segmentation"].outputs["masks"]
+        if "segmentation" in stages
+        else dataset_masks(dataset, conf.semantics, output_dir)
+    )
+    return SweepContext(
+        Path(feats), Path(masks), stages["mapping"].outputs["model"], stages["query_pairs"].outputs["pairs"]
+    )
 
 
 def point_name(static: float, dynamic: float, run: int) -> str:
     return f"static{round(100 * static):03d}-dynamic{round(100 * dynamic):03d}-run{run}"
 
 
-def _run_point(dataset, conf, ctx: SweepContext, labels, static, dynamic, run, seed, sweep: SweepConfig, out: Path) -> dict:
+def _run_point(
+    dataset, conf, ctx: SweepContext, labels, static, dynamic, run, seed, sweep: SweepConfig, out: Path
+) -> dict:
     from semloc.evaluation.evaluate import evaluate
     from semloc.io.poses import read_submission
     from semloc.localization import localize
@@ -98,8 +106,18 @@ def _run_point(dataset, conf, ctx: SweepContext, labels, static, dynamic, run, s
     from semloc.semantics.filtering import subsample_features
 
     queries = [q.name for q in dataset.queries]
-    feats = subsample_features(ctx.features, labels, static, dynamic, seed, queries, out / "features.h5",
-                               sweep.groups, sweep.margin, only_selected=True)
+    feats = subsample_features(
+        ctx.features,
+        labels,
+        static,
+        dynamic,
+        seed,
+        queries,
+        out / "features.h5",
+        sweep.groups,
+        sweep.margin,
+        only_selected=True,
+    )
     matches = match(ctx.query_pairs, feats, conf.matching, out / "matches.h5", features_ref=ctx.features)
     loc_conf = from_dict(LocalizationConfig, effective_localization(conf))
     poses = localize(dataset.queries, ctx.model, feats, matches, ctx.query_pairs, loc_conf, out / "localization", seed)
@@ -109,8 +127,14 @@ def _run_point(dataset, conf, ctx: SweepContext, labels, static, dynamic, run, s
         kept = int(sum(fh[n]["keypoints"].shape[0] for n in queries))
     total = int(sum(len(labels[n]) for n in queries))
     record = {
-        "static": static, "dynamic": dynamic, "run": run, "seed": seed, "kept_keypoints": kept,
-        "total_keypoints": total, "threshold_labels": metrics["threshold_labels"], "recall": metrics["recall"],
+        "static": static,
+        "dynamic": dynamic,
+        "run": run,
+        "seed": seed,
+        "kept_keypoints": kept,
+        "total_keypoints": total,
+        "threshold_labels": metrics["threshold_labels"],
+        "recall": metrics["recall"],
     }
     atomic_write_text(out / "result.json", json.dumps(record, indent=1))
     if not sweep.keep_files:
@@ -120,7 +144,11 @@ def _run_point(dataset, conf, ctx: SweepContext, labels, static, dynamic, run, s
 
 
 def run_filtering_sweep(
-    dataset: LocalizationDataset, conf, sweep: SweepConfig, output_dir: str | Path, pipeline_dir: str | Path | None = None
+    dataset: LocalizationDataset,
+    conf,
+    sweep: SweepConfig,
+    output_dir: str | Path,
+    pipeline_dir: str | Path | None = None,
 ) -> dict[str, Path]:
     """Run (or resume) the sweep; returns the written files by kind. The pipeline's stage cache is
     ``pipeline_dir`` (default ``output_dir/pipeline``; point it at another run's output folder to
@@ -134,14 +162,28 @@ def run_filtering_sweep(
     queries = [q.name for q in dataset.queries]
     labels = dynamic_labels(ctx.features, ctx.masks, sweep.groups, queries, sweep.margin)
     stats = {
-        "queries": keypoint_statistics(ctx.features, ctx.masks, sweep.groups, queries, conf.features.max_keypoints,
-                                       sweep.margin),
-        "references": keypoint_statistics(ctx.features, ctx.masks, sweep.groups, [r.name for r in dataset.references],
-                                          conf.features.max_keypoints, sweep.margin),
+        "queries": keypoint_statistics(
+            ctx.features, ctx.masks, sweep.groups, queries, conf.features.max_keypoints, sweep.margin
+        ),
+        "references": keypoint_statistics(
+            ctx.features,
+            ctx.masks,
+            sweep.groups,
+            [r.name for r in dataset.references],
+            conf.features.max_keypoints,
+            sweep.margin,
+        ),
     }
     files = {"stats": atomic_write_text(output_dir / "keypoint_stats.md", format_stats_table(stats) + "\n")}
-    key = config_hash({"context": {k: str(v) for k, v in vars(ctx).items()}, "matching": to_dict(conf.matching),
-                       "localization": to_dict(conf.localization), "groups": sweep.groups, "margin": sweep.margin})
+    key = config_hash(
+        {
+            "context": {k: str(v) for k, v in vars(ctx).items()},
+            "matching": to_dict(conf.matching),
+            "localization": to_dict(conf.localization),
+            "groups": sweep.groups,
+            "margin": sweep.margin,
+        }
+    )
     points = [(s, d, r) for r in range(sweep.runs) for d in sweep.dynamic_levels for s in sweep.static_levels]
     records = []
     for static, dynamic, run in tqdm(points, desc="filtering sweep", unit="point", disable=None):
@@ -155,10 +197,22 @@ def run_filtering_sweep(
         records.append(_run_point(dataset, conf, ctx, labels, static, dynamic, run, sweep.seed + run, sweep, out))
     files["csv"] = atomic_write_text(output_dir / "sweep.csv", sweep_csv(records))
     files.update(plot_sweep(records, output_dir))
-    summary = {"sweep": to_dict(sweep), "seeds": [sweep.seed + r for r in range(sweep.runs)], "points_dir": str(
-        output_dir / "points" / key), "files": {k: str(v) for k, v in files.items()},
-        "keypoints": {k: {"images": s.images, "total": s.total, "static": s.static, "dynamic": s.dynamic,
-                          "per_group": s.per_group} for k, s in stats.items()}}
+    summary = {
+        "sweep": to_dict(sweep),
+        "seeds": [sweep.seed + r for r in range(sweep.runs)],
+        "points_dir": str(output_dir / "points" / key),
+        "files": {k: str(v) for k, v in files.items()},
+        "keypoints": {
+            k: {
+                "images": s.images,
+                "total": s.total,
+                "static": s.static,
+                "dynamic": s.dynamic,
+                "per_group": s.per_group,
+            }
+            for k, s in stats.items()
+        },
+    }
     files["summary"] = atomic_write_text(output_dir / "summary.json", json.dumps(summary, indent=1))
     return files
 
@@ -167,11 +221,29 @@ def sweep_csv(records: Sequence[dict], condition: str = "all") -> str:
     buf = io.StringIO()
     writer = csv.writer(buf, lineterminator="\n")
     labels = records[0]["threshold_labels"] if records else []
-    writer.writerow(["static_pct", "dynamic_pct", "run", "seed", "kept_keypoints", "total_keypoints",
-                     *[f"recall_{t}" for t in labels]])
+    writer.writerow(
+        [
+            "static_pct",
+            "dynamic_pct",
+            "run",
+            "seed",
+            "kept_keypoints",
+            "total_keypoints",
+            *[f"recall_{t}" for t in labels],
+        ]
+    )
     for r in sorted(records, key=lambda r: (r["run"], -r["dynamic"], -r["static"])):
-        writer.writerow([round(100 * r["static"]), round(100 * r["dynamic"]), r["run"], r["seed"], r["kept_keypoints"],
-                         r["total_keypoints"], *[f"{100 * r['recall'][condition][t]:.2f}" for t in labels]])
+        writer.writerow(
+            [
+                round(100 * r["static"]),
+                round(100 * r["dynamic"]),
+                r["run"],
+                r["seed"],
+                r["kept_keypoints"],
+                r["total_keypoints"],
+                *[f"{100 * r['recall'][condition][t]:.2f}" for t in labels],
+            ]
+        )
     return buf.getvalue()
 
 
@@ -208,8 +280,15 @@ def plot_sweep(records: Sequence[dict], output_dir: str | Path, condition: str =
     def draw(ax, label: str, color: str) -> None:
         for dyn, (x, y) in _curves(records, label, condition).items():
             style = "-" if dyn > 0 else "--"
-            ax.plot(x, y, style, color=color, marker="o", markersize=3,
-                    label=f"{label}, {round(100 * dyn)} % dynamic KPs" if dyn > 0 else f"{label}, dynamic KPs removed")
+            ax.plot(
+                x,
+                y,
+                style,
+                color=color,
+                marker="o",
+                markersize=3,
+                label=f"{label}, {round(100 * dyn)} % dynamic KPs" if dyn > 0 else f"{label}, dynamic KPs removed",
+            )
 
     def finish(fig, ax, path: Path) -> Path:
         ax.set_xlabel("kept static keypoints [%]")
@@ -247,7 +326,7 @@ def _atomic_png(path: Path):
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    from semloc.cliutils import config_help
+    from semloc.config import config_help
 
     p = sub.add_parser(
         "sweep",
@@ -260,18 +339,30 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--output", type=Path, required=True, help="output folder")
     p.add_argument("--kind", default="auto", help="dataset kind: auto | synth | aachen | fourseasons")
     p.add_argument("--config", help="pipeline YAML config or preset name (see `semloc run --help`)")
-    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                   help="override a pipeline key, e.g. --set features.max_keypoints=1024")
+    p.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a pipeline key, e.g. --set features.max_keypoints=1024",
+    )
     p.add_argument("--pipeline-output", type=Path, help="stage cache of the pipeline (default OUTPUT/pipeline)")
-    p.add_argument("--sweep", dest="sweep_overrides", action="append", default=[], metavar="KEY=VALUE",
-                   help="override a sweep key, e.g. --sweep runs=3 --sweep static_levels=[1,0.5,0.1]")
+    p.add_argument(
+        "--sweep",
+        dest="sweep_overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a sweep key, e.g. --sweep runs=3 --sweep static_levels=[1,0.5,0.1]",
+    )
     p.set_defaults(func=_run)
 
 
 def _run(args: argparse.Namespace) -> int:
-    from semloc.pipeline.cli import build_pipeline_config
     from semloc.config import load_config
     from semloc.datasets import load_dataset
+    from semloc.pipeline.presets import build_pipeline_config
 
     conf = build_pipeline_config(args.config, args.overrides)
     sweep = load_config(SweepConfig, {}, args.sweep_overrides)

@@ -18,8 +18,9 @@ import argparse
 import csv
 import io
 import logging
+from collections.abc import Iterable, Sequence
 from pathlib import Path
-from typing import Any, Iterable, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -54,8 +55,15 @@ def masking_experiment(
         ConfigurationSpec(combination_name(c), {"semantics.mask_groups": list(c)}) for c in group_combinations(groups)
     ]
     return ExperimentConfig(
-        name=name, dataset=str(dataset), preset=preset, base=deep_merge(seg, base or {}), configurations=configs, runs=runs,
-        seeds=list(seeds), conditions=list(conditions), thresholds=[list(t) for t in thresholds],
+        name=name,
+        dataset=str(dataset),
+        preset=preset,
+        base=deep_merge(seg, base or {}),
+        configurations=configs,
+        runs=runs,
+        seeds=list(seeds),
+        conditions=list(conditions),
+        thresholds=[list(t) for t in thresholds],
     )
 
 
@@ -68,11 +76,16 @@ def masking_rows(records: Iterable[RunRecord], condition: str | None = None) -> 
     rows = []
     for label, recs in by_label.items():
         recalls = np.array([r.recall(condition) for r in recs], float)
-        rows.append({
-            "groups": label, "runs": len(recs), "seeds": sorted(r.seed for r in recs),
-            "mean": recalls.mean(axis=0).tolist(), "std": recalls.std(axis=0).tolist(),
-            "thresholds": [threshold_label(t, d) for t, d in recs[0].thresholds],
-        })
+        rows.append(
+            {
+                "groups": label,
+                "runs": len(recs),
+                "seeds": sorted(r.seed for r in recs),
+                "mean": recalls.mean(axis=0).tolist(),
+                "std": recalls.std(axis=0).tolist(),
+                "thresholds": [threshold_label(t, d) for t, d in recs[0].thresholds],
+            }
+        )
     rows.sort(key=lambda row: [-v for v in row["mean"]] + [row["groups"] != BASELINE, row["groups"]])
     return rows
 
@@ -81,7 +94,12 @@ def format_masking_table(rows: list[dict[str, Any]], title: str = "") -> str:
     if not rows:
         return "(no finished runs)"
     header = " / ".join(rows[0]["thresholds"])
-    lines = [f"### {title}" if title else "", "", f"| Groups of classes | Recall [%] ({header}) | runs |", "|---|---|---|"]
+    lines = [
+        f"### {title}" if title else "",
+        "",
+        f"| Groups of classes | Recall [%] ({header}) | runs |",
+        "|---|---|---|",
+    ]
     for row in rows:
         recall = " / ".join(f"{m:.1f}" for m in row["mean"])
         lines.append(f"| {row['groups']} | {recall} | {row['runs']} |")
@@ -92,11 +110,17 @@ def masking_csv(rows: list[dict[str, Any]]) -> str:
     buf = io.StringIO()
     writer = csv.writer(buf)
     if rows:
-        writer.writerow(["groups", "runs", "seeds"] + [f"recall_{t}" for t in rows[0]["thresholds"]]
-                        + [f"std_{t}" for t in rows[0]["thresholds"]])
+        writer.writerow(
+            ["groups", "runs", "seeds"]
+            + [f"recall_{t}" for t in rows[0]["thresholds"]]
+            + [f"std_{t}" for t in rows[0]["thresholds"]]
+        )
         for row in rows:
-            writer.writerow([row["groups"], row["runs"], " ".join(map(str, row["seeds"]))]
-                            + [f"{v:.4f}" for v in row["mean"]] + [f"{v:.4f}" for v in row["std"]])
+            writer.writerow(
+                [row["groups"], row["runs"], " ".join(map(str, row["seeds"]))]
+                + [f"{v:.4f}" for v in row["mean"]]
+                + [f"{v:.4f}" for v in row["std"]]
+            )
     return buf.getvalue()
 
 
@@ -123,9 +147,16 @@ def run_masking(exp: ExperimentConfig, exp_dir: str | Path, runner=None, analyze
     if analyze_runs:
         from semloc.experiments.analysis import analyze, write_analysis
 
-        analysis = analyze(result.records, conditions=exp.conditions, thresholds=exp.thresholds, alpha=exp.alpha,
-                           n_resamples=exp.bootstrap.n_resamples, level=exp.bootstrap.level,
-                           bootstrap_seed=exp.bootstrap.seed, ranking=exp.ranking)
+        analysis = analyze(
+            result.records,
+            conditions=exp.conditions,
+            thresholds=exp.thresholds,
+            alpha=exp.alpha,
+            n_resamples=exp.bootstrap.n_resamples,
+            level=exp.bootstrap.level,
+            bootstrap_seed=exp.bootstrap.seed,
+            ranking=exp.ranking,
+        )
         analysis["experiment"] = exp.name
         write_analysis(exp_dir, analysis, exp.name)
     return write_masking_table(exp_dir, result.records, exp.conditions)
@@ -144,8 +175,14 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--provider", default="labels", help="segmentation provider (labels, noisy, segformer, onnx)")
     p.add_argument("--config", default="", help="pipeline preset the base starts from, e.g. synth-small")
     p.add_argument("--base", type=Path, help="YAML with the base pipeline config (merged over --config)")
-    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                   help="override a base pipeline key (dotted), e.g. --set features.max_keypoints=512")
+    p.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a base pipeline key (dotted), e.g. --set features.max_keypoints=512",
+    )
     p.set_defaults(func=_run)
 
 
@@ -153,8 +190,9 @@ def _run(args: argparse.Namespace) -> int:
     from semloc.config import apply_overrides, read_yaml
 
     base = apply_overrides(read_yaml(args.base) if args.base else {}, args.overrides)
-    exp = masking_experiment(args.dataset, base, parse_groups(args.groups), args.runs, provider=args.provider,
-                             preset=args.config)
+    exp = masking_experiment(
+        args.dataset, base, parse_groups(args.groups), args.runs, provider=args.provider, preset=args.config
+    )
     table = run_masking(exp, args.output)
     print(table.read_text())
     return 0

@@ -48,8 +48,12 @@ def retrieval_hits(dataset: Any, log: dict) -> dict[str, int | None]:
 
 
 def _camera_json(camera: Any) -> dict:
-    return {"model": camera.model, "width": int(camera.width), "height": int(camera.height),
-            "params": [float(p) for p in camera.params]}
+    return {
+        "model": camera.model,
+        "width": int(camera.width),
+        "height": int(camera.height),
+        "params": [float(p) for p in camera.params],
+    }
 
 
 def outcomes(metrics: dict, log_path: Path | None, dataset: Any | None = None) -> list[QueryOutcome]:
@@ -80,8 +84,11 @@ def outcomes(metrics: dict, log_path: Path | None, dataset: Any | None = None) -
     return out
 
 
-def artifacts_of(stages: dict[str, Any], poses: Path, log: Path, dataset: Any | None, image_dir: str | None) -> dict[str, str]:
+def artifacts_of(
+    stages: dict[str, Any], poses: Path, log: Path, dataset: Any | None, image_dir: str | None
+) -> dict[str, str]:
     """Paths the report's failure gallery reads (see :mod:`semloc.report.gallery`)."""
+
     def out(stage: str, key: str) -> str | None:
         st = stages.get(stage)
         if st is None:
@@ -213,7 +220,9 @@ def record_from_run_dir(folder: str | Path, dataset: str | None = None) -> RunRe
 
     conf = read_yaml(conf_path) if conf_path.exists() else {}
     features_marker = Path(summary["stages"]["features"]["dir"]) / "stage.json"
-    image_dir = json.loads(features_marker.read_text())["key"]["dataset"]["image_dir"] if features_marker.exists() else None
+    image_dir = (
+        json.loads(features_marker.read_text())["key"]["dataset"]["image_dir"] if features_marker.exists() else None
+    )
     ds = None
     if dataset:
         from semloc.datasets import load_dataset
@@ -221,7 +230,9 @@ def record_from_run_dir(folder: str | Path, dataset: str | None = None) -> RunRe
         ds = load_dataset(dataset)
     arts = artifacts_of(summary["stages"], Path(summary["poses"]), Path(summary["log"]), ds, image_dir)
     if ds is not None:
-        cams = atomic_write_text(run_dir / "cameras.json", json.dumps({q.name: _camera_json(q.camera) for q in ds.queries}))
+        cams = atomic_write_text(
+            run_dir / "cameras.json", json.dumps({q.name: _camera_json(q.camera) for q in ds.queries})
+        )
         arts["cameras"] = str(cams)
     label = f"run {summary.get('config_hash', run_dir.name)}"
     return RunRecord(

@@ -470,8 +470,10 @@ def _max_min_share_lp(masks: np.ndarray, weights: np.ndarray, m: int, tol: float
     var = np.arange(nx)
     cap = sparse.coo_matrix((np.ones(nx), (np.array(rows), var)), shape=(kk, nx + 1))
     share = sparse.coo_matrix(
-        (np.concatenate([-np.ones(nx), np.ones(m)]), (np.concatenate([np.array(cols), np.arange(m)]),
-                                                       np.concatenate([var, np.full(m, nx)]))),
+        (
+            np.concatenate([-np.ones(nx), np.ones(m)]),
+            (np.concatenate([np.array(cols), np.arange(m)]), np.concatenate([var, np.full(m, nx)])),
+        ),
         shape=(m, nx + 1),
     )
     a_ub = sparse.vstack([cap, share]).tocsr()
@@ -795,6 +797,11 @@ def schulze_stv(
     unbeaten = np.flatnonzero(_unbeaten(paths, prof.tol))
     winning = [[candidates[c] for c in sets[i]] for i in unbeaten]
     return STVResult(
-        candidates, seats, list(winning[0]), winning, [tuple(candidates[c] for c in s) for s in sets],
-        strengths, paths,
+        candidates,
+        seats,
+        list(winning[0]),
+        winning,
+        [tuple(candidates[c] for c in s) for s in sets],
+        strengths,
+        paths,
     )

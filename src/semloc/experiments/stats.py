@@ -44,14 +44,12 @@ Significance
 from __future__ import annotations
 
 import logging
-
 import math
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Mapping, Sequence
 
 import numpy as np
 from scipy import stats as sps
-
 
 # ----------------------------------------------------------------------------------------------
 # Schulze ranking
@@ -137,7 +135,9 @@ def schulze(
     return SchulzeResult(candidates, d, p, [candidates[i] for i in order_idx], ranks)
 
 
-def schulze_from_orders(candidates: Sequence[str], orders: Sequence[Sequence[str]], counts: Sequence[float]) -> SchulzeResult:
+def schulze_from_orders(
+    candidates: Sequence[str], orders: Sequence[Sequence[str]], counts: Sequence[float]
+) -> SchulzeResult:
     """Schulze ranking from strict preference orders (best first) with a voter count each.
 
     Candidates missing from an order are ranked below all listed ones (tied among themselves).
@@ -187,7 +187,9 @@ def rank_methods(results: Mapping[str, Mapping[str, float | None]], method: str 
             return schulze_proportional(methods, scores)
         logging.getLogger(__name__).warning(
             "%d methods: more than Schulze proportional ranking handles (%d); ranking by the beatpath order",
-            len(methods), MAX_CANDIDATES)
+            len(methods),
+            MAX_CANDIDATES,
+        )
     return schulze(methods, scores)
 
 
@@ -363,8 +365,5 @@ def bootstrap_ci(
     low = np.quantile(means, alpha, axis=0)
     high = np.quantile(means, 1.0 - alpha, axis=0)
     est = 100.0 * s.mean(axis=0)
-    out = [
-        Interval(float(e), float(lo), float(hi), level, n_resamples, seed)
-        for e, lo, hi in zip(est, low, high)
-    ]
+    out = [Interval(float(e), float(lo), float(hi), level, n_resamples, seed) for e, lo, hi in zip(est, low, high)]
     return out[0] if single else out

@@ -7,9 +7,9 @@ centres at ``+0.5``; the mapping and localization steps add it.
 
 from __future__ import annotations
 
+import abc
 import dataclasses
 from dataclasses import dataclass
-import abc
 from typing import Any, ClassVar
 
 import cv2
@@ -27,7 +27,13 @@ EXTRACTORS: Registry = Registry(
         "semloc.features.xfeat",
         "semloc.features.superpoint",
     ],
-    hints={"sift": "semloc.features.sift", "aliked": "semloc.features.aliked", "disk": "semloc.features.disk", "xfeat": "semloc.features.xfeat", "superpoint": "semloc.features.superpoint"},
+    hints={
+        "sift": "semloc.features.sift",
+        "aliked": "semloc.features.aliked",
+        "disk": "semloc.features.disk",
+        "xfeat": "semloc.features.xfeat",
+        "superpoint": "semloc.features.superpoint",
+    },
 )
 
 
@@ -66,15 +72,14 @@ class Features:
         n = len(self.keypoints)
         if len(self.scores) != n or len(self.descriptors) != n:
             raise ValueError(
-                f"inconsistent features: {n} keypoints, {len(self.scores)} scores, "
-                f"{len(self.descriptors)} descriptors"
+                f"inconsistent features: {n} keypoints, {len(self.scores)} scores, {len(self.descriptors)} descriptors"
             )
         self.image_size = (int(self.image_size[0]), int(self.image_size[1]))
 
     def __len__(self) -> int:
         return len(self.keypoints)
 
-    def subset(self, index: np.ndarray) -> "Features":
+    def subset(self, index: np.ndarray) -> Features:
         return Features(self.keypoints[index], self.scores[index], self.descriptors[index], self.image_size)
 
 
@@ -134,9 +139,7 @@ class Extractor(abc.ABC):
             desc = desc.reshape(0, desc.shape[-1] if desc.ndim == 2 else self.descriptor_dim)
         b = self.conf.remove_borders
         if b > 0 and len(kpts):
-            keep = (
-                (kpts[:, 0] >= b) & (kpts[:, 1] >= b) & (kpts[:, 0] <= new_w - 1 - b) & (kpts[:, 1] <= new_h - 1 - b)
-            )
+            keep = (kpts[:, 0] >= b) & (kpts[:, 1] >= b) & (kpts[:, 0] <= new_w - 1 - b) & (kpts[:, 1] <= new_h - 1 - b)
             kpts, scores, desc = kpts[keep], scores[keep], desc[keep]
         if self.conf.detection_threshold > 0 and len(kpts):
             keep = scores >= self.conf.detection_threshold

@@ -2,19 +2,18 @@
 
 from __future__ import annotations
 
-from semloc.errors import SemlocError
-
 import json
 import logging
 import time
+from collections.abc import Iterable
 from pathlib import Path
-from typing import Iterable
 
 import h5py
 import numpy as np
 from tqdm import tqdm
 
 from semloc.config import to_dict
+from semloc.errors import SemlocError
 from semloc.features.base import Extractor, ExtractorConfig, Features, build_extractor
 from semloc.io.h5 import H5Store, StoreError, read_attrs, read_staged_attrs
 from semloc.io.images import ImageReadError, list_images, read_image

@@ -2,15 +2,45 @@
 
 from __future__ import annotations
 
-from semloc.config import ConfigError, from_dict, deep_merge
+from semloc.config import ConfigError, deep_merge, from_dict
 from semloc.features.base import ExtractorConfig
 
 EXTRACTOR_PRESETS: dict[str, dict] = {
-    "aliked-n16": {"model": "aliked", "variant": "aliked-n16", "max_keypoints": 2048, "resize_max": 1024, "nms_radius": 2},
-    "aliked-n16-640": {"model": "aliked", "variant": "aliked-n16", "max_keypoints": 1024, "resize_max": 640, "nms_radius": 2},
-    "aliked-n16-1024": {"model": "aliked", "variant": "aliked-n16", "max_keypoints": 4096, "resize_max": 1024, "nms_radius": 2},
-    "aliked-n32": {"model": "aliked", "variant": "aliked-n32", "max_keypoints": 2048, "resize_max": 1024, "nms_radius": 2},
-    "aliked-t16": {"model": "aliked", "variant": "aliked-t16", "max_keypoints": 2048, "resize_max": 1024, "nms_radius": 2},
+    "aliked-n16": {
+        "model": "aliked",
+        "variant": "aliked-n16",
+        "max_keypoints": 2048,
+        "resize_max": 1024,
+        "nms_radius": 2,
+    },
+    "aliked-n16-640": {
+        "model": "aliked",
+        "variant": "aliked-n16",
+        "max_keypoints": 1024,
+        "resize_max": 640,
+        "nms_radius": 2,
+    },
+    "aliked-n16-1024": {
+        "model": "aliked",
+        "variant": "aliked-n16",
+        "max_keypoints": 4096,
+        "resize_max": 1024,
+        "nms_radius": 2,
+    },
+    "aliked-n32": {
+        "model": "aliked",
+        "variant": "aliked-n32",
+        "max_keypoints": 2048,
+        "resize_max": 1024,
+        "nms_radius": 2,
+    },
+    "aliked-t16": {
+        "model": "aliked",
+        "variant": "aliked-t16",
+        "max_keypoints": 2048,
+        "resize_max": 1024,
+        "nms_radius": 2,
+    },
     "disk": {"model": "disk", "max_keypoints": 2048, "resize_max": 1024, "remove_borders": 0, "nms_radius": 2},
     "xfeat": {"model": "xfeat", "max_keypoints": 2048, "resize_max": 1024, "remove_borders": 0, "nms_radius": 2},
     "sift": {"model": "sift", "max_keypoints": 4096, "resize_max": 1600, "grayscale": True, "remove_borders": 0},

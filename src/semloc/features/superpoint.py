@@ -21,8 +21,8 @@ semloc ships its own CPU-trained weights (``semloc train``, see docs/superpoint.
 from __future__ import annotations
 
 import logging
+from collections.abc import Mapping
 from pathlib import Path
-from typing import Mapping
 
 import numpy as np
 import torch
@@ -119,8 +119,9 @@ class SuperPointNet(nn.Module):
 def fold_batchnorm(net: SuperPointNet) -> SuperPointNet:
     """An equivalent network in the public format: each batch norm (eval statistics) folded into
     the convolution before it."""
-    out = SuperPointNet(descriptor=net.has_descriptor,
-                        descriptor_dim=net.convDb.out_channels if net.has_descriptor else DESCRIPTOR_DIM)
+    out = SuperPointNet(
+        descriptor=net.has_descriptor, descriptor_dim=net.convDb.out_channels if net.has_descriptor else DESCRIPTOR_DIM
+    )
     state = {k: v.detach().clone() for k, v in net.state_dict().items() if not k.startswith("bn.")}
     if net.bn is not None:
         for name, bn in net.bn.items():
@@ -237,8 +238,11 @@ def load_into(model: SuperPointNet, state: Mapping[str, torch.Tensor], path: str
     own = model.state_dict()
     missing = [k for k in own if k not in state]
     unexpected = [k for k in state if k not in own]
-    wrong = [f"{k} {tuple(state[k].shape)} (expected {tuple(v.shape)})" for k, v in own.items()
-             if k in state and state[k].shape != v.shape]
+    wrong = [
+        f"{k} {tuple(state[k].shape)} (expected {tuple(v.shape)})"
+        for k, v in own.items()
+        if k in state and state[k].shape != v.shape
+    ]
     if missing or unexpected or wrong:
         parts = []
         if missing:
@@ -285,8 +289,7 @@ def resolve_weights(weights: str, variant: str) -> Path:
         )
     if variant not in PACKAGED_WEIGHTS:
         raise CheckpointError(
-            f"unknown SuperPoint variant '{variant}'; packaged: {', '.join(PACKAGED_WEIGHTS)} "
-            "(or give weights=PATH)"
+            f"unknown SuperPoint variant '{variant}'; packaged: {', '.join(PACKAGED_WEIGHTS)} (or give weights=PATH)"
         )
     path = WEIGHTS_DIR / PACKAGED_WEIGHTS[variant]
     if not path.is_file():

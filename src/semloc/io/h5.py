@@ -20,8 +20,6 @@ the same settings.
 
 from __future__ import annotations
 
-from semloc.errors import SemlocError
-
 import fcntl
 import hashlib
 import io
@@ -29,13 +27,15 @@ import json
 import logging
 import os
 import shutil
+from collections.abc import Iterator
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any
 
 import h5py
 import numpy as np
 
-from semloc.io.atomic import atomic_path, atomic_write_text, _fsync_dir
+from semloc.errors import SemlocError
+from semloc.io.atomic import _fsync_dir, atomic_path, atomic_write_text
 
 logger = logging.getLogger(__name__)
 
@@ -113,7 +113,7 @@ class H5Store:
         self._since_commit = 0
 
     # -- lifecycle ---------------------------------------------------------------------------
-    def open(self) -> "H5Store":
+    def open(self) -> H5Store:
         self.path.parent.mkdir(parents=True, exist_ok=True)
         lock_path = self.path.with_name(self.path.name + ".lock")
         self._lock_fh = open(lock_path, "w")
@@ -128,8 +128,7 @@ class H5Store:
                 self._existing = set(list_entries(self.path))
             except OSError as err:
                 raise StoreError(
-                    f"{self.path} exists but is not a readable HDF5 file ({err}); "
-                    "move it away or choose another output"
+                    f"{self.path} exists but is not a readable HDF5 file ({err}); move it away or choose another output"
                 ) from err
         self.staging.mkdir(exist_ok=True)
         for f in sorted(self.staging.glob("*.npz")):
@@ -164,7 +163,7 @@ class H5Store:
                 self._lock_fh.close()
                 self._lock_fh = None
 
-    def __enter__(self) -> "H5Store":
+    def __enter__(self) -> H5Store:
         return self.open()
 
     def __exit__(self, *exc: Any) -> None:

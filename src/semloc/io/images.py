@@ -5,13 +5,13 @@ All loaders return float32 arrays in [0, 1]: H×W×3 (RGB) or H×W (grayscale).
 
 from __future__ import annotations
 
-from semloc.errors import SemlocError
-
 import logging
 from pathlib import Path
 
 import numpy as np
 from PIL import Image, ImageOps, UnidentifiedImageError
+
+from semloc.errors import SemlocError
 
 logger = logging.getLogger(__name__)
 

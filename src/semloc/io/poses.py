@@ -23,14 +23,14 @@ Every reader raises :class:`PoseFileError` naming the file and line of a malform
 
 from __future__ import annotations
 
-from semloc.errors import SemlocError
-
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path, PurePosixPath
-from typing import Iterable, Iterator, Literal
+from typing import Literal
 
 import numpy as np
 
+from semloc.errors import SemlocError
 from semloc.geometry import Pose, qvec_to_rotmat, rotmat_to_qvec
 from semloc.io.atomic import atomic_write_text
 
@@ -136,9 +136,7 @@ def read_submission(path: str | Path) -> dict[str, Pose]:
     poses: dict[str, Pose] = {}
     for lineno, fields in _lines(path):
         if len(fields) != 8:
-            raise PoseFileError(
-                f"{path}:{lineno}: expected 'name qw qx qy qz tx ty tz' (8 fields), got {len(fields)}"
-            )
+            raise PoseFileError(f"{path}:{lineno}: expected 'name qw qx qy qz tx ty tz' (8 fields), got {len(fields)}")
         values = _floats(path, lineno, fields[1:], "pose")
         if fields[0] in poses:
             raise PoseFileError(f"{path}:{lineno}: duplicate entry for {fields[0]!r}")

@@ -18,9 +18,9 @@ import logging
 import time
 import zlib
 from collections import defaultdict
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Sequence
 
 import numpy as np
 from tqdm import tqdm
@@ -90,7 +90,9 @@ def is_finished(output: str | Path) -> bool:
     return (output / POSES_FILE).exists() and (output / SUMMARY_FILE).exists()
 
 
-def gather_correspondences(query: str, references: Sequence[str], model: ReferenceModel, matches: str | Path) -> Correspondences:
+def gather_correspondences(
+    query: str, references: Sequence[str], model: ReferenceModel, matches: str | Path
+) -> Correspondences:
     """Query keypoint → 3D point pairs through the matches to each reference image (a pair seen
     through several references is kept once)."""
     kps, pts, refs = [], [], []
@@ -209,9 +211,16 @@ def localize_query(
             best = (est, c_idx, corr)
     method = "weighted-ransac" if weights is not None else "pycolmap-lo-ransac"
     result = QueryResult(
-        name=query.name, qvec=[], tvec=[], fallback=False, retrieved=list(retrieved),
-        num_matches=int(num_matches), num_correspondences=int(num_corr), num_clusters=len(clusters),
-        seed=qseed, method=method,
+        name=query.name,
+        qvec=[],
+        tvec=[],
+        fallback=False,
+        retrieved=list(retrieved),
+        num_matches=int(num_matches),
+        num_correspondences=int(num_corr),
+        num_clusters=len(clusters),
+        seed=qseed,
+        method=method,
     )
     if best is not None and best[0].num_inliers >= conf.min_inliers:
         est, c_idx, _ = best
@@ -298,8 +307,9 @@ def localize(
             log.write("\n")
     with open(log_path, "a") as log:
         for query in tqdm(todo, desc="localize", unit="query", disable=None):
-            res = localize_query(query, retrieval.get(query.name, []), ref_model, features, matches, conf, seed,
-                                 point_weights)
+            res = localize_query(
+                query, retrieval.get(query.name, []), ref_model, features, matches, conf, seed, point_weights
+            )
             log.write(json.dumps(asdict(res)) + "\n")
             log.flush()
             done[res.name] = res

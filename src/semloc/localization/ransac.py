@@ -55,7 +55,9 @@ def _refinement_options(conf: LocalizationConfig):
     return opts
 
 
-def estimate_pose(points2D: np.ndarray, points3D: np.ndarray, camera, conf: LocalizationConfig, seed: int) -> PoseEstimate | None:
+def estimate_pose(
+    points2D: np.ndarray, points3D: np.ndarray, camera, conf: LocalizationConfig, seed: int
+) -> PoseEstimate | None:
     """pycolmap ``estimate_and_refine_absolute_pose`` (LO-RANSAC + refinement), seeded."""
     import pycolmap
 
@@ -158,7 +160,9 @@ def weighted_ransac(
                 break
             Rt, mask, score = refined, new_mask, new_score
         best_score, best_mask, best_Rt = score, mask, Rt
-        trials = _num_trials(float(prob[mask].sum()), conf.ransac_confidence, conf.ransac_min_trials, conf.ransac_max_trials)
+        trials = _num_trials(
+            float(prob[mask].sum()), conf.ransac_confidence, conf.ransac_min_trials, conf.ransac_max_trials
+        )
     if best_mask is None or best_mask.sum() < SAMPLE_SIZE:
         return None
     pose = Pose(*best_Rt)

@@ -14,7 +14,9 @@ VERIFICATIONS = ("epipolar", "geometric", "both", "none")
 class MappingConfig:
     """Triangulation from known poses, or structure-from-motion from scratch."""
 
-    method: str = field("triangulation", help="triangulation (known reference poses) | sfm (pycolmap incremental mapping)")
+    method: str = field(
+        "triangulation", help="triangulation (known reference poses) | sfm (pycolmap incremental mapping)"
+    )
     verification: str = field(
         "epipolar",
         help="triangulation: epipolar (against known poses) | geometric (pycolmap verify_matches) | both | none",
@@ -32,4 +34,6 @@ class MappingConfig:
         if self.method not in MAPPING_METHODS:
             raise ValueError(f"mapping.method must be one of {'|'.join(MAPPING_METHODS)}, got {self.method!r}")
         if self.verification not in VERIFICATIONS:
-            raise ValueError(f"mapping.verification must be one of {'|'.join(VERIFICATIONS)}, got {self.verification!r}")
+            raise ValueError(
+                f"mapping.verification must be one of {'|'.join(VERIFICATIONS)}, got {self.verification!r}"
+            )

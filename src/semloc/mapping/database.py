@@ -9,9 +9,9 @@ and every camera gets a trivial rig (rig_id = camera_id) and every image a trivi
 from __future__ import annotations
 
 import logging
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Sequence
 
 import numpy as np
 from tqdm import tqdm
@@ -94,5 +94,7 @@ def write_database(
             db.write_matches(id0, id1, m.astype(np.uint32))
     finally:
         db.close()
-    logger.info("database %s: %d images, %d cameras, %d pairs", db_path.name, len(index.image_ids), len(cam_ids), len(done))
+    logger.info(
+        "database %s: %d images, %d cameras, %d pairs", db_path.name, len(index.image_ids), len(cam_ids), len(done)
+    )
     return index

@@ -10,8 +10,8 @@ from __future__ import annotations
 import logging
 import shutil
 import time
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Sequence
 
 from semloc.datasets.base import ImageRecord
 from semloc.geometry import Camera
@@ -84,10 +84,17 @@ def reconstruct(
     rec = models[best_id]
     publish_model(rec, output)
     shutil.rmtree(work)
-    stats = {**model_stats(rec), "method": "sfm", "num_models": len(models), "seed": int(seed),
-             "time_s": round(time.perf_counter() - t0, 3)}
+    stats = {
+        **model_stats(rec),
+        "method": "sfm",
+        "num_models": len(models),
+        "seed": int(seed),
+        "time_s": round(time.perf_counter() - t0, 3),
+    }
     write_stats(output / STATS_FILE, stats)
-    logger.info("SfM registered %d/%d images, %d points", stats["num_registered_images"], len(records), stats["num_points3D"])
+    logger.info(
+        "SfM registered %d/%d images, %d points", stats["num_registered_images"], len(records), stats["num_points3D"]
+    )
     return model_dir
 
 

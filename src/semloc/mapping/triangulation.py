@@ -14,8 +14,8 @@ from __future__ import annotations
 import logging
 import shutil
 import time
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Sequence
 
 import numpy as np
 from tqdm import tqdm
@@ -72,9 +72,7 @@ def _normalised(camera, points: np.ndarray) -> np.ndarray:
     return np.concatenate([xy, np.ones((len(xy), 1))], 1)
 
 
-def epipolar_errors(
-    kp0: np.ndarray, kp1: np.ndarray, cam0, cam1, pose0: Pose, pose1: Pose
-) -> np.ndarray:
+def epipolar_errors(kp0: np.ndarray, kp1: np.ndarray, cam0, cam1, pose0: Pose, pose1: Pose) -> np.ndarray:
     """Symmetric point-to-epipolar-line distance (px, the larger of the two images) of each
     correspondence ``kp0[i] ↔ kp1[i]`` (COLMAP pixel convention, pycolmap cameras)."""
     if len(kp0) == 0:
@@ -135,9 +133,12 @@ def _verify(
                 k0 = db.read_keypoints(id0)[:, :2]
                 k1 = db.read_keypoints(id1)[:, :2]
                 err = epipolar_errors(
-                    k0[candidates[:, 0]], k1[candidates[:, 1]],
-                    cams[index.camera_ids[n0]], cams[index.camera_ids[n1]],
-                    records[n0].pose, records[n1].pose,
+                    k0[candidates[:, 0]],
+                    k1[candidates[:, 1]],
+                    cams[index.camera_ids[n0]],
+                    cams[index.camera_ids[n1]],
+                    records[n0].pose,
+                    records[n1].pose,
                 )
                 inliers = candidates[err <= conf.epipolar_max_error]
             if len(inliers) < conf.min_matches:
@@ -226,16 +227,28 @@ def triangulate(
     rec = _empty_reconstruction(references, index)
     work = fresh_dir(output / ".triangulation.tmp")
     rec = pycolmap.triangulate_points(
-        rec, str(db_path), str(image_dir), str(work), clear_points=True,
-        options=_pipeline_options(conf, seed), refine_intrinsics=conf.refine_intrinsics,
+        rec,
+        str(db_path),
+        str(image_dir),
+        str(work),
+        clear_points=True,
+        options=_pipeline_options(conf, seed),
+        refine_intrinsics=conf.refine_intrinsics,
     )
     publish_model(rec, output)
     shutil.rmtree(work)
-    stats = {**model_stats(rec), **verification, "method": "triangulation", "seed": int(seed),
-             "time_s": round(time.perf_counter() - t0, 3)}
+    stats = {
+        **model_stats(rec),
+        **verification,
+        "method": "triangulation",
+        "seed": int(seed),
+        "time_s": round(time.perf_counter() - t0, 3),
+    }
     write_stats(output / STATS_FILE, stats)
     logger.info(
         "triangulated %d points, mean track length %.2f, mean reprojection error %.2f px",
-        stats["num_points3D"], stats["mean_track_length"], stats["mean_reprojection_error"],
+        stats["num_points3D"],
+        stats["mean_track_length"],
+        stats["mean_reprojection_error"],
     )
     return model_dir

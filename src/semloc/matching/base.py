@@ -2,15 +2,14 @@
 
 from __future__ import annotations
 
-from semloc.errors import SemlocError
-
-from dataclasses import dataclass
 import abc
+from dataclasses import dataclass
 from typing import Any, ClassVar
 
 import numpy as np
 
 from semloc.config import field
+from semloc.errors import SemlocError
 from semloc.features.base import Features
 from semloc.registry import Registry
 
@@ -23,7 +22,13 @@ MATCHERS: Registry = Registry(
         "semloc.matching.lighterglue",
         "semloc.matching.superglue",
     ],
-    hints={"nn": "semloc.matching.nn", "sinkhorn": "semloc.matching.sinkhorn", "lightglue": "semloc.matching.lightglue", "lighterglue": "semloc.matching.lighterglue", "superglue": "semloc.matching.superglue"},
+    hints={
+        "nn": "semloc.matching.nn",
+        "sinkhorn": "semloc.matching.sinkhorn",
+        "lightglue": "semloc.matching.lightglue",
+        "lighterglue": "semloc.matching.lighterglue",
+        "superglue": "semloc.matching.superglue",
+    },
 )
 
 
@@ -36,7 +41,9 @@ class MatcherConfig:
     """Options of all matchers; each matcher reads the ones it has, extras go in ``options``."""
 
     model: str = field("lightglue", help="registered matcher: nn, sinkhorn, lightglue, lighterglue, superglue")
-    features: str = field("", help="feature family the matcher is built for (lightglue: aliked|disk); '' = from the features file")
+    features: str = field(
+        "", help="feature family the matcher is built for (lightglue: aliked|disk); '' = from the features file"
+    )
     weights: str = field("", help="checkpoint file for matchers without packaged weights (superglue)")
     mutual: bool = field(True, help="nn: keep mutual nearest neighbours only")
     ratio_threshold: float = field(0.0, help="nn: Lowe ratio test threshold (0 = off)")

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import logging
 import time
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 from tqdm import tqdm
@@ -77,7 +77,9 @@ def match(
             t0 = time.perf_counter()
             m0, s0 = matcher(f0, f1)
             timings.append(time.perf_counter() - t0)
-            store.put(names_to_pair(n0, n1), {"matches0": m0.astype(np.int32), "matching_scores0": s0.astype(np.float32)})
+            store.put(
+                names_to_pair(n0, n1), {"matches0": m0.astype(np.int32), "matching_scores0": s0.astype(np.float32)}
+            )
     if timings:
         logger.info("matched %d pairs, %.3f s/pair", len(timings), float(np.mean(timings)))
     return output

@@ -18,7 +18,6 @@ import torch
 
 from semloc.matching.base import MATCHERS, Matcher
 
-
 #: largest score range (max - min of the couplings) for the mat-vec evaluation; float64 exp
 #: underflows below e^-708 and the potentials add about the same range again
 _MATVEC_MAX_RANGE = 300.0

@@ -30,8 +30,9 @@ Options (``MatcherConfig.options``): ``descriptor_dim`` (256), ``keypoint_encode
 from __future__ import annotations
 
 import logging
+from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any, Mapping, Sequence
+from typing import Any
 
 import numpy as np
 import torch

@@ -7,8 +7,8 @@ distance (poses) or decreasing number of shared 3D points (covisibility), ties b
 from __future__ import annotations
 
 import logging
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Sequence
 
 import numpy as np
 
@@ -23,8 +23,7 @@ def _posed(records: Sequence[ImageRecord], side: str) -> list[ImageRecord]:
     missing = [r.name for r in records if r.pose is None]
     if missing:
         raise ValueError(
-            f"pairs from poses need a pose for every {side} image; {len(missing)} have none "
-            f"(first: {missing[0]})"
+            f"pairs from poses need a pose for every {side} image; {len(missing)} have none (first: {missing[0]})"
         )
     return sorted(records, key=lambda r: r.name)
 
@@ -75,7 +74,9 @@ def pairs_from_poses(
 ) -> Path:
     """Reference pairs: each reference with its ``num_pairs`` nearest references (angle-limited)."""
     pairs = nearest_by_pose(references, references, num_pairs, max_angle, max_distance)
-    logger.info("%d reference pairs from poses (%d images, k=%d, <=%.0f deg)", len(pairs), len(references), num_pairs, max_angle)
+    logger.info(
+        "%d reference pairs from poses (%d images, k=%d, <=%.0f deg)", len(pairs), len(references), num_pairs, max_angle
+    )
     return write_pairs(output, pairs)
 
 

@@ -77,7 +77,9 @@ def _features(dataset: LocalizationDataset, conf: PipelineConfig, masks: Path | 
     return {"features": path}
 
 
-def _filter(dataset: LocalizationDataset, conf: PipelineConfig, features: Path, masks: Path, out: Path) -> dict[str, Path]:
+def _filter(
+    dataset: LocalizationDataset, conf: PipelineConfig, features: Path, masks: Path, out: Path
+) -> dict[str, Path]:
     from semloc.semantics.filtering import filter_features
 
     filt = conf.semantics.filter
@@ -97,10 +99,14 @@ def _match(pairs: Path, features: Path, features_ref: Path, conf: PipelineConfig
     return {"matches": match(pairs, features, conf.matching, out / "matches.h5", features_ref=features_ref)}
 
 
-def _mapping(dataset: LocalizationDataset, conf: PipelineConfig, features: Path, matches: Path, pairs: Path, out: Path) -> dict[str, Path]:
+def _mapping(
+    dataset: LocalizationDataset, conf: PipelineConfig, features: Path, matches: Path, pairs: Path, out: Path
+) -> dict[str, Path]:
     from semloc.mapping import build_model
 
-    model = build_model(dataset.references, dataset.image_dir, features, matches, pairs, conf.mapping, out, seed=conf.mapping.seed)
+    model = build_model(
+        dataset.references, dataset.image_dir, features, matches, pairs, conf.mapping, out, seed=conf.mapping.seed
+    )
     return {"model": model, "stats": out / "stats.json"}
 
 
@@ -112,7 +118,9 @@ def _query_pairs(dataset: LocalizationDataset, conf: PipelineConfig, features: P
     if qp.method == "retrieval":
         from semloc.retrieval import retrieve
 
-        path = retrieve(features, [r.name for r in refs], [q.name for q in queries], conf.retrieval, out, images=dataset.image_dir)
+        path = retrieve(
+            features, [r.name for r in refs], [q.name for q in queries], conf.retrieval, out, images=dataset.image_dir
+        )
     elif qp.method == "poses":
         path = query_pairs_from_poses(queries, refs, out / "pairs-query.txt", conf.retrieval.num_loc, qp.max_angle)
     else:
@@ -120,7 +128,15 @@ def _query_pairs(dataset: LocalizationDataset, conf: PipelineConfig, features: P
     return {"pairs": path}
 
 
-def _localization(dataset: LocalizationDataset, conf: PipelineConfig, model: Path, features: Path, matches: Path, pairs: Path, out: Path) -> dict[str, Path]:
+def _localization(
+    dataset: LocalizationDataset,
+    conf: PipelineConfig,
+    model: Path,
+    features: Path,
+    matches: Path,
+    pairs: Path,
+    out: Path,
+) -> dict[str, Path]:
     from semloc.localization import localize
 
     loc_conf = from_dict(LocalizationConfig, effective_localization(conf))
@@ -190,17 +206,23 @@ def run_pipeline(dataset: LocalizationDataset, conf: PipelineConfig, output_dir:
     features = run_stage(stages["features"], lambda d: _features(dataset, conf, masks, d))["features"]
     ref_feats = query_feats = loc_feats = features
     if "filter" in stages:
-        filtered = loc_feats = run_stage(stages["filter"], lambda d: _filter(dataset, conf, features, masks, d))["features"]
+        filtered = loc_feats = run_stage(stages["filter"], lambda d: _filter(dataset, conf, features, masks, d))[
+            "features"
+        ]
         ref_filtered, query_filtered = filtered_sides(conf)
         ref_feats = filtered if ref_filtered else features
         query_feats = filtered if query_filtered else features
     ref_pairs = run_stage(stages["reference_pairs"], lambda d: _reference_pairs(dataset, conf, d))["pairs"]
-    ref_matches = run_stage(stages["reference_matches"], lambda d: _match(ref_pairs, ref_feats, ref_feats, conf, d))["matches"]
-    model = run_stage(stages["mapping"], lambda d: _mapping(dataset, conf, ref_feats, ref_matches, ref_pairs, d))["model"]
+    ref_matches = run_stage(stages["reference_matches"], lambda d: _match(ref_pairs, ref_feats, ref_feats, conf, d))[
+        "matches"
+    ]
+    model = run_stage(stages["mapping"], lambda d: _mapping(dataset, conf, ref_feats, ref_matches, ref_pairs, d))[
+        "model"
+    ]
     query_pairs = run_stage(stages["query_pairs"], lambda d: _query_pairs(dataset, conf, features, d))["pairs"]
-    query_matches = run_stage(
-        stages["query_matches"], lambda d: _match(query_pairs, query_feats, ref_feats, conf, d)
-    )["matches"]
+    query_matches = run_stage(stages["query_matches"], lambda d: _match(query_pairs, query_feats, ref_feats, conf, d))[
+        "matches"
+    ]
     loc = run_stage(
         stages["localization"], lambda d: _localization(dataset, conf, model, loc_feats, query_matches, query_pairs, d)
     )
@@ -216,7 +238,10 @@ def run_pipeline(dataset: LocalizationDataset, conf: PipelineConfig, output_dir:
         "poses": str(poses),
         "log": str(loc["log"]),
         "submissions": [str(p) for p in submissions],
-        "stages": {n: {"dir": str(s.dir), "hash": s.hash, "seconds": round(s.seconds, 3), "skipped": s.skipped} for n, s in stages.items()},
+        "stages": {
+            n: {"dir": str(s.dir), "hash": s.hash, "seconds": round(s.seconds, 3), "skipped": s.skipped}
+            for n, s in stages.items()
+        },
         "localization": json.loads(Path(loc["summary"]).read_text()),
         "model": json.loads(Path(stages["mapping"].outputs["stats"]).read_text()),
         "metrics": {k: v for k, v in (metrics or {}).items() if k != "queries"} or None,

@@ -14,9 +14,10 @@ import hashlib
 import json
 import logging
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 from semloc.config import config_hash, to_dict
 from semloc.datasets.base import LocalizationDataset
@@ -108,8 +109,14 @@ def plan_stages(conf: PipelineConfig, dataset: LocalizationDataset, output_dir: 
 
     seg = None
     if sem.enabled:
-        seg = add("segmentation", {"dataset": ds, "segmentation": to_dict(sem.segmentation), "groups": to_dict(sem.groups)})
-    masking = {"groups": list(sem.mask_groups), "side": sem.mask_side, "masks": seg.hash} if (sem.mask_groups and seg) else None
+        seg = add(
+            "segmentation", {"dataset": ds, "segmentation": to_dict(sem.segmentation), "groups": to_dict(sem.groups)}
+        )
+    masking = (
+        {"groups": list(sem.mask_groups), "side": sem.mask_side, "masks": seg.hash}
+        if (sem.mask_groups and seg)
+        else None
+    )
     feats = add("features", {"dataset": ds, "features": to_dict(conf.features), "masking": masking})
     # the features each side is matched with (filtered_sides); a filtered file holds every image
     # but only filters its side, so an unfiltered side keeps the upstream key
@@ -120,7 +127,9 @@ def plan_stages(conf: PipelineConfig, dataset: LocalizationDataset, output_dir: 
         ref_feats = filt if ref_filtered else feats
         query_feats = filt if query_filtered else feats
     ref_pairs = add("reference_pairs", {"dataset": ds, "reference_pairs": to_dict(conf.reference_pairs)})
-    ref_matches = add("reference_matches", {"features": ref_feats.hash, "pairs": ref_pairs.hash, "matching": to_dict(conf.matching)})
+    ref_matches = add(
+        "reference_matches", {"features": ref_feats.hash, "pairs": ref_pairs.hash, "matching": to_dict(conf.matching)}
+    )
     mapping = add("mapping", {"matches": ref_matches.hash, "mapping": to_dict(conf.mapping)})
     if conf.query_pairs.method == "retrieval":
         qp_key = {"features": feats.hash, "retrieval": to_dict(conf.retrieval)}
@@ -129,16 +138,25 @@ def plan_stages(conf: PipelineConfig, dataset: LocalizationDataset, output_dir: 
     else:
         qp_key = {"dataset": ds, "exhaustive": True}
     query_pairs = add("query_pairs", qp_key)
-    query_matches = add("query_matches", {
-        "features": query_feats.hash, "features_ref": ref_feats.hash, "pairs": query_pairs.hash, "matching": to_dict(conf.matching),
-    })
-    add("localization", {
-        "model": mapping.hash,
-        "matches": query_matches.hash,
-        "features": loc_feats.hash,
-        "localization": effective_localization(conf),
-        "seed": conf.seed,
-    })
+    query_matches = add(
+        "query_matches",
+        {
+            "features": query_feats.hash,
+            "features_ref": ref_feats.hash,
+            "pairs": query_pairs.hash,
+            "matching": to_dict(conf.matching),
+        },
+    )
+    add(
+        "localization",
+        {
+            "model": mapping.hash,
+            "matches": query_matches.hash,
+            "features": loc_feats.hash,
+            "localization": effective_localization(conf),
+            "seed": conf.seed,
+        },
+    )
     return stages
 
 

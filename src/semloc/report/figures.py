@@ -4,8 +4,9 @@ from __future__ import annotations
 
 import logging
 import math
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import matplotlib
 
@@ -85,7 +86,7 @@ def recall_curves(
 
 def _wrap(label: str, limit: int = 60) -> str:
     """A configuration label over several lines (one varied key per line)."""
-    return "\n".join(part[:30] for part in label[:limit * 3].split(","))
+    return "\n".join(part[:30] for part in label[: limit * 3].split(","))
 
 
 def _is_number(v: Any) -> bool:
@@ -101,6 +102,7 @@ def sweep_series(configs: dict[str, dict]) -> list[tuple[tuple[str, ...], list[A
     config (``values``). A grid, where every configuration sets the same several keys, gets one row
     per key with each point averaged over the other keys. Rows with fewer than two values are left out.
     """
+
     def values_of(s: dict, keys: tuple[str, ...]) -> Any:
         vals = tuple(s["params"].get(k, s.get("values", {}).get(k)) for k in keys)
         return vals[0] if len(vals) == 1 else vals
@@ -142,7 +144,9 @@ def sweep_plots(analysis: dict, path: Path) -> Path | None:
             for k, tl in enumerate(thr):
                 means, spreads = [], []
                 for ids in members:
-                    runs = [np.array(configs[c]["recall"][cond]["runs"])[:, k] for c in ids if cond in configs[c]["recall"]]
+                    runs = [
+                        np.array(configs[c]["recall"][cond]["runs"])[:, k] for c in ids if cond in configs[c]["recall"]
+                    ]
                     allv = np.concatenate(runs) if runs else np.array([np.nan])
                     means.append(float(np.mean(allv)))
                     spreads.append(float(np.std(allv)))
@@ -160,7 +164,9 @@ def sweep_plots(analysis: dict, path: Path) -> Path | None:
     return _save(fig, path)
 
 
-def query_statistics(records_by_config: dict[str, list[RunRecord]], order: Sequence[str], labels: dict[str, str], path: Path) -> Path | None:
+def query_statistics(
+    records_by_config: dict[str, list[RunRecord]], order: Sequence[str], labels: dict[str, str], path: Path
+) -> Path | None:
     """Box plots of per-query matches, 2D–3D correspondences and inliers (from the per-query logs)."""
     fields = [("num_matches", "matches"), ("num_correspondences", "2D–3D correspondences"), ("num_inliers", "inliers")]
     ids = [cid for cid in list(order)[:MAX_CURVES] if cid in records_by_config]

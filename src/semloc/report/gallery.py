@@ -175,7 +175,9 @@ def _load_cameras(path: str | None) -> dict:
     from semloc.geometry import Camera
 
     raw = json.loads(Path(path).read_text())
-    return {n: Camera(c["model"], int(c["width"]), int(c["height"]), np.asarray(c["params"], float)) for n, c in raw.items()}
+    return {
+        n: Camera(c["model"], int(c["width"]), int(c["height"]), np.asarray(c["params"], float)) for n, c in raw.items()
+    }
 
 
 def _ransac_threshold(record: RunRecord) -> float:
@@ -215,8 +217,14 @@ def collect_entries(record: RunRecord, n_worst: int = 6, top_k: int = 3) -> list
             logger.warning("gallery: %s has no features in %s; left out", q.name, art["features_query"])
             continue
         entry = GalleryEntry(
-            q.name, q.condition, image_dir / q.name, q.t_err, q.r_err, q.fallback,
-            res.reason if res else "", res.num_inliers if res else 0,
+            q.name,
+            q.condition,
+            image_dir / q.name,
+            q.t_err,
+            q.r_err,
+            q.fallback,
+            res.reason if res else "",
+            res.num_inliers if res else 0,
             dynamic_kp=_dynamic_keypoints(label_dir, q.name, fq.keypoints, fq.image_size),
         )
         entry.retrieval_known = "retrieval_hit" in q.extra
@@ -273,8 +281,10 @@ def failure_reasons(record: RunRecord) -> dict[str, dict[str, int]]:
         if "retrieval_hit" in q.extra and q.extra["retrieval_hit"] is None:
             why = wrong_place
         else:
-            why = reasons.get(q.name) or q.extra.get("reason") or (
-                "fallback pose" if q.fallback else "pose estimated but inaccurate"
+            why = (
+                reasons.get(q.name)
+                or q.extra.get("reason")
+                or ("fallback pose" if q.fallback else "pose estimated but inaccurate")
             )
         out.setdefault(q.condition or "all", {})
         out[q.condition or "all"][why] = out[q.condition or "all"].get(why, 0) + 1

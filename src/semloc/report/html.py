@@ -65,7 +65,9 @@ def _p(p: float | None, alpha: float) -> str:
 def ranking_table(analysis: dict) -> str:
     conds = analysis["conditions"]
     alpha = analysis["alpha"]
-    head = "".join(f"<th>{_e(c)} [%]<br><small>{_e(' / '.join(analysis['threshold_labels']))}</small></th>" for c in conds)
+    head = "".join(
+        f"<th>{_e(c)} [%]<br><small>{_e(' / '.join(analysis['threshold_labels']))}</small></th>" for c in conds
+    )
     rows = []
     for r in ranked_rows(analysis):
         cls = "comb" if r["combined"] else ("win" if r["is_reference"] else "")
@@ -76,9 +78,11 @@ def ranking_table(analysis: dict) -> str:
             sig = "<td>—</td><td>—</td>"
         else:
             m = r["mcnemar_significant"]
-            sig = f"<td>{_p(r['wilcoxon_p'], alpha)}</td><td>" + (
-                "<span class='sig'>#1 better</span>" if m else "<span class='ns'>n.s.</span>"
-            ) + "</td>"
+            sig = (
+                f"<td>{_p(r['wilcoxon_p'], alpha)}</td><td>"
+                + ("<span class='sig'>#1 better</span>" if m else "<span class='ns'>n.s.</span>")
+                + "</td>"
+            )
         label = _e(r["label"]) + (" †" if r["combined"] else "")
         rows.append(f"<tr class='{cls}'><td>{r['rank']}</td><td>{label}</td>{cells}{sig}</tr>")
     table = (
@@ -87,7 +91,8 @@ def ranking_table(analysis: dict) -> str:
     )
     if analysis.get("combined"):
         src = ", ".join(
-            f"{_e(c)}: {_e(analysis['configs'][cid]['label'])}" for c, cid in analysis["combined"]["combined_from"].items()
+            f"{_e(c)}: {_e(analysis['configs'][cid]['label'])}"
+            for c, cid in analysis["combined"]["combined_from"].items()
         )
         table += f"<p>† <b>{_e(COMBINED_LABEL)}</b> — {src}. {_e(COMBINED_NOTE)}.</p>"
     return table
@@ -121,8 +126,7 @@ def significance_table(analysis: dict) -> str:
     rows = []
     for comp in sig["comparisons"]:
         mc = "; ".join(
-            f"{_e(m['condition'])} {_e(m['threshold'])}: {m['a_only']}/{m['b_only']} "
-            f"p={_p(m['p_greater_holm'], alpha)}"
+            f"{_e(m['condition'])} {_e(m['threshold'])}: {m['a_only']}/{m['b_only']} p={_p(m['p_greater_holm'], alpha)}"
             for m in comp["mcnemar"]
         )
         w = comp.get("wilcoxon", {})
@@ -159,8 +163,10 @@ def at_a_glance(analysis: dict, reasons: dict[str, dict[str, int]]) -> str:
     configs = analysis["configs"]
     order = analysis["ranking"]["order"]
     win = configs[order[0]]
-    items = [f"<li><b>Winner: {_e(win['label'])}</b> — Schulze rank 1 over {len(analysis['conditions'])} condition(s) × "
-             f"{len(analysis['threshold_labels'])} thresholds, among {len(order)} configuration(s).</li>"]
+    items = [
+        f"<li><b>Winner: {_e(win['label'])}</b> — Schulze rank 1 over {len(analysis['conditions'])} condition(s) × "
+        f"{len(analysis['threshold_labels'])} thresholds, among {len(order)} configuration(s).</li>"
+    ]
     comps = analysis["significance"]["comparisons"]
     if comps:
         n_sig = sum(c["significant_any_threshold"] for c in comps)
@@ -206,7 +212,8 @@ def gallery_html(entries: list[gallery.GalleryEntry], out_dir: Path, root: Path)
         "<p class='legend'><span><i class='sw' style='background:rgb(40,200,60)'></i>inlier match</span>"
         "<span><i class='sw' style='background:rgb(220,50,50)'></i>other match</span>"
         "<span><i class='sw' style='background:rgb(60,120,230)'></i>match, inlier status unknown</span>"
-        + dynamic + "</p>"
+        + dynamic
+        + "</p>"
     ]
     for i, e in enumerate(entries):
         img = gallery.draw_entry(e, out_dir / f"query_{i:02d}.png")
@@ -246,7 +253,11 @@ def _configs_table(analysis: dict) -> str:
             f"<tr><td>{_e(s['label'])}</td><td>{params}</td><td><code>{_e(cid)}</code></td>"
             f"<td>{'' if t is None else f'{t:.1f}'}</td></tr>"
         )
-    return "<table><tr><th>label</th><th>set over the base</th><th>id</th><th>mean time per run [s]</th></tr>" + "".join(rows) + "</table>"
+    return (
+        "<table><tr><th>label</th><th>set over the base</th><th>id</th><th>mean time per run [s]</th></tr>"
+        + "".join(rows)
+        + "</table>"
+    )
 
 
 def _img(path: Path | None, root: Path, alt: str) -> str:
@@ -271,7 +282,9 @@ def render(
     order = analysis["ranking"]["order"]
     labels = {cid: s["label"] for cid, s in analysis["configs"].items()}
     thresholds = [(t, r) for t, r in analysis["thresholds"]]
-    curves = figures.recall_curves(by_config, order, labels, analysis["conditions"], thresholds, fig_dir / "recall_curves.png")
+    curves = figures.recall_curves(
+        by_config, order, labels, analysis["conditions"], thresholds, fig_dir / "recall_curves.png"
+    )
     sweep = figures.sweep_plots(analysis, fig_dir / "sweep.png")
     qstats = figures.query_statistics(by_config, order, labels, fig_dir / "query_stats.png")
     winner_runs = sorted(by_config.get(order[0], []), key=lambda r: r.seed)
@@ -280,7 +293,7 @@ def render(
     reasons = {c: r for c, r in reasons.items() if c in analysis["conditions"]}
     entries = gallery.collect_entries(winner, n_gallery, top_k) if winner else []
     body = [
-        f"<h1>{_e(title)}</h1><p class='sub'>{_e(source)} — generated {_dt.datetime.now(_dt.timezone.utc):%Y-%m-%d %H:%M} UTC</p>",
+        f"<h1>{_e(title)}</h1><p class='sub'>{_e(source)} — generated {_dt.datetime.now(_dt.UTC):%Y-%m-%d %H:%M} UTC</p>",
         "<h2>At a glance</h2>",
         at_a_glance(analysis, reasons),
         "<h2>Results and ranking</h2>",
@@ -297,8 +310,11 @@ def render(
         _img(curves, out_dir, "recall curves"),
     ]
     if sweep is not None:
-        body += ["<h2>Parameter sweeps</h2><p>Recall at each threshold vs each varied key (mean ± std over the "
-                 "other keys' values and the runs).</p>", _img(sweep, out_dir, "sweep plots")]
+        body += [
+            "<h2>Parameter sweeps</h2><p>Recall at each threshold vs each varied key (mean ± std over the "
+            "other keys' values and the runs).</p>",
+            _img(sweep, out_dir, "sweep plots"),
+        ]
     if qstats is not None:
         body += ["<h2>Matches and inliers per query</h2>", _img(qstats, out_dir, "per-query statistics")]
     kp = _keypoint_stats(records)

@@ -22,15 +22,15 @@ Nothing is downloaded: the file must exist locally.
 
 from __future__ import annotations
 
-from semloc.errors import SemlocError
-
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 import torch
 from torch import nn
 
+from semloc.errors import SemlocError
 from semloc.registry import Registry
 from semloc.retrieval.netvlad import NetVLAD
 

@@ -24,7 +24,9 @@ class RetrievalConfig:
     num_clusters: int = field(64, help="vocabulary size K of VLAD / NetVLAD")
     kmeans_iterations: int = field(25, help="Lloyd iterations of the vocabulary k-means")
     max_kmeans_descriptors: int = field(100000, help="descriptors sampled from the references to learn the vocabulary")
-    max_descriptors_per_image: int = field(0, help="aggregate at most this many best-scored keypoints per image; 0 = all")
+    max_descriptors_per_image: int = field(
+        0, help="aggregate at most this many best-scored keypoints per image; 0 = all"
+    )
     local_norm: str = field("l2", help="local descriptor normalisation before aggregation: l2 | rootsift | none")
     intra_norm: bool = field(True, help="L2-normalise each cluster's residual sum (intra-normalisation)")
     power_norm: float = field(0.5, help="power-law exponent a: sign(v)|v|^a before the final L2 norm; 1 = off")
@@ -32,7 +34,9 @@ class RetrievalConfig:
     whiten: bool = field(True, help="whiten the PCA components (divide by sqrt of their variance)")
     netvlad_alpha: float = field(0.0, help="soft-assignment sharpness alpha; 0 = from the vocabulary (NetVLAD init)")
     checkpoint: str = field("", help="learned global descriptor: semloc checkpoint or torch.export .pt2 file")
-    checkpoint_input: str = field("descriptors", help="input of a .pt2 checkpoint: descriptors (1xNxD) | image (1x3xHxW)")
+    checkpoint_input: str = field(
+        "descriptors", help="input of a .pt2 checkpoint: descriptors (1xNxD) | image (1x3xHxW)"
+    )
     image_resize: int = field(640, help="longest image side fed to image-input checkpoints")
     seed: int = field(0, help="seed of the k-means sampling and initialisation")
     device: str = field("cpu", help="torch device for netvlad / checkpoint models")

@@ -32,7 +32,7 @@ class NetVLAD(nn.Module):
         self.centroids = nn.Parameter(torch.zeros(num_clusters, dim))
 
     @classmethod
-    def from_vocabulary(cls, centroids: np.ndarray, alpha: float) -> "NetVLAD":
+    def from_vocabulary(cls, centroids: np.ndarray, alpha: float) -> NetVLAD:
         """Initialise ``w_i = 2 alpha c_i``, ``b_i = -alpha ||c_i||²`` and ``c`` from a vocabulary (Eq. 4.5)."""
         c = torch.as_tensor(np.asarray(centroids, np.float32))
         layer = cls(c.shape[0], c.shape[1])

@@ -14,20 +14,19 @@ changed setting never reuses a stale cache. Results are deterministic for a give
 
 from __future__ import annotations
 
-from semloc.errors import SemlocError
-
 import contextlib
 import hashlib
 import json
 import logging
+from collections.abc import Callable, Iterable
 from pathlib import Path
-from typing import Callable, Iterable
 
 import h5py
 import numpy as np
 from tqdm import tqdm
 
 from semloc.config import config_hash, to_dict
+from semloc.errors import SemlocError
 from semloc.io.atomic import atomic_path, atomic_write_text
 from semloc.io.h5 import H5Store
 from semloc.io.pairs import write_pairs
@@ -64,7 +63,7 @@ class LocalDescriptors:
         self.path, self.conf = path, conf
         self._fh: h5py.File | None = None
 
-    def __enter__(self) -> "LocalDescriptors":
+    def __enter__(self) -> LocalDescriptors:
         self._fh = h5py.File(self.path, "r")
         return self
 
@@ -327,7 +326,11 @@ def retrieve(
     else:
         extra = {"checkpoint": _checkpoint_fingerprint(conf.checkpoint)}
         desc_key = _key(
-            _features_fingerprint(features), extra, conf.checkpoint_input, conf.image_resize, conf.local_norm,
+            _features_fingerprint(features),
+            extra,
+            conf.checkpoint_input,
+            conf.image_resize,
+            conf.local_norm,
             conf.max_descriptors_per_image,
         )
     # what the descriptors depend on (not num_loc / device, so changing those reuses the file untouched)
@@ -362,7 +365,9 @@ def retrieve(
         "conf": to_dict(conf),
     }
     atomic_write_text(out.with_suffix(".json"), json.dumps(meta, indent=2, default=str) + "\n")
-    logger.info("retrieval: %d queries × top-%d of %d references → %s", len(query_names), conf.num_loc, len(ref_names), out)
+    logger.info(
+        "retrieval: %d queries × top-%d of %d references → %s", len(query_names), conf.num_loc, len(ref_names), out
+    )
     return out
 
 
@@ -382,6 +387,7 @@ def _apply_pca(
                 np.savez(fh, **pca.to_arrays())
     out = raw_path.with_name(f"{raw_path.stem}-pca{len(pca.components)}-{key}.h5")
     with h5py.File(raw_path, "r") as fh:
+
         def project(name: str) -> np.ndarray:
             return pca(fh[name][GLOBAL_KEY][()].astype(np.float32))
 

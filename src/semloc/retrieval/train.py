@@ -66,8 +66,9 @@ def _neighbours(names: list[str], poses: dict[str, Pose], conf: NetVLADTrainConf
 
 
 @torch.no_grad()
-def triplet_loss_all(layer: NetVLAD, descs: list[torch.Tensor], anchors: list[int], pos: list, neg: list,
-                     margin: float) -> float:
+def triplet_loss_all(
+    layer: NetVLAD, descs: list[torch.Tensor], anchors: list[int], pos: list, neg: list, margin: float
+) -> float:
     """Mean triplet loss over every anchor and each of its positives against its hardest negative."""
     v = torch.cat([layer(d[None]) for d in descs])
     d2 = torch.cdist(v, v) ** 2
@@ -75,8 +76,15 @@ def triplet_loss_all(layer: NetVLAD, descs: list[torch.Tensor], anchors: list[in
     return float(torch.stack(losses).mean())
 
 
-def _triplet(layer: NetVLAD, descs: list[torch.Tensor], a: int, pos: list, neg: list, conf: NetVLADTrainConfig,
-             rng: np.random.Generator) -> torch.Tensor:
+def _triplet(
+    layer: NetVLAD,
+    descs: list[torch.Tensor],
+    a: int,
+    pos: list,
+    neg: list,
+    conf: NetVLADTrainConfig,
+    rng: np.random.Generator,
+) -> torch.Tensor:
     """Triplet margin loss of anchor ``a``: a random positive against the hardest of the sampled negatives."""
     p = pos[a][rng.integers(len(pos[a]))]
     negs = rng.choice(neg[a], size=min(conf.num_negatives, len(neg[a])), replace=False)
@@ -85,9 +93,7 @@ def _triplet(layer: NetVLAD, descs: list[torch.Tensor], a: int, pos: list, neg: 
     return torch.relu(((va - vp) ** 2).sum() - ((va - vn) ** 2).sum(1).min() + conf.margin)
 
 
-def train_netvlad(
-    features: Path, poses: dict[str, Pose], conf: NetVLADTrainConfig, output: Path
-) -> Path:
+def train_netvlad(features: Path, poses: dict[str, Pose], conf: NetVLADTrainConfig, output: Path) -> Path:
     """Train on the images ``poses`` names (all must be in ``features``); returns the checkpoint path.
 
     Also writes ``<output>.json`` with the config, the loss per iteration, the mean triplet loss over
@@ -129,8 +135,16 @@ def _train(features: Path, poses: dict[str, Pose], conf: NetVLADTrainConfig, out
     layer.eval()
     after = triplet_loss_all(layer, descs, anchors, pos, neg, conf.margin)
     path = save_checkpoint(output, layer, "netvlad", num_clusters=conf.num_clusters, dim=int(centroids.shape[1]))
-    report = {"config": to_dict(conf), "anchors": len(anchors), "images": len(names), "loss": losses,
-              "loss_all_before": before, "loss_all_after": after}
+    report = {
+        "config": to_dict(conf),
+        "anchors": len(anchors),
+        "images": len(names),
+        "loss": losses,
+        "loss_all_before": before,
+        "loss_all_after": after,
+    }
     atomic_write_text(output.with_name(output.name + ".json"), json.dumps(report) + "\n")
-    logger.info("NetVLAD trained on %d anchors: mean triplet loss over all anchors %.4f → %.4f", len(anchors), before, after)
+    logger.info(
+        "NetVLAD trained on %d anchors: mean triplet loss over all anchors %.4f → %.4f", len(anchors), before, after
+    )
     return path

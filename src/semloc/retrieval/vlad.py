@@ -172,7 +172,7 @@ class PCAWhitening:
     whiten: bool = True
 
     @classmethod
-    def fit(cls, x: np.ndarray, dim: int, whiten: bool = True) -> "PCAWhitening":
+    def fit(cls, x: np.ndarray, dim: int, whiten: bool = True) -> PCAWhitening:
         x = np.asarray(x, np.float64)
         n, g = x.shape
         max_dim = min(n - 1, g)
@@ -205,5 +205,5 @@ class PCAWhitening:
         }
 
     @classmethod
-    def from_arrays(cls, data) -> "PCAWhitening":
+    def from_arrays(cls, data) -> PCAWhitening:
         return cls(data["mean"], data["components"], data["variances"], bool(data["whiten"]))

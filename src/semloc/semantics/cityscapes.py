@@ -18,13 +18,13 @@ Users can add or override groups (``SemanticsConfig.groups``); :func:`resolve_gr
 
 from __future__ import annotations
 
-from semloc.errors import SemlocError
-
 import itertools
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
-from typing import Iterable, Mapping
 
 import numpy as np
+
+from semloc.errors import SemlocError
 
 
 @dataclass(frozen=True)

@@ -14,9 +14,9 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Sequence
 
 from semloc.config import replace, to_dict
 from semloc.datasets.base import LocalizationDataset
@@ -69,11 +69,17 @@ class VariantResult:
 def _localized_features(result) -> tuple[Path, Path, Path, Path]:
     st = result.stages
     feats = st["filter"].outputs["features"] if "filter" in st else st["features"].outputs["features"]
-    return Path(feats), Path(st["mapping"].outputs["model"]), Path(st["query_matches"].outputs["matches"]), Path(
-        st["query_pairs"].outputs["pairs"])
+    return (
+        Path(feats),
+        Path(st["mapping"].outputs["model"]),
+        Path(st["query_matches"].outputs["matches"]),
+        Path(st["query_pairs"].outputs["pairs"]),
+    )
 
 
-def run_variant(dataset: LocalizationDataset, conf, variant: str, masks: Path, pipeline_dir: Path, groups: Sequence[str]):
+def run_variant(
+    dataset: LocalizationDataset, conf, variant: str, masks: Path, pipeline_dir: Path, groups: Sequence[str]
+):
     from semloc.io.poses import read_submission
     from semloc.localization.localize import retrieved_by_query
     from semloc.pipeline.run import run_pipeline
@@ -87,20 +93,35 @@ def run_variant(dataset: LocalizationDataset, conf, variant: str, masks: Path, p
     queries = [q.name for q in dataset.queries]
     poses = read_submission(result.poses)
     poses = {q.name: poses[q.name] for q in dataset.queries if q.name in poses}
-    counts = dynamic_inliers(dataset.queries, poses, retrieved_by_query(pairs), model, feats, matches, masks, groups,
-                             vconf.localization.ransac_max_error, vconf.semantics.filter.margin)
+    counts = dynamic_inliers(
+        dataset.queries,
+        poses,
+        retrieved_by_query(pairs),
+        model,
+        feats,
+        matches,
+        masks,
+        groups,
+        vconf.localization.ransac_max_error,
+        vconf.semantics.filter.margin,
+    )
     labels = dynamic_labels(feats, masks, groups, queries, vconf.semantics.filter.margin)
     n_dyn_pts, n_pts = dynamic_points(model, masks, groups, vconf.semantics.filter.margin)
     recall = (result.metrics or {}).get("recall", {}).get("all", {})
     log = [json.loads(line) for line in Path(result.log).read_text().splitlines() if line.strip()]
     return VariantResult(
-        variant=variant, recall=recall,
+        variant=variant,
+        recall=recall,
         mean_inliers=sum(e["num_inliers"] for e in log) / max(1, len(log)),
-        inliers=sum(c.inliers for c in counts), dynamic_inliers=sum(c.dynamic_inliers for c in counts),
+        inliers=sum(c.inliers for c in counts),
+        dynamic_inliers=sum(c.dynamic_inliers for c in counts),
         dynamic_correspondences=sum(c.dynamic_correspondences for c in counts),
         query_keypoints=int(sum(len(v) for v in labels.values())),
         dynamic_query_keypoints=int(sum(int(v.sum()) for v in labels.values())),
-        dynamic_points=n_dyn_pts, points=n_pts, run_dir=str(result.run_dir), features=str(feats),
+        dynamic_points=n_dyn_pts,
+        points=n_pts,
+        run_dir=str(result.run_dir),
+        features=str(feats),
     )
 
 
@@ -123,8 +144,10 @@ def compare_filtering(
     masks = dataset_masks(dataset, conf.semantics, output_dir)
     pipeline_dir = Path(pipeline_dir) if pipeline_dir else output_dir / "pipeline"
     results = [run_variant(dataset, conf, v, masks, pipeline_dir, groups) for v in variants]
-    atomic_write_text(output_dir / "compare.json", json.dumps(
-        {"groups": groups, "config": to_dict(conf), "variants": [r.as_dict() for r in results]}, indent=1))
+    atomic_write_text(
+        output_dir / "compare.json",
+        json.dumps({"groups": groups, "config": to_dict(conf), "variants": [r.as_dict() for r in results]}, indent=1),
+    )
     atomic_write_text(output_dir / "compare.md", format_comparison(results))
     return results
 
@@ -156,21 +179,31 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--output", type=Path, required=True, help="output folder (stage cache shared by the variants)")
     p.add_argument("--kind", default="auto", help="dataset kind: auto | synth | aachen | fourseasons")
     p.add_argument("--config", help="pipeline YAML config or preset name (see `semloc run --help`)")
-    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                   help="override a pipeline key, e.g. --set semantics.segmentation.provider=labels")
+    p.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a pipeline key, e.g. --set semantics.segmentation.provider=labels",
+    )
     p.add_argument("--pipeline-output", type=Path, help="stage cache of the pipeline (default OUTPUT/pipeline)")
-    p.add_argument("--variants", default=",".join(DEFAULT_VARIANTS),
-                   help="comma-separated: none, <query|reference|both>-<drop|weight>")
+    p.add_argument(
+        "--variants",
+        default=",".join(DEFAULT_VARIANTS),
+        help="comma-separated: none, <query|reference|both>-<drop|weight>",
+    )
     p.set_defaults(func=_run)
 
 
 def _run(args: argparse.Namespace) -> int:
-    from semloc.pipeline.cli import build_pipeline_config
     from semloc.datasets import load_dataset
+    from semloc.pipeline.presets import build_pipeline_config
 
     conf = build_pipeline_config(args.config, args.overrides)
     variants = parse_variants(args.variants)
-    results = compare_filtering(load_dataset(args.dataset, args.kind), conf, args.output, variants,
-                                pipeline_dir=args.pipeline_output)
+    results = compare_filtering(
+        load_dataset(args.dataset, args.kind), conf, args.output, variants, pipeline_dir=args.pipeline_output
+    )
     print(format_comparison(results))
     return 0

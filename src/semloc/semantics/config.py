@@ -18,7 +18,8 @@ class SegmentationConfig:
     noise_drop_prob: float = field(0.0, help="noisy: probability of dropping a whole instance (component)")
     noise_confuse_prob: float = field(0.0, help="noisy: probability of relabelling a component to another class")
     instances_dir: str = field(
-        "", help="noisy: folder of instance-id PNGs named like the labels (default: <labels_dir>/../instances if it exists)"
+        "",
+        help="noisy: folder of instance-id PNGs named like the labels (default: <labels_dir>/../instances if it exists)",
     )
     noise_classes: list[str] = field(
         [], help="noisy: classes the noise acts on (default: the classes with instances: person..bicycle)"

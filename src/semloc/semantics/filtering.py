@@ -20,9 +20,11 @@ Files written here are copies of a features file (same layout, same root attribu
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass, field as dc_field
+from collections.abc import Callable, Iterable, Mapping
+from dataclasses import dataclass
+from dataclasses import field as dc_field
 from pathlib import Path
-from typing import Any, Callable, Iterable, Mapping
+from typing import Any
 
 import cv2
 import h5py
@@ -192,7 +194,10 @@ def filter_features(
     if counts["keypoints"]:
         logger.info(
             "%s: %d of %d keypoints dynamic (%.1f %%) -> %s",
-            output.name, counts["dynamic"], counts["keypoints"], 100 * counts["dynamic"] / counts["keypoints"],
+            output.name,
+            counts["dynamic"],
+            counts["keypoints"],
+            100 * counts["dynamic"] / counts["keypoints"],
             "dropped" if filter_conf.mode == "drop" else f"weight {filter_conf.weight}",
         )
     return output
@@ -236,8 +241,12 @@ def subsample_features(
     names = list(names) if names is not None else None
     labels = masks if isinstance(masks, Mapping) else dynamic_labels(features_path, masks, groups, names, margin)
     meta = {
-        "kind": "subsample", "static_keep": float(static_keep), "dynamic_keep": float(dynamic_keep),
-        "seed": int(seed), "groups": list(groups), "margin": int(margin),
+        "kind": "subsample",
+        "static_keep": float(static_keep),
+        "dynamic_keep": float(dynamic_keep),
+        "seed": int(seed),
+        "groups": list(groups),
+        "margin": int(margin),
     }
 
     def select(name: str, arrays: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
@@ -352,7 +361,9 @@ def reference_point_weights(model, features_path: str | Path, references: Iterab
             weights = fh[name]["weights"][()]
             ids = model.point_ids(name)
             if len(ids) != len(weights):
-                raise ValueError(f"{name}: {len(weights)} weights in {features_path} but {len(ids)} keypoints in the model")
+                raise ValueError(
+                    f"{name}: {len(weights)} weights in {features_path} but {len(ids)} keypoints in the model"
+                )
             for pid, w in zip(ids[ids >= 0], weights[ids >= 0]):
                 out[int(pid)] = min(out.get(int(pid), 1.0), float(w))
     return out

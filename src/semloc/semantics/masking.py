@@ -9,8 +9,8 @@ keeps it open; it is picklable-free and meant for one process.
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from pathlib import Path
-from typing import Iterable
 
 import numpy as np
 

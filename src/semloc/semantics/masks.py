@@ -8,16 +8,15 @@ attribute ``semloc_masks`` records the provider and the class list of every grou
 
 from __future__ import annotations
 
-from semloc.errors import SemlocError
-
 import logging
+from collections.abc import Iterable, Mapping
 from pathlib import Path
-from typing import Iterable, Mapping
 
 import h5py
 import numpy as np
 from tqdm import tqdm
 
+from semloc.errors import SemlocError
 from semloc.io.h5 import H5Store, StoreError, read_attrs
 from semloc.io.images import list_images, read_image
 from semloc.semantics.cityscapes import group_mask, resolve_groups
@@ -58,7 +57,9 @@ def write_masks(
     if output.exists() and not overwrite:
         stored = read_attrs(output).get("semloc_masks")
         if isinstance(stored, dict) and stored != info:
-            raise StoreError(f"{output} holds masks made with another provider or groups; use another output or --overwrite")
+            raise StoreError(
+                f"{output} holds masks made with another provider or groups; use another output or --overwrite"
+            )
     with H5Store(output, overwrite=overwrite, attrs={"semloc_masks": info}) as store:
         todo = [n for n in names if n not in store]
         if len(todo) < len(names):
@@ -77,8 +78,8 @@ def masks_info(path: str | Path) -> dict:
 class MaskReader:
     """Reads masks from a masks file; keep one open while filtering many images.
 
-        with MaskReader(path) as masks:
-            dyn = masks.union("img.png", ["human", "vehicle"])   # bool H×W
+    with MaskReader(path) as masks:
+        dyn = masks.union("img.png", ["human", "vehicle"])   # bool H×W
     """
 
     def __init__(self, path: str | Path):
@@ -87,7 +88,7 @@ class MaskReader:
             raise FileNotFoundError(f"masks file not found: {self.path} (make it with `semloc segment`)")
         self._fh: h5py.File | None = None
 
-    def __enter__(self) -> "MaskReader":
+    def __enter__(self) -> MaskReader:
         self._fh = h5py.File(self.path, "r")
         return self
 
@@ -146,8 +147,12 @@ def dataset_masks(dataset, conf, output_dir: str | Path) -> Path:
     from semloc.semantics.providers import build_segmenter
 
     groups = conf.all_groups()
-    key = {"image_dir": str(Path(dataset.image_dir).resolve()), "label_dir": str(dataset.label_dir or ""),
-           "segmentation": to_dict(conf.segmentation), "groups": {g: list(c) for g, c in groups.items()}}
+    key = {
+        "image_dir": str(Path(dataset.image_dir).resolve()),
+        "label_dir": str(dataset.label_dir or ""),
+        "segmentation": to_dict(conf.segmentation),
+        "groups": {g: list(c) for g, c in groups.items()},
+    }
     out = Path(output_dir) / "masks" / config_hash(key) / "masks.h5"
     names = sorted({r.name for r in dataset.references + dataset.queries})
     return write_masks(dataset.image_dir, build_segmenter(conf.segmentation, dataset.label_dir), out, names, groups)

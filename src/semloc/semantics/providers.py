@@ -16,8 +16,6 @@ No provider ever downloads anything: model files must already be on disk (see do
 
 from __future__ import annotations
 
-from semloc.errors import SemlocError
-
 import abc
 import json
 import logging
@@ -30,6 +28,7 @@ import numpy as np
 import yaml
 from PIL import Image
 
+from semloc.errors import SemlocError
 from semloc.registry import Registry
 from semloc.semantics.cityscapes import (
     LABELS,
@@ -251,8 +250,11 @@ class NoisyLabels(LabelFiles):
 
     def _instances(self, name: str, label_file: Path) -> np.ndarray | None:
         """Instance ids of an image: ``<instance_dir>/<name>.png`` or Cityscapes ``*_instanceIds.png``."""
-        candidates = [label_file.with_name(label_file.name.replace("labelIds", "instanceIds"))] if (
-            "labelIds" in label_file.name) else []
+        candidates = (
+            [label_file.with_name(label_file.name.replace("labelIds", "instanceIds"))]
+            if ("labelIds" in label_file.name)
+            else []
+        )
         if self.instance_dir is not None:
             candidates.insert(0, self.instance_dir / Path(name).with_suffix(".png"))
         for cand in candidates:
@@ -266,8 +268,13 @@ class NoisyLabels(LabelFiles):
         clean = read_label_file(label_file)
         c = self.conf
         return degrade_labels(
-            clean, image_rng(c.noise_seed, name), self.class_ids, c.noise_dilate, c.noise_drop_prob,
-            c.noise_confuse_prob, self._instances(name, label_file),
+            clean,
+            image_rng(c.noise_seed, name),
+            self.class_ids,
+            c.noise_dilate,
+            c.noise_drop_prob,
+            c.noise_confuse_prob,
+            self._instances(name, label_file),
         )
 
 
@@ -421,7 +428,9 @@ class OnnxSegmenter(Segmenter):
             raise SegmentationError("onnx provider needs `pip install onnxruntime`") from err
         path = Path(conf.checkpoint)
         if not conf.checkpoint or not path.is_file():
-            raise SegmentationError(f"onnx model file not found: {conf.checkpoint!r} (semantics.segmentation.checkpoint)")
+            raise SegmentationError(
+                f"onnx model file not found: {conf.checkpoint!r} (semantics.segmentation.checkpoint)"
+            )
         if not conf.class_mapping:
             raise SegmentationError("onnx provider needs semantics.segmentation.class_mapping (output index -> class)")
         try:
@@ -446,7 +455,9 @@ class OnnxSegmenter(Segmenter):
             return logits_to_labels(out[0].astype(np.float32), h, w, self.mapping)
         indices = out.reshape(out.shape[-2:]).astype(np.int64)
         if indices.min(initial=0) < 0 or indices.max(initial=0) >= len(self.mapping):
-            raise SegmentationError(f"ONNX model output has class indices outside the class mapping (0..{len(self.mapping) - 1})")
+            raise SegmentationError(
+                f"ONNX model output has class indices outside the class mapping (0..{len(self.mapping) - 1})"
+            )
         labels = self.mapping[indices]
         return cv2.resize(labels, (w, h), interpolation=cv2.INTER_NEAREST) if labels.shape != (h, w) else labels
 

@@ -12,8 +12,9 @@ from __future__ import annotations
 from pathlib import Path
 
 
-def generate_benchmark(preset: str, root: str | Path, seed: int = 0, overrides: list[str] | None = None,
-                       overwrite: bool = False):
+def generate_benchmark(
+    preset: str, root: str | Path, seed: int = 0, overrides: list[str] | None = None, overwrite: bool = False
+):
     """Generate preset ``tiny`` / ``small`` / ``full`` into ``root`` (skips frames already rendered).
 
     Returns the :class:`semloc.synth.generate.GenerationReport` (frames rendered, seconds per frame).

@@ -116,31 +116,71 @@ def default_conditions() -> dict[str, ConditionConfig]:
         "day": c(),
         "day_exposure": c(sun_azimuth=200.0, sun_elevation=35.0, exposure=[0.55, 1.6], gamma=[0.8, 1.25]),
         "dusk": c(
-            time="dusk", sun_elevation=6.0, sun_azimuth=250.0, sun_intensity=1.6, sun_color=[1.0, 0.6, 0.35],
-            ambient=[0.2, 0.17, 0.2], sky_top=[60, 70, 130], sky_horizon=[235, 140, 90], clouds=0.3,
-            lit_windows=0.25, street_lights=True, exposure=[0.8, 1.0], noise=0.01, blur=1.5,
+            time="dusk",
+            sun_elevation=6.0,
+            sun_azimuth=250.0,
+            sun_intensity=1.6,
+            sun_color=[1.0, 0.6, 0.35],
+            ambient=[0.2, 0.17, 0.2],
+            sky_top=[60, 70, 130],
+            sky_horizon=[235, 140, 90],
+            clouds=0.3,
+            lit_windows=0.25,
+            street_lights=True,
+            exposure=[0.8, 1.0],
+            noise=0.01,
+            blur=1.5,
         ),
         "night": c(
-            time="night", sun_intensity=0.0, ambient=[0.012, 0.014, 0.022], sky_top=[6, 8, 20],
-            sky_horizon=[25, 28, 45], clouds=0.15, lit_windows=0.35, street_lights=True,
-            exposure=[0.9, 1.3], gamma=[0.9, 1.0], noise=0.03, blur=3.0,
+            time="night",
+            sun_intensity=0.0,
+            ambient=[0.012, 0.014, 0.022],
+            sky_top=[6, 8, 20],
+            sky_horizon=[25, 28, 45],
+            clouds=0.15,
+            lit_windows=0.35,
+            street_lights=True,
+            exposure=[0.9, 1.3],
+            gamma=[0.9, 1.0],
+            noise=0.03,
+            blur=3.0,
         ),
         "autumn": c(
-            season="autumn", sun_elevation=30.0, sun_azimuth=160.0, sun_intensity=2.4, ambient=[0.4, 0.38, 0.36],
-            sky_horizon=[205, 205, 205], clouds=0.6,
+            season="autumn",
+            sun_elevation=30.0,
+            sun_azimuth=160.0,
+            sun_intensity=2.4,
+            ambient=[0.4, 0.38, 0.36],
+            sky_horizon=[205, 205, 205],
+            clouds=0.6,
         ),
         "winter": c(
-            season="winter", sun_elevation=18.0, sun_azimuth=170.0, sun_intensity=1.2, sun_color=[0.95, 0.95, 1.0],
-            ambient=[0.55, 0.57, 0.62], sky_top=[150, 160, 175], sky_horizon=[210, 214, 220], clouds=0.8,
+            season="winter",
+            sun_elevation=18.0,
+            sun_azimuth=170.0,
+            sun_intensity=1.2,
+            sun_color=[0.95, 0.95, 1.0],
+            ambient=[0.55, 0.57, 0.62],
+            sky_top=[150, 160, 175],
+            sky_horizon=[210, 214, 220],
+            clouds=0.8,
             exposure=[0.8, 1.05],
         ),
         "overcast": c(
-            sun_intensity=0.0, ambient=[0.8, 0.8, 0.82], sky_top=[150, 152, 158], sky_horizon=[200, 201, 204],
-            clouds=0.95, exposure=[0.85, 1.05],
+            sun_intensity=0.0,
+            ambient=[0.8, 0.8, 0.82],
+            sky_top=[150, 152, 158],
+            sky_horizon=[200, 201, 204],
+            clouds=0.95,
+            exposure=[0.85, 1.05],
         ),
         "fog": c(
-            sun_intensity=0.4, ambient=[0.7, 0.7, 0.72], sky_top=[190, 192, 196], sky_horizon=[205, 207, 210],
-            clouds=1.0, fog_distance=45.0,
+            sun_intensity=0.4,
+            ambient=[0.7, 0.7, 0.72],
+            sky_top=[190, 192, 196],
+            sky_horizon=[205, 207, 210],
+            clouds=1.0,
+            fog_distance=45.0,
         ),
     }
 
@@ -234,7 +274,9 @@ def _preset_sequences(ref_car: int, ref_walk: int, per_condition: dict[str, tupl
             offset = 1.6 if i % 2 == 0 else -0.6
             seqs.append(_seq(f"q_{cond}_car", "query", "car", cond, n_car, **_car_query(offset, start=0.01 * i)))
         if n_walk:
-            seqs.append(_seq(f"q_{cond}_walk", "query", "walk", cond, n_walk, **_walk(along_jitter=2.0, start=0.02 * i)))
+            seqs.append(
+                _seq(f"q_{cond}_walk", "query", "walk", cond, n_walk, **_walk(along_jitter=2.0, start=0.02 * i))
+            )
     return seqs
 
 
@@ -245,16 +287,16 @@ PRESETS: dict[str, dict] = {
         "world": {"blocks_x": 2, "blocks_y": 2, "block_size": [32.0, 24.0], "texture_density": 24.0},
         "dynamic": {"car_models": 3, "person_models": 4},
         "camera": {"width": 320, "height": 240},
-        "sequences": _preset_sequences(
-            20, 10, {"day": (3, 2), "night": (3, 2), "autumn": (2, 3), "winter": (3, 2)}
-        ),
+        "sequences": _preset_sequences(20, 10, {"day": (3, 2), "night": (3, 2), "autumn": (2, 3), "winter": (3, 2)}),
     },
     "small": {
         "name": "synth-small",
         "world": {"blocks_x": 3, "blocks_y": 2},
         "camera": {"width": 640, "height": 480},
         "sequences": _preset_sequences(
-            100, 60, {"day": (10, 8), "dusk": (8, 6), "night": (10, 8), "autumn": (8, 6), "winter": (10, 8), "fog": (8, 6)}
+            100,
+            60,
+            {"day": (10, 8), "dusk": (8, 6), "night": (10, 8), "autumn": (8, 6), "winter": (10, 8), "fog": (8, 6)},
         ),
     },
     "full": {

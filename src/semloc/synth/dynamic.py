@@ -56,11 +56,23 @@ def vehicle_model(key: str, kind: str, rng: np.random.Generator, bank: tx.Textur
         L, W = rng.uniform(3.9, 4.8), rng.uniform(1.72, 1.88)
         hb, hc, z0 = rng.uniform(0.6, 0.75), rng.uniform(0.5, 0.62), 0.28
         body = dict(lo=(-L / 2, -W / 2, z0), hi=(L / 2, W / 2, z0 + hb))
-        cab = dict(lo=(-L * rng.uniform(0.3, 0.38), -W * 0.44, z0 + hb), hi=(L * rng.uniform(0.1, 0.2), W * 0.44, z0 + hb + hc))
-        rects = {"-y": _rect(_sub(R["side"], 0.5, 1.0)), "+y": _rect(_sub(R["side"], 0.5, 1.0)),
-                 "+x": _rect(_sub(R["front"], 0.25, 1.0)), "-x": _rect(_sub(R["back"], 0.25, 1.0)), "+z": _rect(R["roof"])}
-        crects = {"-y": _rect(_sub(R["side"], 0.1, 0.45)), "+y": _rect(_sub(R["side"], 0.1, 0.45)),
-                  "+x": _rect(_sub(R["front"], 0.0, 0.25)), "-x": _rect(_sub(R["back"], 0.0, 0.25)), "+z": _rect(R["roof"])}
+        cab = dict(
+            lo=(-L * rng.uniform(0.3, 0.38), -W * 0.44, z0 + hb), hi=(L * rng.uniform(0.1, 0.2), W * 0.44, z0 + hb + hc)
+        )
+        rects = {
+            "-y": _rect(_sub(R["side"], 0.5, 1.0)),
+            "+y": _rect(_sub(R["side"], 0.5, 1.0)),
+            "+x": _rect(_sub(R["front"], 0.25, 1.0)),
+            "-x": _rect(_sub(R["back"], 0.25, 1.0)),
+            "+z": _rect(R["roof"]),
+        }
+        crects = {
+            "-y": _rect(_sub(R["side"], 0.1, 0.45)),
+            "+y": _rect(_sub(R["side"], 0.1, 0.45)),
+            "+x": _rect(_sub(R["front"], 0.0, 0.25)),
+            "-x": _rect(_sub(R["back"], 0.0, 0.25)),
+            "+z": _rect(R["roof"]),
+        }
         parts = box(body["lo"], body["hi"], tex, uv_rects=rects, faces=("-y", "+x", "+y", "-x", "+z"), emissive=etex)
         parts += box(cab["lo"], cab["hi"], tex, uv_rects=crects, faces=("-y", "+x", "+y", "-x", "+z"), emissive=etex)
         wr, ww = 0.32, 0.22
@@ -73,8 +85,14 @@ def vehicle_model(key: str, kind: str, rng: np.random.Generator, bank: tx.Textur
         z0 = 0.35
         side = _rect(R["side"])
         rects = {"-y": side, "+y": side, "+x": _rect(R["front"]), "-x": _rect(R["back"]), "+z": _rect(R["roof"])}
-        parts = box((-L / 2, -W / 2, z0), (L / 2, W / 2, H), tex, uv_rects=rects, faces=("-y", "+x", "+y", "-x", "+z"),
-                    emissive=etex)
+        parts = box(
+            (-L / 2, -W / 2, z0),
+            (L / 2, W / 2, H),
+            tex,
+            uv_rects=rects,
+            faces=("-y", "+x", "+y", "-x", "+z"),
+            emissive=etex,
+        )
         wr, ww = (0.48, 0.3) if bus else (0.4, 0.26)
         label = "bus" if bus else "truck"
     # wheels sample the atlas' tyre area, so the whole vehicle is one primitive (one draw call)
@@ -98,22 +116,44 @@ def _person_parts(tex: str, seated: float = 0.0) -> list[Part]:
     hip = 0.88 if not seated else seated
     if not seated:
         for y in (-0.1, 0.1):
-            parts += box((-0.08, y - 0.075, 0.0), (0.08, y + 0.075, hip), tex, uv_rects={f: trousers for f in "-y +x +y -x +z -z".split()})
+            parts += box(
+                (-0.08, y - 0.075, 0.0),
+                (0.08, y + 0.075, hip),
+                tex,
+                uv_rects={f: trousers for f in "-y +x +y -x +z -z".split()},
+            )
     else:
         for y in (-0.12, 0.12):
-            parts += box((-0.05, y - 0.075, hip - 0.05), (0.4, y + 0.075, hip + 0.1), tex,
-                         uv_rects={f: trousers for f in "-y +x +y -x +z -z".split()})
-            parts += box((0.3, y - 0.06, hip - 0.58), (0.42, y + 0.06, hip - 0.05), tex,
-                         uv_rects={f: trousers for f in "-y +x +y -x +z -z".split()})
+            parts += box(
+                (-0.05, y - 0.075, hip - 0.05),
+                (0.4, y + 0.075, hip + 0.1),
+                tex,
+                uv_rects={f: trousers for f in "-y +x +y -x +z -z".split()},
+            )
+            parts += box(
+                (0.3, y - 0.06, hip - 0.58),
+                (0.42, y + 0.06, hip - 0.05),
+                tex,
+                uv_rects={f: trousers for f in "-y +x +y -x +z -z".split()},
+            )
     top = hip + 0.6
     parts += box((-0.11, -0.2, hip), (0.11, 0.2, top), tex, uv_rects={f: shirt for f in "-y +x +y -x +z -z".split()})
     arm_x = (-0.05, 0.05) if not seated else (0.0, 0.45)
     for y in (-0.26, 0.26):
         lo_z = hip + 0.02 if not seated else top - 0.2
-        parts += box((arm_x[0], y - 0.05, lo_z), (arm_x[1], y + 0.05, top - 0.02), tex,
-                     uv_rects={f: shirt for f in "-y +x +y -x +z -z".split()})
-    parts += box((-0.1, -0.09, top + 0.02), (0.1, 0.09, top + 0.27), tex, uv_rects=head_rects,
-                 faces=("-y", "+x", "+y", "-x", "+z"))
+        parts += box(
+            (arm_x[0], y - 0.05, lo_z),
+            (arm_x[1], y + 0.05, top - 0.02),
+            tex,
+            uv_rects={f: shirt for f in "-y +x +y -x +z -z".split()},
+        )
+    parts += box(
+        (-0.1, -0.09, top + 0.02),
+        (0.1, 0.09, top + 0.27),
+        tex,
+        uv_rects=head_rects,
+        faces=("-y", "+x", "+y", "-x", "+z"),
+    )
     return parts
 
 
@@ -152,12 +192,18 @@ class ModelLibrary:
         if "tyre" not in bank:
             bank.add("tyre", tx.metal(bank.rng("tyre"), 32, colour=(0.07, 0.07, 0.075)))
         self.cars = [vehicle_model(f"car{i}", "car", rng, bank) for i in range(max(conf.car_models, 1))]
-        self.large = [vehicle_model("van0", "truck", rng, bank), vehicle_model("truck1", "truck", rng, bank),
-                      vehicle_model("bus0", "bus", rng, bank)]
+        self.large = [
+            vehicle_model("van0", "truck", rng, bank),
+            vehicle_model("truck1", "truck", rng, bank),
+            vehicle_model("bus0", "bus", rng, bank),
+        ]
         self.people = [person_model(f"walk_{i}", bank) for i in range(max(conf.person_models, 1))]
         self.riders = [person_model(f"ride_{i}", bank, seated=0.9) for i in range(max(conf.person_models, 1))]
-        self.bikes = [two_wheeler_model("bike0", False, bank, rng), two_wheeler_model("bike1", False, bank, rng),
-                      two_wheeler_model("moto0", True, bank, rng)]
+        self.bikes = [
+            two_wheeler_model("bike0", False, bank, rng),
+            two_wheeler_model("bike1", False, bank, rng),
+            two_wheeler_model("moto0", True, bank, rng),
+        ]
 
 
 def _pose(p2: np.ndarray, yaw: float, z: float = 0.0, scale: float = 1.0) -> np.ndarray:
@@ -171,8 +217,16 @@ def _pose(p2: np.ndarray, yaw: float, z: float = 0.0, scale: float = 1.0) -> np.
 class Placer:
     """Places dynamic objects on the streets of a world, avoiding cameras, street furniture and each other."""
 
-    def __init__(self, world: World, conf: DynamicConfig, lib: ModelLibrary, rng: np.random.Generator,
-                 cameras: np.ndarray, forwards: np.ndarray, first_instance: int):
+    def __init__(
+        self,
+        world: World,
+        conf: DynamicConfig,
+        lib: ModelLibrary,
+        rng: np.random.Generator,
+        cameras: np.ndarray,
+        forwards: np.ndarray,
+        first_instance: int,
+    ):
         self.world, self.conf, self.lib, self.rng = world, conf, lib, rng
         self.cameras, self.forwards = cameras[:, :2], forwards[:, :2]
         self.occupied: list[tuple[np.ndarray, float]] = [(p, 0.5) for p in world.static_points]
@@ -185,7 +239,9 @@ class Placer:
             rel = self.cameras - p[None]
             c, s = np.cos(yaw), np.sin(yaw)
             local = np.stack([rel[:, 0] * c + rel[:, 1] * s, -rel[:, 0] * s + rel[:, 1] * c], 1)
-            gap = np.hypot(np.maximum(np.abs(local[:, 0]) - half_length, 0), np.maximum(np.abs(local[:, 1]) - half_width, 0))
+            gap = np.hypot(
+                np.maximum(np.abs(local[:, 0]) - half_length, 0), np.maximum(np.abs(local[:, 1]) - half_width, 0)
+            )
             if np.any(gap < self.conf.clearance):
                 return False
             ahead = -np.einsum("ij,ij->i", rel, self.forwards)
@@ -199,8 +255,11 @@ class Placer:
         if not self._free(p2, yaw, radius, model.width / 2 * scale):
             return False
         self.occupied.append((p2, radius))
-        self.objects.append(SceneObject(model.label, model.parts, _pose(p2, yaw, z, scale), self.next_instance,
-                                        model=model.key, kind=model.key))
+        self.objects.append(
+            SceneObject(
+                model.label, model.parts, _pose(p2, yaw, z, scale), self.next_instance, model=model.key, kind=model.key
+            )
+        )
         self.next_instance += 1
         return True
 
@@ -244,9 +303,16 @@ class Placer:
                 p = at(a, side * (R / 2 - 2.1))
                 if self._add(bike, p, yaw, 1.0):
                     seat = -0.2 if bike.label == "bicycle" else -0.25
-                    self.objects.append(SceneObject(rider.label, rider.parts,
-                                                    _pose(p + np.array([np.cos(yaw), np.sin(yaw)]) * seat, yaw, 0.0),
-                                                    self.next_instance, model=rider.key, kind=rider.key))
+                    self.objects.append(
+                        SceneObject(
+                            rider.label,
+                            rider.parts,
+                            _pose(p + np.array([np.cos(yaw), np.sin(yaw)]) * seat, yaw, 0.0),
+                            self.next_instance,
+                            model=rider.key,
+                            kind=rider.key,
+                        )
+                    )
                     self.next_instance += 1
             for side in (-1, 1):  # pedestrians on the sidewalks, some crossing at the zebras
                 for _ in range(self._count(self.conf.pedestrians, length)):

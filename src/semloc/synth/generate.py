@@ -99,9 +99,7 @@ def _check_config(out: Path, conf: SynthConfig, overwrite: bool) -> None:
     text = yaml.safe_dump(to_dict(conf), sort_keys=False)
     path = out / "config.yaml"
     if path.exists() and not overwrite and path.read_text() != text:
-        raise ConfigError(
-            f"{path} holds a different config; use another --output or --overwrite to regenerate"
-        )
+        raise ConfigError(f"{path} holds a different config; use another --output or --overwrite to regenerate")
     atomic_write_text(path, text)
 
 
@@ -110,7 +108,12 @@ def _sequence_seed(conf: SynthConfig, seq: SequenceConfig, what: str) -> np.rand
 
 
 def _render_sequence(
-    conf: SynthConfig, world: World, lib: ModelLibrary, renderer: SceneRenderer, seq: SequenceConfig, out: Path,
+    conf: SynthConfig,
+    world: World,
+    lib: ModelLibrary,
+    renderer: SceneRenderer,
+    seq: SequenceConfig,
+    out: Path,
     report: GenerationReport,
 ) -> None:
     from tqdm import tqdm
@@ -128,8 +131,15 @@ def _render_sequence(
         return
     centers = np.array([p.center for p in poses])
     forwards = np.array([p.R[2] for p in poses])
-    placer = Placer(world, conf.dynamic, lib, _sequence_seed(conf, seq, "dynamic"), centers, forwards,
-                    first_instance=len(world.objects) + 1)
+    placer = Placer(
+        world,
+        conf.dynamic,
+        lib,
+        _sequence_seed(conf, seq, "dynamic"),
+        centers,
+        forwards,
+        first_instance=len(world.objects) + 1,
+    )
     dynamic = placer.place()
     cond = conf.conditions[seq.condition]
     t0 = time.perf_counter()
@@ -151,10 +161,18 @@ def _render_sequence(
             atomic_write_bytes(out / "depth" / f"{stem}.png", _encode_png(mm.astype(np.uint16), level))
         _write_image(out / "images" / name, rgb, conf)
         meta = {
-            "name": name, "sequence": seq.name, "condition": seq.condition, "role": seq.role,
-            "camera": {"model": cam.model, "width": cam.width, "height": cam.height,
-                       "params": [round(float(v), 9) for v in cam.params]},
-            "qvec": [round(float(v), 12) for v in pose.qvec], "tvec": [round(float(v), 12) for v in pose.t],
+            "name": name,
+            "sequence": seq.name,
+            "condition": seq.condition,
+            "role": seq.role,
+            "camera": {
+                "model": cam.model,
+                "width": cam.width,
+                "height": cam.height,
+                "params": [round(float(v), 9) for v in cam.params],
+            },
+            "qvec": [round(float(v), 12) for v in pose.qvec],
+            "tvec": [round(float(v), 12) for v in pose.t],
             "stats": pixel_stats(frame.labels, frame.instances),
         }
         atomic_write_text(out / "meta" / f"{stem}.json", json.dumps(meta, indent=1) + "\n")
@@ -162,8 +180,9 @@ def _render_sequence(
     report.frames_rendered += len(todo)
     report.seconds_frames += dt
     report.per_sequence[seq.name] = dt / len(todo)
-    logger.info("sequence %s (%s, %s): %d frames, %.2f s/frame", seq.name, seq.condition, seq.path, len(todo),
-                dt / len(todo))
+    logger.info(
+        "sequence %s (%s, %s): %d frames, %.2f s/frame", seq.name, seq.condition, seq.path, len(todo), dt / len(todo)
+    )
 
 
 def read_meta(out: Path, conf: SynthConfig) -> list[dict]:
@@ -183,12 +202,16 @@ def write_index(out: Path, conf: SynthConfig) -> None:
     metas = read_meta(out, conf)
     fmt = lambda vals: " ".join(repr(float(v)) for v in vals)  # noqa: E731 (shortest exact float text)
     poses = [f"{m['name']} {fmt(m['qvec'])} {fmt(m['tvec'])}" for m in metas]
-    cams = [f"{m['name']} {m['camera']['model']} {m['camera']['width']} {m['camera']['height']} {fmt(m['camera']['params'])}"
-            for m in metas]
+    cams = [
+        f"{m['name']} {m['camera']['model']} {m['camera']['width']} {m['camera']['height']} {fmt(m['camera']['params'])}"
+        for m in metas
+    ]
     seqs = [f"{m['name']} {m['sequence']} {m['condition']} {m['role']}" for m in metas]
     header = "# name qw qx qy qz tx ty tz (world-to-camera, metres)\n"
     atomic_write_text(out / "poses.txt", header + "\n".join(poses) + "\n")
-    atomic_write_text(out / "cameras.txt", "# name MODEL width height params (COLMAP convention)\n" + "\n".join(cams) + "\n")
+    atomic_write_text(
+        out / "cameras.txt", "# name MODEL width height params (COLMAP convention)\n" + "\n".join(cams) + "\n"
+    )
     atomic_write_text(out / "sequences.txt", "# name sequence condition role\n" + "\n".join(seqs) + "\n")
     refs = [m["name"] for m in metas if m["role"] == "reference"]
     queries = [m for m in metas if m["role"] == "query"]
@@ -200,14 +223,21 @@ def write_index(out: Path, conf: SynthConfig) -> None:
     rows = ["name," + ",".join(cols)] + [m["name"] + "," + ",".join(str(m["stats"][c]) for c in cols) for m in metas]
     atomic_write_text(out / "stats.csv", "\n".join(rows) + "\n")
     info = {
-        "format": "semloc-synth", "version": FORMAT_VERSION, "name": conf.name, "seed": conf.seed,
-        "references": len(refs), "queries": len(queries),
+        "format": "semloc-synth",
+        "version": FORMAT_VERSION,
+        "name": conf.name,
+        "seed": conf.seed,
+        "references": len(refs),
+        "queries": len(queries),
         "conditions": sorted({m["condition"] for m in queries}),
-        "sequences": {s.name: {"role": s.role, "path": s.path, "condition": s.condition, "frames": s.frames}
-                      for s in conf.sequences},
+        "sequences": {
+            s.name: {"role": s.role, "path": s.path, "condition": s.condition, "frames": s.frames}
+            for s in conf.sequences
+        },
         "labels": "Cityscapes labelIds (uint8); license plates are part of their vehicle (car/truck/bus = 26/27/28)",
         "groups": {g: list(THESIS_GROUPS[g]) for g in GROUPS},
-        "depth_scale": DEPTH_SCALE, "depth": "uint16 PNG, millimetres along the optical axis, 0 = sky or beyond 65.535 m",
+        "depth_scale": DEPTH_SCALE,
+        "depth": "uint16 PNG, millimetres along the optical axis, 0 = sky or beyond 65.535 m",
         "instances": "uint16 PNG, one id per object within a sequence, 0 = none",
         "image_format": conf.output.image_format,
     }
@@ -236,7 +266,11 @@ def generate(conf: SynthConfig, output: str | Path, overwrite: bool = False) -> 
     finally:
         renderer.close()
     write_index(out, conf)
-    logger.info("dataset %s: %d frames rendered (%.2f s/frame), %d already present", out, report.frames_rendered,
-                report.seconds_per_frame, report.frames_skipped)
+    logger.info(
+        "dataset %s: %d frames rendered (%.2f s/frame), %d already present",
+        out,
+        report.frames_rendered,
+        report.seconds_per_frame,
+        report.frames_skipped,
+    )
     return report
-

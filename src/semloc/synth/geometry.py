@@ -22,7 +22,7 @@ class Part:
     seasons: tuple[str, ...] = ()  # seasons in which the part exists (empty = all)
     emissive: str = ""  # key of a night emission texture ("" = none)
 
-    def transformed(self, T: np.ndarray) -> "Part":
+    def transformed(self, T: np.ndarray) -> Part:
         R, t = T[:3, :3], T[:3, 3]
         return Part(
             (self.positions @ R.T + t).astype(np.float32),
@@ -76,9 +76,7 @@ def merge_parts(parts: list[Part]) -> list[Part]:
     return out
 
 
-def quad(
-    origin, u_vec, v_vec, texture: str, uv_scale=(1.0, 1.0), uv_offset=(0.0, 0.0), uv_rect=None, **kw
-) -> Part:
+def quad(origin, u_vec, v_vec, texture: str, uv_scale=(1.0, 1.0), uv_offset=(0.0, 0.0), uv_rect=None, **kw) -> Part:
     """A rectangle origin + a·u + b·v (a, b in [0, 1]); its normal is u × v (counter-clockwise front).
 
     UVs: ``uv_rect = (u0, v0, u1, v1)`` maps the rectangle onto that texture region; otherwise
@@ -97,13 +95,18 @@ def quad(
     uvs = np.array([[u0, v0], [u1, v0], [u1, v1], [u0, v1]])
     faces = np.array([[0, 1, 2], [0, 2, 3]])
     return Part(
-        pos.astype(np.float32), np.repeat(n[None], 4, 0).astype(np.float32), uvs.astype(np.float32),
-        faces.astype(np.uint32), texture, **kw,
+        pos.astype(np.float32),
+        np.repeat(n[None], 4, 0).astype(np.float32),
+        uvs.astype(np.float32),
+        faces.astype(np.uint32),
+        texture,
+        **kw,
     )
 
 
-def upright_quad(center_bottom, width: float, height: float, normal, texture: str, uv_rect=None,
-                 uv_scale=(1.0, 1.0), **kw) -> Part:
+def upright_quad(
+    center_bottom, width: float, height: float, normal, texture: str, uv_rect=None, uv_scale=(1.0, 1.0), **kw
+) -> Part:
     """A vertical rectangle centred (horizontally) on ``center_bottom`` whose front faces ``normal``.
 
     The texture reads left to right and bottom to top for a viewer in front of it (not mirrored).
@@ -156,8 +159,15 @@ def box(
 
 
 def cylinder(
-    center_bottom, radius: float, height: float, texture: str, segments: int = 10, uv_scale=(1.0, 2.0),
-    caps: bool = True, radius_top: float | None = None, **kw,
+    center_bottom,
+    radius: float,
+    height: float,
+    texture: str,
+    segments: int = 10,
+    uv_scale=(1.0, 2.0),
+    caps: bool = True,
+    radius_top: float | None = None,
+    **kw,
 ) -> list[Part]:
     """A vertical cylinder (or cone frustum with ``radius_top``) with smooth normals."""
     c = np.asarray(center_bottom, np.float64)
@@ -178,8 +188,16 @@ def cylinder(
     faces = []
     for i in range(segments):
         faces += [[i, i + 1, n + i + 1], [i, n + i + 1, n + i]]
-    parts = [Part(pos.astype(np.float32), nrm.astype(np.float32), uvs.astype(np.float32),
-                  np.array(faces, np.uint32), texture, **kw)]
+    parts = [
+        Part(
+            pos.astype(np.float32),
+            nrm.astype(np.float32),
+            uvs.astype(np.float32),
+            np.array(faces, np.uint32),
+            texture,
+            **kw,
+        )
+    ]
     if caps:
         for z, r, up in ((height, rt, 1.0), (0.0, radius, -1.0)):
             cp = c + np.array([0, 0, z])
@@ -188,13 +206,29 @@ def cylinder(
             f = [[0, 1 + i, 1 + (i + 1) % segments] for i in range(segments)]
             f = np.array(f if up > 0 else [[a, c_, b] for a, b, c_ in f], np.uint32)
             uv = (p[:, :2] - cp[:2]) / uv_scale[0] + 0.5
-            parts.append(Part(p.astype(np.float32), np.tile([0, 0, up], (len(p), 1)).astype(np.float32),
-                              uv.astype(np.float32), f, texture, **kw))
+            parts.append(
+                Part(
+                    p.astype(np.float32),
+                    np.tile([0, 0, up], (len(p), 1)).astype(np.float32),
+                    uv.astype(np.float32),
+                    f,
+                    texture,
+                    **kw,
+                )
+            )
     return parts
 
 
-def blob(center, radii, texture: str, rng: np.random.Generator, subdivisions: int = 2, roughness: float = 0.18,
-         uv_scale: float = 1.5, **kw) -> Part:
+def blob(
+    center,
+    radii,
+    texture: str,
+    rng: np.random.Generator,
+    subdivisions: int = 2,
+    roughness: float = 0.18,
+    uv_scale: float = 1.5,
+    **kw,
+) -> Part:
     """A noisy ellipsoid (tree crown, bush) with spherical UVs and flat-ish normals."""
     import trimesh
 
@@ -217,9 +251,12 @@ def blob(center, radii, texture: str, rng: np.random.Generator, subdivisions: in
     wrap = span > np.pi * r / uv_scale
     uvs[wrap, :, 0] = np.where(uvs[wrap, :, 0] < 0, uvs[wrap, :, 0] + 2 * np.pi * r / uv_scale, uvs[wrap, :, 0])
     return Part(
-        tri.reshape(-1, 3).astype(np.float32), np.repeat(n, 3, 0).astype(np.float32),
-        uvs.reshape(-1, 2).astype(np.float32), np.arange(len(faces) * 3, dtype=np.uint32).reshape(-1, 3),
-        texture, **kw,
+        tri.reshape(-1, 3).astype(np.float32),
+        np.repeat(n, 3, 0).astype(np.float32),
+        uvs.reshape(-1, 2).astype(np.float32),
+        np.arange(len(faces) * 3, dtype=np.uint32).reshape(-1, 3),
+        texture,
+        **kw,
     )
 
 

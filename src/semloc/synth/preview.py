@@ -41,7 +41,9 @@ def contact_sheet(root: str | Path, output: str | Path | None = None, per_condit
 
     root = Path(root)
     ds = load_synth_dataset(root)
-    by_cond: dict[str, list] = {"reference (" + (ds.references[0].condition if ds.references else "") + ")": ds.references}
+    by_cond: dict[str, list] = {
+        "reference (" + (ds.references[0].condition if ds.references else "") + ")": ds.references
+    }
     for q in ds.queries:
         by_cond.setdefault(q.condition, []).append(q)
     rows = []

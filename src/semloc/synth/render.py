@@ -189,15 +189,33 @@ class SceneRenderer:
                 base_tex, base_colour = self._texture(bank, part.texture, cond.season), [1.0, 1.0, 1.0, 1.0]
             strength = float(np.sqrt(factor))  # pyrender applies the emissive factor twice
             mat = pr.MetallicRoughnessMaterial(
-                baseColorFactor=base_colour, baseColorTexture=base_tex, metallicFactor=0.0, roughnessFactor=0.9,
-                emissiveTexture=emissive_tex, emissiveFactor=[strength] * 3 if emissive_tex is not None else None,
+                baseColorFactor=base_colour,
+                baseColorTexture=base_tex,
+                metallicFactor=0.0,
+                roughnessFactor=0.9,
+                emissiveTexture=emissive_tex,
+                emissiveFactor=[strength] * 3 if emissive_tex is not None else None,
             )
-            prims.append(pr.Primitive(positions=part.positions, normals=part.normals, texcoord_0=part.uvs,
-                                      indices=part.faces, material=mat))
+            prims.append(
+                pr.Primitive(
+                    positions=part.positions,
+                    normals=part.normals,
+                    texcoord_0=part.uvs,
+                    indices=part.faces,
+                    material=mat,
+                )
+            )
         return pr.Mesh(primitives=prims) if prims else None
 
-    def build(self, objects: list[SceneObject], bank: tx.TextureBank, cond: ConditionConfig, cond_name: str,
-              seed: int, lamps: list[np.ndarray]) -> None:
+    def build(
+        self,
+        objects: list[SceneObject],
+        bank: tx.TextureBank,
+        cond: ConditionConfig,
+        cond_name: str,
+        seed: int,
+        lamps: list[np.ndarray],
+    ) -> None:
         """A new scene with ``objects`` under condition ``cond``.
 
         Objects without a ``model`` (the static city) are merged per class into one node each (few draw
@@ -206,8 +224,9 @@ class SceneRenderer:
         scene still uses).
         """
         pr = self.pyrender
-        scene = _deterministic_scene_class(pr)(bg_color=[0.0, 0.0, 0.0, 1.0],
-                                               ambient_light=np.asarray(cond.ambient, np.float64))
+        scene = _deterministic_scene_class(pr)(
+            bg_color=[0.0, 0.0, 0.0, 1.0], ambient_light=np.asarray(cond.ambient, np.float64)
+        )
         self.seg_map = {}
         static: dict[str, list] = {}
         for obj in objects:
@@ -237,8 +256,11 @@ class SceneRenderer:
         if cond.sun_intensity > 0:
             T = np.eye(4)
             T[:3, :3] = look_rotation(sun_direction(cond))  # the light shines along its -z axis
-            scene.add(pr.DirectionalLight(color=np.asarray(cond.sun_color), intensity=cond.sun_intensity), pose=T,
-                      name="light_sun")
+            scene.add(
+                pr.DirectionalLight(color=np.asarray(cond.sun_color), intensity=cond.sun_intensity),
+                pose=T,
+                name="light_sun",
+            )
         self.light_nodes = []
         self.lamps = np.asarray(lamps, np.float64).reshape(-1, 3)
         if cond.street_lights and len(self.lamps):
@@ -325,8 +347,15 @@ def postprocess(frame: Frame, cond: ConditionConfig, rng: np.random.Generator) -
             kernel = np.zeros((k, k), np.float32)
             c = k // 2
             dx, dy = np.cos(angle) * length / 2, np.sin(angle) * length / 2
-            cv2.line(kernel, (int(round(c - dx * 4)), int(round(c - dy * 4))), (int(round(c + dx * 4)), int(round(c + dy * 4))),
-                     1.0, 1, cv2.LINE_AA, shift=2)
+            cv2.line(
+                kernel,
+                (int(round(c - dx * 4)), int(round(c - dy * 4))),
+                (int(round(c + dx * 4)), int(round(c + dy * 4))),
+                1.0,
+                1,
+                cv2.LINE_AA,
+                shift=2,
+            )
             kernel /= max(float(kernel.sum()), 1e-6)
             img = cv2.filter2D(img, -1, kernel, borderType=cv2.BORDER_REFLECT)
     if cond.noise > 0:

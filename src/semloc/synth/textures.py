@@ -9,25 +9,69 @@ from __future__ import annotations
 
 import functools
 import zlib
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Callable
 
 import cv2
 import numpy as np
 
 #: scikit-image photos used as posters, shop-window displays and bus adverts (all ship with the package)
 PHOTO_NAMES = (
-    "astronaut", "coffee", "chelsea", "rocket", "hubble_deep_field", "immunohistochemistry",
-    "colorwheel", "camera", "coins", "moon", "clock", "page", "text", "brick", "stereo_motorcycle", "retina",
+    "astronaut",
+    "coffee",
+    "chelsea",
+    "rocket",
+    "hubble_deep_field",
+    "immunohistochemistry",
+    "colorwheel",
+    "camera",
+    "coins",
+    "moon",
+    "clock",
+    "page",
+    "text",
+    "brick",
+    "stereo_motorcycle",
+    "retina",
 )
 SHOP_WORDS = (
-    "CAFE", "BAKERY", "APOTHEKE", "BOOKS", "PIZZA", "HOTEL", "BANK", "SHOES", "MARKET", "KEBAB", "FLOWERS",
-    "OPTIK", "BAR", "DELI", "SALON", "SUSHI", "KIOSK", "TABAK", "BIKES", "PHOTO", "MODE", "GELATO", "BISTRO",
+    "CAFE",
+    "BAKERY",
+    "APOTHEKE",
+    "BOOKS",
+    "PIZZA",
+    "HOTEL",
+    "BANK",
+    "SHOES",
+    "MARKET",
+    "KEBAB",
+    "FLOWERS",
+    "OPTIK",
+    "BAR",
+    "DELI",
+    "SALON",
+    "SUSHI",
+    "KIOSK",
+    "TABAK",
+    "BIKES",
+    "PHOTO",
+    "MODE",
+    "GELATO",
+    "BISTRO",
 )
 WALL_COLOURS = (
-    (0.86, 0.80, 0.68), (0.78, 0.66, 0.50), (0.70, 0.70, 0.68), (0.62, 0.36, 0.28), (0.92, 0.90, 0.85),
-    (0.74, 0.80, 0.78), (0.85, 0.72, 0.62), (0.55, 0.52, 0.50), (0.80, 0.75, 0.55), (0.66, 0.58, 0.66),
-    (0.50, 0.42, 0.36), (0.88, 0.84, 0.76),
+    (0.86, 0.80, 0.68),
+    (0.78, 0.66, 0.50),
+    (0.70, 0.70, 0.68),
+    (0.62, 0.36, 0.28),
+    (0.92, 0.90, 0.85),
+    (0.74, 0.80, 0.78),
+    (0.85, 0.72, 0.62),
+    (0.55, 0.52, 0.50),
+    (0.80, 0.75, 0.55),
+    (0.66, 0.58, 0.66),
+    (0.50, 0.42, 0.36),
+    (0.88, 0.84, 0.76),
 )
 
 
@@ -72,7 +116,7 @@ def colour_field(base, h: int, w: int, variation: np.ndarray, amount: float) -> 
     return base[None, None, :] * (1.0 + amount * (variation[..., None] - 0.5) * 2.0)
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def photo(name: str) -> np.ndarray:
     """A bundled scikit-image photo as float32 RGB in [0, 1], at most 512 px wide (cached; do not modify)."""
     from skimage import data
@@ -196,7 +240,12 @@ def _window(rng: np.random.Generator, ww: int, wh: int, frame_col, mullions: int
 
 
 def facade(
-    rng: np.random.Generator, width_m: float, height_m: float, floors: int, floor_h: float, density: float,
+    rng: np.random.Generator,
+    width_m: float,
+    height_m: float,
+    floors: int,
+    floor_h: float,
+    density: float,
 ) -> tuple[np.ndarray, np.ndarray, FacadeLayout]:
     """A street facade: wall, window grid, ground floor with shops, signs and posters, door.
 
@@ -270,9 +319,12 @@ def _ground_floor(rng, img, win_ids, layout, width_m, floor_h, density, wid, row
         word = str(rng.choice(SHOP_WORDS))
         if rng.random() < 0.4:
             word += f" {int(rng.integers(1, 99))}"
-        sign = text_block(word, max(col_of(x1) - col_of(x0), 8), max(row_of(z_sign) - row_of(z_sign + sign_h), 6),
-                          text_col, sign_col)
-        img[row_of(z_sign + sign_h) : row_of(z_sign + sign_h) + sign.shape[0], col_of(x0) : col_of(x0) + sign.shape[1]] = sign
+        sign = text_block(
+            word, max(col_of(x1) - col_of(x0), 8), max(row_of(z_sign) - row_of(z_sign + sign_h), 6), text_col, sign_col
+        )
+        img[
+            row_of(z_sign + sign_h) : row_of(z_sign + sign_h) + sign.shape[0], col_of(x0) : col_of(x0) + sign.shape[1]
+        ] = sign
         # display windows with posters behind the glass
         n = max(int((width_m - 1.0) / rng.uniform(2.5, 4.5)), 1)
         bay = (width_m - 0.6) / n
@@ -354,7 +406,9 @@ def asphalt(rng: np.random.Generator, h: int, w: int, density: float) -> np.ndar
     return img
 
 
-def road(rng: np.random.Generator, length_m: float, width_m: float, density: float, crossings: bool = True) -> np.ndarray:
+def road(
+    rng: np.random.Generator, length_m: float, width_m: float, density: float, crossings: bool = True
+) -> np.ndarray:
     """A road segment: u (columns) along the road, v (rows) across; markings, zebra crossings at both ends."""
     w, h = max(int(length_m * density), 8), max(int(width_m * density), 8)
     img = asphalt(rng, h, w, density)
@@ -384,9 +438,18 @@ def road(rng: np.random.Generator, length_m: float, width_m: float, density: flo
     if rng.random() < 0.5:  # a turn arrow
         c = int(rng.uniform(0.3, 0.7) * w)
         r = int(h * 0.25)
-        pts = np.array([[c, r - lw * 3], [c + int(2.5 * density), r - lw * 3], [c + int(2.5 * density), r - lw * 8],
-                        [c + int(3.5 * density), r], [c + int(2.5 * density), r + lw * 8],
-                        [c + int(2.5 * density), r + lw * 3], [c, r + lw * 3]], np.int32)
+        pts = np.array(
+            [
+                [c, r - lw * 3],
+                [c + int(2.5 * density), r - lw * 3],
+                [c + int(2.5 * density), r - lw * 8],
+                [c + int(3.5 * density), r],
+                [c + int(2.5 * density), r + lw * 8],
+                [c + int(2.5 * density), r + lw * 3],
+                [c, r + lw * 3],
+            ],
+            np.int32,
+        )
         cv2.fillPoly(img, [pts], tuple(float(x) for x in paint * 0.9))
     return to_uint8(img)
 
@@ -407,7 +470,9 @@ def sidewalk(rng: np.random.Generator, length_m: float, width_m: float, density:
     img += grain(rng, h, w, 0.03)[..., None]
     for _ in range(int(length_m / 3)):  # stains, gum, drains
         x, y = int(rng.integers(0, w)), int(rng.integers(0, h))
-        cv2.circle(img, (x, y), int(rng.uniform(0.05, 0.4) * density), tuple(float(v) for v in base * 0.6), -1, cv2.LINE_AA)
+        cv2.circle(
+            img, (x, y), int(rng.uniform(0.05, 0.4) * density), tuple(float(v) for v in base * 0.6), -1, cv2.LINE_AA
+        )
     img[-max(int(0.25 * density), 2) :] = base * 0.75  # curb stones along the road edge (last rows)
     return to_uint8(img)
 
@@ -427,9 +492,17 @@ def _leaves(rng: np.random.Generator, img: np.ndarray, n: int, radius: tuple[int
     h, w = img.shape[:2]
     for _ in range(n):
         c = cols[int(rng.integers(len(cols)))]
-        cv2.ellipse(img, (int(rng.integers(0, w)), int(rng.integers(0, h))),
-                    (int(rng.integers(*radius)), int(rng.integers(1, radius[0] + 1))), float(rng.uniform(0, 180)),
-                    0, 360, c, -1, cv2.LINE_AA)
+        cv2.ellipse(
+            img,
+            (int(rng.integers(0, w)), int(rng.integers(0, h))),
+            (int(rng.integers(*radius)), int(rng.integers(1, radius[0] + 1))),
+            float(rng.uniform(0, 180)),
+            0,
+            360,
+            c,
+            -1,
+            cv2.LINE_AA,
+        )
 
 
 def foliage(rng: np.random.Generator, size: int, season: str = "summer", dark: float = 1.0) -> np.ndarray:
@@ -444,9 +517,17 @@ def foliage(rng: np.random.Generator, size: int, season: str = "summer", dark: f
     for _ in range(size * size // 20):
         c = palette[int(rng.integers(len(palette)))]
         shade = rng.uniform(0.6, 1.2) * dark
-        cv2.ellipse(img, (int(rng.integers(0, size)), int(rng.integers(0, size))),
-                    (int(rng.integers(2, 6)), int(rng.integers(1, 4))), float(rng.uniform(0, 180)), 0, 360,
-                    tuple(float(v * shade) for v in c), -1, cv2.LINE_AA)
+        cv2.ellipse(
+            img,
+            (int(rng.integers(0, size)), int(rng.integers(0, size))),
+            (int(rng.integers(2, 6)), int(rng.integers(1, 4))),
+            float(rng.uniform(0, 180)),
+            0,
+            360,
+            tuple(float(v * shade) for v in c),
+            -1,
+            cv2.LINE_AA,
+        )
     return to_uint8(img)
 
 
@@ -490,13 +571,17 @@ def roof(rng: np.random.Generator, size: int = 128) -> np.ndarray:
 def sky(rng: np.random.Generator, top, horizon, clouds: float, night: bool, w: int = 2048, h: int = 512) -> np.ndarray:
     """Sky dome texture: columns = azimuth (0..360°), rows = elevation from the zenith (row 0) to below the horizon."""
     t = np.linspace(0.0, 1.0, h, dtype=np.float32)[:, None, None] ** 0.6
-    img = np.asarray(top, np.float32)[None, None] / 255 * (1 - t) + np.asarray(horizon, np.float32)[None, None] / 255 * t
+    img = (
+        np.asarray(top, np.float32)[None, None] / 255 * (1 - t) + np.asarray(horizon, np.float32)[None, None] / 255 * t
+    )
     img = np.repeat(img, w, axis=1)
     if clouds > 0:
         c = fbm(rng, h, w, cell=h / 3, octaves=6)
         # hide the azimuth seam: cross-fade the last columns into the first ones
         edge = w // 16
-        c[:, -edge:] = c[:, -edge:] * np.linspace(1, 0, edge)[None] + c[:, :edge][:, ::-1] * np.linspace(0, 1, edge)[None]
+        c[:, -edge:] = (
+            c[:, -edge:] * np.linspace(1, 0, edge)[None] + c[:, :edge][:, ::-1] * np.linspace(0, 1, edge)[None]
+        )
         cover = np.clip((c - (1.0 - clouds)) / 0.25, 0, 1) * np.clip(1.2 - t[..., 0] * 0.5, 0, 1)
         cloud_col = np.full(3, 0.95 if not night else 0.12, np.float32) * (0.8 + 0.25 * c[..., None])
         img = img * (1 - cover[..., None]) + cloud_col * cover[..., None]
@@ -521,11 +606,19 @@ def traffic_sign(rng: np.random.Generator, kind: str, size: int = 128) -> np.nda
         put_text(img, num, (c - tw // 2, c + th // 2), size / 60, (0.05, 0.05, 0.05), max(size // 20, 1))
     elif kind == "arrow":
         img[:] = (0.1, 0.3, 0.75)
-        cv2.arrowedLine(img, (int(size * 0.2), c), (int(size * 0.8), c), (0.97, 0.97, 0.97), max(size // 10, 2),
-                        cv2.LINE_AA, tipLength=0.4)
+        cv2.arrowedLine(
+            img,
+            (int(size * 0.2), c),
+            (int(size * 0.8), c),
+            (0.97, 0.97, 0.97),
+            max(size // 10, 2),
+            cv2.LINE_AA,
+            tipLength=0.4,
+        )
     elif kind == "stop":
-        pts = np.array([[c + (c - 2) * np.cos(a), c + (c - 2) * np.sin(a)] for a in np.arange(8) * np.pi / 4 + np.pi / 8],
-                       np.int32)
+        pts = np.array(
+            [[c + (c - 2) * np.cos(a), c + (c - 2) * np.sin(a)] for a in np.arange(8) * np.pi / 4 + np.pi / 8], np.int32
+        )
         cv2.fillPoly(img, [pts], (0.85, 0.05, 0.05), cv2.LINE_AA)
         put_text(img, "STOP", (int(size * 0.13), int(size * 0.6)), size / 90, (0.97, 0.97, 0.97), max(size // 25, 1))
     else:  # warning triangle
@@ -544,8 +637,14 @@ def traffic_light(size: int = 64) -> tuple[np.ndarray, np.ndarray]:
     cols = [(0.9, 0.1, 0.05), (0.9, 0.7, 0.1), (0.1, 0.85, 0.3)]
     for i, col in enumerate(cols):
         lit = i == 0
-        cv2.circle(img, (size // 2, size // 2 + i * size), int(size * 0.36), tuple(v * (1.0 if lit else 0.3) for v in col),
-                   -1, cv2.LINE_AA)
+        cv2.circle(
+            img,
+            (size // 2, size // 2 + i * size),
+            int(size * 0.36),
+            tuple(v * (1.0 if lit else 0.3) for v in col),
+            -1,
+            cv2.LINE_AA,
+        )
         if lit:
             cv2.circle(emit, (size // 2, size // 2 + i * size), int(size * 0.36), col, -1, cv2.LINE_AA)
     return to_uint8(img), to_uint8(emit)
@@ -561,8 +660,21 @@ def vehicle_atlas(rng: np.random.Generator, kind: str, size: int = 512) -> tuple
     """
     img = np.zeros((size, size, 3), np.float32)
     emit = np.zeros_like(img)
-    paint = np.array(rng.choice([[0.75, 0.05, 0.05], [0.1, 0.2, 0.55], [0.85, 0.85, 0.85], [0.1, 0.1, 0.1],
-                                 [0.55, 0.55, 0.58], [0.95, 0.8, 0.1], [0.15, 0.4, 0.2], [0.9, 0.5, 0.1]]), np.float32)
+    paint = np.array(
+        rng.choice(
+            [
+                [0.75, 0.05, 0.05],
+                [0.1, 0.2, 0.55],
+                [0.85, 0.85, 0.85],
+                [0.1, 0.1, 0.1],
+                [0.55, 0.55, 0.58],
+                [0.95, 0.8, 0.1],
+                [0.15, 0.4, 0.2],
+                [0.9, 0.5, 0.1],
+            ]
+        ),
+        np.float32,
+    )
     if kind == "bus":
         paint = np.array(rng.choice([[0.9, 0.75, 0.1], [0.2, 0.35, 0.7], [0.85, 0.15, 0.1]]), np.float32)
     s2 = size // 2
@@ -570,7 +682,9 @@ def vehicle_atlas(rng: np.random.Generator, kind: str, size: int = 512) -> tuple
     # side region (rows 0..s2): lower body + window band above
     side = body.copy()
     win_top, win_bot = int(s2 * 0.08), int(s2 * (0.45 if kind != "bus" else 0.5))
-    side[win_top:win_bot] = np.array([0.12, 0.15, 0.2]) * (0.8 + 0.4 * np.linspace(1, 0, win_bot - win_top)[:, None, None])
+    side[win_top:win_bot] = np.array([0.12, 0.15, 0.2]) * (
+        0.8 + 0.4 * np.linspace(1, 0, win_bot - win_top)[:, None, None]
+    )
     pillars = 3 if kind == "car" else (8 if kind == "bus" else 2)
     for i in range(1, pillars):
         c = int(size * i / pillars)
@@ -588,7 +702,8 @@ def vehicle_atlas(rng: np.random.Generator, kind: str, size: int = 512) -> tuple
     if kind == "truck":
         word = str(rng.choice(SHOP_WORDS))
         side[int(s2 * 0.1) : int(s2 * 0.3), int(size * 0.05) : int(size * 0.95)] = text_block(
-            word, int(size * 0.95) - int(size * 0.05), int(s2 * 0.3) - int(s2 * 0.1), (0.05, 0.05, 0.05), paint * 1.1)
+            word, int(size * 0.95) - int(size * 0.05), int(s2 * 0.3) - int(s2 * 0.1), (0.05, 0.05, 0.05), paint * 1.1
+        )
     img[:s2] = side
     # front (rows s2..3/4, cols 0..s2) and back (cols s2..size)
     q = size // 4
@@ -600,8 +715,14 @@ def vehicle_atlas(rng: np.random.Generator, kind: str, size: int = 512) -> tuple
         emit[s2 + int(q * 0.3) : s2 + int(q * 0.48), x0 : x0 + int(s2 * 0.18)] = (1.0, 0.95, 0.8)
         back[int(q * 0.3) : int(q * 0.48), x0 : x0 + int(s2 * 0.18)] = (0.8, 0.05, 0.05)
         emit[s2 + int(q * 0.3) : s2 + int(q * 0.48), s2 + x0 : s2 + x0 + int(s2 * 0.18)] = (0.9, 0.05, 0.02)
-    plate = text_block(f"{chr(65 + int(rng.integers(26)))}{chr(65 + int(rng.integers(26)))} {int(rng.integers(100, 9999))}",
-                       int(s2 * 0.36), int(q * 0.16), (0.05, 0.05, 0.05), (0.95, 0.95, 0.92), thickness=2)
+    plate = text_block(
+        f"{chr(65 + int(rng.integers(26)))}{chr(65 + int(rng.integers(26)))} {int(rng.integers(100, 9999))}",
+        int(s2 * 0.36),
+        int(q * 0.16),
+        (0.05, 0.05, 0.05),
+        (0.95, 0.95, 0.92),
+        thickness=2,
+    )
     for reg in (front, back):
         reg[int(q * 0.74) : int(q * 0.74) + plate.shape[0], int(s2 * 0.32) : int(s2 * 0.32) + plate.shape[1]] = plate
     back[int(q * 0.05) : int(q * 0.28), int(s2 * 0.1) : int(s2 * 0.9)] = 0.12  # rear window
@@ -615,8 +736,14 @@ def vehicle_atlas(rng: np.random.Generator, kind: str, size: int = 512) -> tuple
     cv2.circle(tyre, (q // 2, q // 2), int(q * 0.3), (0.55, 0.55, 0.57), -1, cv2.LINE_AA)
     for a in range(5):
         ang = a * 2 * np.pi / 5
-        cv2.line(tyre, (q // 2, q // 2), (int(q / 2 + q * 0.28 * np.cos(ang)), int(q / 2 + q * 0.28 * np.sin(ang))),
-                 (0.25, 0.25, 0.25), 3, cv2.LINE_AA)
+        cv2.line(
+            tyre,
+            (q // 2, q // 2),
+            (int(q / 2 + q * 0.28 * np.cos(ang)), int(q / 2 + q * 0.28 * np.sin(ang))),
+            (0.25, 0.25, 0.25),
+            3,
+            cv2.LINE_AA,
+        )
     img += grain(rng, size, size, 0.015)[..., None]
     return to_uint8(img), to_uint8(emit)
 
@@ -676,8 +803,9 @@ PERSON_REGIONS = {"shirt": (0.0, 0.0, 1.0, 0.5), "trousers": (0.0, 0.5, 1.0, 0.7
 # -- seasonal variants ----------------------------------------------------------------------------
 
 
-def snow_cover(rng: np.random.Generator, img: np.ndarray, coverage: float, cell: float = 24.0,
-               row_weight: np.ndarray | None = None) -> np.ndarray:
+def snow_cover(
+    rng: np.random.Generator, img: np.ndarray, coverage: float, cell: float = 24.0, row_weight: np.ndarray | None = None
+) -> np.ndarray:
     """Blend snow over a texture where a noise field exceeds ``1 - coverage``.
 
     ``row_weight`` (one value in [-1, 1] per image row) biases the cover, e.g. snow banks along the road

@@ -112,8 +112,14 @@ class _Builder:
         b.add("stone_wall", tx.concrete(r("stone_wall"), 128, colour=(0.55, 0.5, 0.45), joints=0.2))
         b.add("planks", tx.planks(r("planks")))
         b.add("curb", tx.concrete(r("curb"), 64, colour=(0.55, 0.55, 0.55), joints=0.5))
-        b.add("asphalt", tx.to_uint8(tx.asphalt(r("asphalt"), int(self.R * self.d * 0.5), int(self.R * self.d * 0.5), self.d * 0.5)))
-        b.add_seasonal("roof", lambda s: tx.snow_cover(r(("roof", s)), tx.roof(r("roof")), 0.95) if s == "winter" else tx.roof(r("roof")))
+        b.add(
+            "asphalt",
+            tx.to_uint8(tx.asphalt(r("asphalt"), int(self.R * self.d * 0.5), int(self.R * self.d * 0.5), self.d * 0.5)),
+        )
+        b.add_seasonal(
+            "roof",
+            lambda s: tx.snow_cover(r(("roof", s)), tx.roof(r("roof")), 0.95) if s == "winter" else tx.roof(r("roof")),
+        )
         b.add("lamp_head", tx.metal(r("lamp_head"), 32, colour=(0.9, 0.88, 0.8)))
         light, emit = tx.traffic_light()
         b.add("traffic_light", light)
@@ -136,8 +142,10 @@ class _Builder:
                 if road:
                     across = np.linspace(0.0, self.R, img.shape[0])
                     edge = np.exp(-np.minimum(across, self.R - across) / 1.0)
-                    tracks = sum(np.exp(-((across - c) / 0.35) ** 2) for c in
-                                 (self.R * 0.3, self.R * 0.42, self.R * 0.58, self.R * 0.7))
+                    tracks = sum(
+                        np.exp(-(((across - c) / 0.35) ** 2))
+                        for c in (self.R * 0.3, self.R * 0.42, self.R * 0.58, self.R * 0.7)
+                    )
                     weight = np.clip(1.6 * edge - 0.9 * tracks, -1, 1)
                 return tx.snow_cover(bank.rng((key, season)), img, snow, cell=self.d * 1.2, row_weight=weight)
             if season == "autumn" and leaves > 0:
@@ -158,8 +166,9 @@ class _Builder:
                     segs.append(StreetSegment(axis, float(c), float(a0 + R / 2), float(a1 - R / 2)))
         for k, s in enumerate(segs):
             length = s.hi - s.lo
-            key = self._seasonal_ground(f"road{k}", tx.road(self.bank.rng(("road", k)), length, R, self.d * 0.8),
-                                        0.4, 0.08, road=True)
+            key = self._seasonal_ground(
+                f"road{k}", tx.road(self.bank.rng(("road", k)), length, R, self.d * 0.8), 0.4, 0.08, road=True
+            )
             if s.axis == 0:
                 part = quad((s.lo, s.coord - R / 2, 0), (length, 0, 0), (0, R, 0), key, uv_rect=(0, 0, 1, 1))
             else:
@@ -168,8 +177,11 @@ class _Builder:
         key = self._seasonal_ground("asphalt_plain", self.bank.get("asphalt"), 0.3, 0.0, road=True)
         for x in xs:
             for y in ys:
-                self.add("road", [quad((x - R / 2, y - R / 2, 0), (R, 0, 0), (0, R, 0), key, uv_scale=(R / 2, R / 2))],
-                         "intersection")
+                self.add(
+                    "road",
+                    [quad((x - R / 2, y - R / 2, 0), (R, 0, 0), (0, R, 0), key, uv_scale=(R / 2, R / 2))],
+                    "intersection",
+                )
         # sidewalk strips: along both sides of every segment, plus the corners around the intersections
         for k, s in enumerate(segs):
             for side in (-1, 1):
@@ -188,12 +200,18 @@ class _Builder:
         for i in range(len(xs) - 1):
             for j in range(len(ys) - 1):
                 x0, y0 = xs[i] + self.S / 2, ys[j] + self.S / 2
-                self.add("terrain", [quad((x0, y0, SIDEWALK_HEIGHT - 0.01), (bx, 0, 0), (0, by, 0), "grass",
-                                          uv_scale=(4, 4))], "courtyard")
+                self.add(
+                    "terrain",
+                    [quad((x0, y0, SIDEWALK_HEIGHT - 0.01), (bx, 0, 0), (0, by, 0), "grass", uv_scale=(4, 4))],
+                    "courtyard",
+                )
         c = self.center
         half = SKY_RADIUS * 1.05
-        self.add("terrain", [quad((c[0] - half, c[1] - half, TERRAIN_Z), (2 * half, 0, 0), (0, 2 * half, 0), "grass",
-                                  uv_scale=(4, 4))], "park")
+        self.add(
+            "terrain",
+            [quad((c[0] - half, c[1] - half, TERRAIN_Z), (2 * half, 0, 0), (0, 2 * half, 0), "grass", uv_scale=(4, 4))],
+            "park",
+        )
         return segs
 
     @property
@@ -273,8 +291,15 @@ class _Builder:
         textures[front] = fkey
         textures["+z"] = "roof"
         rects = {f: (0, 0, 1, 1) for f in ("-y", "+x", "+y", "-x")}
-        parts = box(lo, hi, textures, uv_rects=rects, uv_scale={"+z": (4.0, 4.0)},
-                    faces=("-y", "+x", "+y", "-x", "+z"), emissive="")
+        parts = box(
+            lo,
+            hi,
+            textures,
+            uv_rects=rects,
+            uv_scale={"+z": (4.0, 4.0)},
+            faces=("-y", "+x", "+y", "-x", "+z"),
+            emissive="",
+        )
         for p in parts:
             if p.texture == fkey:
                 p.emissive = f"facade_{key}#win"
@@ -309,7 +334,11 @@ class _Builder:
         choice = self.rng.choice(["wall", "fence", "hedge"])
         p0 = np.append(corner, 0.0) - np.append(n, 0) * 0.1
         thick = {"wall": 0.3, "fence": 0.08, "hedge": 0.8}[choice]
-        h = {"wall": self.rng.uniform(1.2, 2.2), "fence": self.rng.uniform(1.4, 1.9), "hedge": self.rng.uniform(1.1, 1.8)}[choice]
+        h = {
+            "wall": self.rng.uniform(1.2, 2.2),
+            "fence": self.rng.uniform(1.4, 1.9),
+            "hedge": self.rng.uniform(1.1, 1.8),
+        }[choice]
         p1 = p0 + np.append(r, 0) * width - np.append(n, 0) * thick
         lo, hi = np.minimum(p0, p1), np.maximum(p0, p1)
         hi[2] = h
@@ -327,6 +356,7 @@ class _Builder:
         R = self.R
         for s in segs:
             for side in (-1, 1):
+
                 def along(a: float, off: float, s=s, side=side) -> np.ndarray:
                     """Point on this sidewalk: ``a`` along the street, ``off`` metres from the curb."""
                     c = s.coord + side * (R / 2 + off)
@@ -385,8 +415,16 @@ class _Builder:
         self.add("pole", cylinder(base, 0.07, 3.2, "metal", segments=8), "light_pole")
         c = base + np.array([0, 0, 3.2])
         lo, hi = c - np.array([0.16, 0.16, 0.0]), c + np.array([0.16, 0.16, 0.95])
-        faces = {"-x": "traffic_light", "+x": "traffic_light", "-y": "traffic_light", "+y": "traffic_light", "+z": "metal"}
-        parts = box(lo, hi, faces, uv_rects={f: (0, 0, 1, 1) for f in ("-x", "+x", "-y", "+y")}, emissive="traffic_light#emit")
+        faces = {
+            "-x": "traffic_light",
+            "+x": "traffic_light",
+            "-y": "traffic_light",
+            "+y": "traffic_light",
+            "+z": "metal",
+        }
+        parts = box(
+            lo, hi, faces, uv_rects={f: (0, 0, 1, 1) for f in ("-x", "+x", "-y", "+y")}, emissive="traffic_light#emit"
+        )
         self.add("traffic light", parts, "traffic_light")
         self.static_points.append(p2)
 
@@ -403,8 +441,9 @@ class _Builder:
             parts.append(blob(centre + off, r * 0.7, "foliage", rng, seasons=("summer", "autumn")))
         for k in range(int(rng.integers(5, 9))):  # bare branches (winter)
             length = rng.uniform(1.2, 2.4) * scale
-            branch = cylinder((0, 0, 0), 0.06 * scale, length, "bark", segments=5, radius_top=0.02, caps=False,
-                              seasons=("winter",))
+            branch = cylinder(
+                (0, 0, 0), 0.06 * scale, length, "bark", segments=5, radius_top=0.02, caps=False, seasons=("winter",)
+            )
             tilt, yaw = rng.uniform(0.4, 1.0), k * 2 * np.pi / 7 + rng.uniform(-0.3, 0.3)
             ct, st, cy_, sy = np.cos(tilt), np.sin(tilt), np.cos(yaw), np.sin(yaw)
             Ry = np.array([[ct, 0, st], [0, 1, 0], [-st, 0, ct]])
@@ -443,17 +482,26 @@ class _Builder:
                 hi = np.append(p + size / 2, rng.uniform(0.9, 1.6))
                 self.add("vegetation", box(lo, hi, "hedge", uv_scale=1.5), "hedge")
         # backdrop buildings facing the city
-        for k, (o, r, n, length) in enumerate((
-            ((x1 + 45, y0 - 40), (-1, 0), (0, 1), x1 - x0 + 90),
-            ((x0 - 45, y1 + 40), (1, 0), (0, -1), x1 - x0 + 90),
-            ((x0 - 45, y0 - 40), (0, 1), (1, 0), y1 - y0 + 80),
-            ((x1 + 45, y1 + 40), (0, -1), (-1, 0), y1 - y0 + 80),
-        )):
+        for k, (o, r, n, length) in enumerate(
+            (
+                ((x1 + 45, y0 - 40), (-1, 0), (0, 1), x1 - x0 + 90),
+                ((x0 - 45, y1 + 40), (1, 0), (0, -1), x1 - x0 + 90),
+                ((x0 - 45, y0 - 40), (0, 1), (1, 0), y1 - y0 + 80),
+                ((x1 + 45, y1 + 40), (0, -1), (-1, 0), y1 - y0 + 80),
+            )
+        ):
             pos = 0.0
             while pos < length - 6:
                 w = min(rng.uniform(12, 25), length - pos)
-                self._building(np.array(o, float) + np.array(r, float) * pos, np.array(r, float), np.array(n, float),
-                               w, 12.0, f"far{k}_{int(pos)}", detail=0.35)
+                self._building(
+                    np.array(o, float) + np.array(r, float) * pos,
+                    np.array(r, float),
+                    np.array(n, float),
+                    w,
+                    12.0,
+                    f"far{k}_{int(pos)}",
+                    detail=0.35,
+                )
                 pos += w
 
     def build_sky(self) -> None:
@@ -472,8 +520,14 @@ class _Builder:
             for j in range(n_az):
                 a, b, cc, dd = idx[i, j], idx[i, j + 1], idx[i + 1, j + 1], idx[i + 1, j]
                 faces += [[a, cc, b], [a, dd, cc]]  # counter-clockwise seen from inside
-        part = Part(pos.reshape(-1, 3).astype(np.float32), (-dirs).reshape(-1, 3).astype(np.float32),
-                    uvs.reshape(-1, 2).astype(np.float32), np.array(faces, np.uint32), "sky", emissive="sky")
+        part = Part(
+            pos.reshape(-1, 3).astype(np.float32),
+            (-dirs).reshape(-1, 3).astype(np.float32),
+            uvs.reshape(-1, 2).astype(np.float32),
+            np.array(faces, np.uint32),
+            "sky",
+            emissive="sky",
+        )
         self.objects.append(SceneObject("sky", [part], instance=len(self.objects) + 1, kind="sky"))
 
 

@@ -45,7 +45,9 @@ class AdaptationConfig:
     precision: str = field("bf16", help="bf16 (faster on CPUs with AMX) or fp32 inference")
 
 
-def adaptation_homographies(n: int, width: int, height: int, conf: HomographyConfig, rng: np.random.Generator) -> list[np.ndarray]:
+def adaptation_homographies(
+    n: int, width: int, height: int, conf: HomographyConfig, rng: np.random.Generator
+) -> list[np.ndarray]:
     """The identity followed by ``n - 1`` random homographies."""
     return [np.eye(3)] + [sample_homography(rng, width, height, conf) for _ in range(max(0, n - 1))]
 
@@ -80,7 +82,9 @@ def homographic_adaptation(
 
 def heatmap_points_of(heat: np.ndarray, conf: AdaptationConfig) -> tuple[np.ndarray, np.ndarray]:
     """Threshold + NMS of an aggregated heatmap → (points N×2, scores N)."""
-    xy, scores = heatmap_keypoints(torch.from_numpy(heat), conf.threshold, conf.nms_radius, conf.max_keypoints, conf.border)
+    xy, scores = heatmap_keypoints(
+        torch.from_numpy(heat), conf.threshold, conf.nms_radius, conf.max_keypoints, conf.border
+    )
     return xy.numpy(), scores.numpy()
 
 
@@ -108,8 +112,10 @@ def filter_pseudo_labels(source: str | Path, output: str | Path, sources: ImageS
             entry = read_entry(source, t.key)
             keep = static_points(entry["points"], t.labels)
             removed += int((~keep).sum())
-            store.put(t.key, {"points": entry["points"][keep], "scores": entry["scores"][keep],
-                              "image_size": entry["image_size"]})
+            store.put(
+                t.key,
+                {"points": entry["points"][keep], "scores": entry["scores"][keep], "image_size": entry["image_size"]},
+            )
     logger.info("removed %d pseudo-label points on dynamic classes", removed)
     return Path(output)
 
@@ -141,8 +147,14 @@ def export_pseudo_labels(
                 keep = static_points(xy, t.labels)
                 dropped += int((~keep).sum())
                 xy, scores = xy[keep], scores[keep]
-            store.put(t.key, {"points": xy.astype(np.float32), "scores": scores.astype(np.float32),
-                              "image_size": np.array([sources.width, sources.height], np.int32)})
+            store.put(
+                t.key,
+                {
+                    "points": xy.astype(np.float32),
+                    "scores": scores.astype(np.float32),
+                    "image_size": np.array([sources.width, sources.height], np.int32),
+                },
+            )
     if conf.drop_dynamic:
         logger.info("removed %d pseudo-label points on dynamic classes", dropped)
     return Path(output)
@@ -163,5 +175,6 @@ class ExportConfig:
 def run_export(conf: ExportConfig) -> Path:
     if not conf.weights:
         raise FileNotFoundError("export-pseudo needs --set weights=MAGICPOINT.pth")
-    return export_pseudo_labels(conf.weights, conf.output, conf.sources, conf.adaptation,
-                                overwrite=conf.overwrite, num_threads=conf.num_threads)
+    return export_pseudo_labels(
+        conf.weights, conf.output, conf.sources, conf.adaptation, overwrite=conf.overwrite, num_threads=conf.num_threads
+    )

@@ -8,9 +8,9 @@ each a :class:`TrainingImage` with a stable key (``skimage/camera#0``, ``<folder
 from __future__ import annotations
 
 import logging
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable
 
 import cv2
 import numpy as np
@@ -25,8 +25,21 @@ DYNAMIC_LABEL_IDS: tuple[int, ...] = (24, 25, 26, 27, 28, 29, 30, 31, 32, 33)
 
 #: scikit-image photos used for training (disjoint from :data:`EVALUATION_PHOTOS`)
 TRAINING_PHOTOS: tuple[str, ...] = (
-    "camera", "chelsea", "moon", "page", "text", "brick", "grass", "gravel", "immunohistochemistry",
-    "hubble_deep_field", "retina", "horse", "colorwheel", "cell", "checkerboard",
+    "camera",
+    "chelsea",
+    "moon",
+    "page",
+    "text",
+    "brick",
+    "grass",
+    "gravel",
+    "immunohistochemistry",
+    "hubble_deep_field",
+    "retina",
+    "horse",
+    "colorwheel",
+    "cell",
+    "checkerboard",
 )
 #: scikit-image photos reserved for the HPatches-like evaluation set
 EVALUATION_PHOTOS: tuple[str, ...] = ("astronaut", "coffee", "rocket", "clock", "coins", "stereo_motorcycle")
@@ -40,7 +53,8 @@ class ImageSourceConfig:
     skimage_photos: list[str] = field(list(TRAINING_PHOTOS), help="bundled scikit-image photos to use")
     folders: list[str] = field([], help="image folders (e.g. the benchmark's images, MS-COCO)")
     label_folders: list[str] = field(
-        [], help="per folder: Cityscapes labelIds PNGs with the same relative names ('' = none)")
+        [], help="per folder: Cityscapes labelIds PNGs with the same relative names ('' = none)"
+    )
     seed: int = field(0, help="seed of the crops")
 
 
@@ -100,6 +114,7 @@ def list_sources(conf: ImageSourceConfig) -> list[tuple[str, Callable[[], tuple[
     for folder, label_folder in zip(conf.folders, labels):
         root = Path(folder)
         for rel in list_images(root):
+
             def load(r=rel, root=root, lf=label_folder):
                 img = read_image(root / r, grayscale=True)
                 lab = None
@@ -107,8 +122,11 @@ def list_sources(conf: ImageSourceConfig) -> list[tuple[str, Callable[[], tuple[
                     lab_path = Path(lf) / Path(r).with_suffix(".png")
                     lab = _read_labels(lab_path)
                     if lab.shape[:2] != img.shape[:2]:
-                        raise ValueError(f"label image {lab_path} is {lab.shape[:2]}, image {root / r} is {img.shape[:2]}")
+                        raise ValueError(
+                            f"label image {lab_path} is {lab.shape[:2]}, image {root / r} is {img.shape[:2]}"
+                        )
                 return img, lab
+
             sources.append((f"{root.name}/{rel}", load))
     return sources
 

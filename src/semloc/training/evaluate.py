@@ -13,9 +13,9 @@ A *detector* is a function from a grayscale float32 image to a same-size score h
 from __future__ import annotations
 
 import logging
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable
 
 import cv2
 import numpy as np
@@ -57,7 +57,9 @@ class EvaluationConfig:
     dynamic_images: str = field("", help="folder of benchmark images for the dynamic-share comparison")
     dynamic_labels: str = field("", help="matching folder of Cityscapes labelIds PNGs")
     dynamic_keypoints: int = field(1024, help="keypoints per image for the dynamic share")
-    tables: list[str] = field(["shapes", "repeatability", "dynamic"], help="which tables: shapes (9.1), repeatability (9.2), dynamic")
+    tables: list[str] = field(
+        ["shapes", "repeatability", "dynamic"], help="which tables: shapes (9.1), repeatability (9.2), dynamic"
+    )
     output: str = field("outputs/detector_eval", help="folder for the tables (tables.md, results.json)")
     num_threads: int = field(1, help="torch threads (0 = torch default)")
 
@@ -193,7 +195,9 @@ def format_table(rows: dict[str, dict[str, float]], columns: list[str], title: s
     """Markdown table: one row per method, one column per metric."""
     lines = [f"**{title}**", "", "| method | " + " | ".join(columns) + " |", "|---|" + "---|" * len(columns)]
     for name, vals in rows.items():
-        cells = [f"{vals[c]:.3f}" if isinstance(vals.get(c), float) and np.isfinite(vals[c]) else "n/a" for c in columns]
+        cells = [
+            f"{vals[c]:.3f}" if isinstance(vals.get(c), float) and np.isfinite(vals[c]) else "n/a" for c in columns
+        ]
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
@@ -203,8 +207,10 @@ def format_table(rows: dict[str, dict[str, float]], columns: list[str], title: s
 
 def table_9_1(conf: EvaluationConfig) -> dict[str, dict[str, float]]:
     """mAP on clean and noisy held-out shapes for every model and the classical detectors."""
-    sets = {"no noise": shapes_test_set(conf.shapes_images, 0.0, conf.seed),
-            "noise": shapes_test_set(conf.shapes_images, conf.noise_sigma, conf.seed)}
+    sets = {
+        "no noise": shapes_test_set(conf.shapes_images, 0.0, conf.seed),
+        "noise": shapes_test_set(conf.shapes_images, conf.noise_sigma, conf.seed),
+    }
     detectors = {name: network_detector(path) for name, path in conf.models.items()}
     detectors.update(classical_detectors(conf.seed))
     rows: dict[str, dict[str, float]] = {}
@@ -281,16 +287,27 @@ def run_evaluation(conf: EvaluationConfig) -> Path:
     parts = []
     if "shapes" in conf.tables:
         results["table_9_1"] = table_9_1(conf)
-        parts.append(format_table(results["table_9_1"], ["no noise", "noise"],
-                                  f"mAP on {conf.shapes_images} held-out Synthetic Shapes (noise sigma {conf.noise_sigma})"))
+        parts.append(
+            format_table(
+                results["table_9_1"],
+                ["no noise", "noise"],
+                f"mAP on {conf.shapes_images} held-out Synthetic Shapes (noise sigma {conf.noise_sigma})",
+            )
+        )
     if "repeatability" in conf.tables:
-        hp_root = Path(conf.hpatches) if conf.hpatches else generate_hpatches_like(out / "hpatches_like", seed=conf.seed)
+        hp_root = (
+            Path(conf.hpatches) if conf.hpatches else generate_hpatches_like(out / "hpatches_like", seed=conf.seed)
+        )
         sequences = read_hpatches(hp_root)
         results["table_9_2"] = table_9_2(conf, sequences)
-        parts.append(format_table(
-            results["table_9_2"], [f"{k}, NMS={n}" for n in conf.rep_nms for k in ("IS", "VS")],
-            f"Repeatability ({conf.rep_keypoints} keypoints, {conf.rep_distance:g} px) on {hp_root.name}: "
-            f"{sum(s.kind == 'i' for s in sequences)} illumination, {sum(s.kind == 'v' for s in sequences)} viewpoint sequences"))
+        parts.append(
+            format_table(
+                results["table_9_2"],
+                [f"{k}, NMS={n}" for n in conf.rep_nms for k in ("IS", "VS")],
+                f"Repeatability ({conf.rep_keypoints} keypoints, {conf.rep_distance:g} px) on {hp_root.name}: "
+                f"{sum(s.kind == 'i' for s in sequences)} illumination, {sum(s.kind == 'v' for s in sequences)} viewpoint sequences",
+            )
+        )
     if "dynamic" in conf.tables and conf.dynamic_images:
         results["dynamic"] = dynamic_table(conf)
         parts.append(format_table(results["dynamic"], ["dynamic share"], "Share of keypoints on dynamic classes"))

@@ -60,7 +60,9 @@ def sample_homography(
                 continue
             shift = rng.uniform(room_lo, room_hi) * conf.translation
         src = quad + shift
-        if not conf.allow_border and (src.min() < -1e-6 or np.any(src.max(0) > np.array([width - 1, height - 1]) + 1e-6)):
+        if not conf.allow_border and (
+            src.min() < -1e-6 or np.any(src.max(0) > np.array([width - 1, height - 1]) + 1e-6)
+        ):
             continue
         if cv2.contourArea(src.astype(np.float32)) < 0.1 * width * height:
             continue
@@ -81,8 +83,10 @@ def inside(pts: np.ndarray, width: int, height: int, border: float = 0.0) -> np.
     """Mask of points within the image (pixel centres, ``border`` px margin)."""
     pts = np.asarray(pts).reshape(-1, 2)
     return (
-        (pts[:, 0] >= border) & (pts[:, 1] >= border)
-        & (pts[:, 0] <= width - 1 - border) & (pts[:, 1] <= height - 1 - border)
+        (pts[:, 0] >= border)
+        & (pts[:, 1] >= border)
+        & (pts[:, 0] <= width - 1 - border)
+        & (pts[:, 1] <= height - 1 - border)
     )
 
 

@@ -120,13 +120,19 @@ def generate_hpatches_like(
                     H = np.eye(3)
                     img = _illumination(base, rng, 0.3 + 0.9 * level)
                 else:
-                    conf = HomographyConfig(patch_ratio=0.8, scale=(0.8, 1.0 + 0.4 * level),
-                                            rotation_deg=5 + 25 * level, perspective=0.1 + 0.3 * level,
-                                            allow_border=True)
+                    conf = HomographyConfig(
+                        patch_ratio=0.8,
+                        scale=(0.8, 1.0 + 0.4 * level),
+                        rotation_deg=5 + 25 * level,
+                        perspective=0.1 + 0.3 * level,
+                        allow_border=True,
+                    )
                     H = sample_homography(rng, w, h, conf)
                     img = _illumination(warp_image(base, H, size), rng, 0.15)
                 _write_ppm(folder / f"{k}.ppm", img)
-                atomic_write_text(folder / f"H_1_{k}", "\n".join(" ".join(f"{v:.10e}" for v in row) for row in H) + "\n")
+                atomic_write_text(
+                    folder / f"H_1_{k}", "\n".join(" ".join(f"{v:.10e}" for v in row) for row in H) + "\n"
+                )
     logger.info("HPatches-like set in %s (%d photos)", root, len(photos))
     return root
 

@@ -65,7 +65,9 @@ class MagicPointConfig:
     max_minutes: float = field(0.0, help="stop after this many minutes of training in this call (0 = no limit)")
 
 
-def junction_crop(image: np.ndarray, points: np.ndarray, size: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+def junction_crop(
+    image: np.ndarray, points: np.ndarray, size: int, rng: np.random.Generator
+) -> tuple[np.ndarray, np.ndarray]:
     """A size×size patch that contains a random junction (80 %) or lies anywhere (20 %, or when
     there is none); points shifted into the patch. Patches spend the compute where the labels are."""
     h, w = image.shape
@@ -123,8 +125,9 @@ def validation_set(conf: ShapesConfig, seed: int, size: int) -> tuple[torch.Tens
     return torch.from_numpy(np.stack([s.image for s in samples]))[:, None], [s.points for s in samples]
 
 
-def heatmap_map(heat: torch.Tensor, gts: list[np.ndarray], nms_radius: int = 4, dist: float = 2.0,
-                max_keypoints: int = 300) -> float:
+def heatmap_map(
+    heat: torch.Tensor, gts: list[np.ndarray], nms_radius: int = 4, dist: float = 2.0, max_keypoints: int = 300
+) -> float:
     """mAP of NMS'd heatmap detections against ground-truth points."""
     acc = APAccumulator(dist=dist)
     for h, gt in zip(heat, gts):
@@ -145,8 +148,21 @@ def train_magicpoint(conf: MagicPointConfig) -> Path:
     state = load_training_state(ckpt_path)
     step, best, best_step = 0, -1.0, -1
     if state is not None:
-        check_same_config(state["config"], conf, ckpt_path, ignore=("steps", "max_minutes", "num_threads", "val_every", "checkpoint_every", "precision",
-                                                             "batch_size", "crop"))
+        check_same_config(
+            state["config"],
+            conf,
+            ckpt_path,
+            ignore=(
+                "steps",
+                "max_minutes",
+                "num_threads",
+                "val_every",
+                "checkpoint_every",
+                "precision",
+                "batch_size",
+                "crop",
+            ),
+        )
         net.load_state_dict(state["model"])
         opt.load_state_dict(state["optimizer"])
         step, best, best_step = state["step"], state["best_map"], state["best_step"]
@@ -157,10 +173,17 @@ def train_magicpoint(conf: MagicPointConfig) -> Path:
     losses: list[float] = []
 
     def save() -> None:
-        save_training_state(ckpt_path, {
-            "model": net.state_dict(), "optimizer": opt.state_dict(), "step": step,
-            "best_map": best, "best_step": best_step, "config": to_dict(conf),
-        })
+        save_training_state(
+            ckpt_path,
+            {
+                "model": net.state_dict(),
+                "optimizer": opt.state_dict(),
+                "step": step,
+                "best_map": best,
+                "best_step": best_step,
+                "config": to_dict(conf),
+            },
+        )
 
     while step < conf.steps:
         if conf.max_minutes > 0 and (time.time() - start) > conf.max_minutes * 60:
@@ -168,8 +191,9 @@ def train_magicpoint(conf: MagicPointConfig) -> Path:
             break
         net.train()
         # data-set index = step·batch + b (resumable; distinct images while the batch size is fixed)
-        images, labels = shapes_batch(conf.shapes, conf.seed, range(step * conf.batch_size, (step + 1) * conf.batch_size),
-                                      conf.crop)
+        images, labels = shapes_batch(
+            conf.shapes, conf.seed, range(step * conf.batch_size, (step + 1) * conf.batch_size), conf.crop
+        )
         with autocast(conf.precision):
             logits = net.detector_logits(net.encode(images))
         loss = detector_loss(logits.float(), labels)
@@ -182,9 +206,10 @@ def train_magicpoint(conf: MagicPointConfig) -> Path:
         bar.set_postfix(loss=f"{np.mean(losses[-50:]):.3f}", best=f"{best:.3f}")
         if step % conf.val_every == 0 or step == conf.steps:
             val = heatmap_map(heatmaps(net, val_images), val_gt, conf.nms_radius)
-            log.write(step=step, loss=float(np.mean(losses[-conf.val_every:])), val_map=val,
-                      elapsed_s=time.time() - start)
-            logger.info("step %d: loss %.4f, val mAP %.4f", step, np.mean(losses[-conf.val_every:]), val)
+            log.write(
+                step=step, loss=float(np.mean(losses[-conf.val_every :])), val_map=val, elapsed_s=time.time() - start
+            )
+            logger.info("step %d: loss %.4f, val mAP %.4f", step, np.mean(losses[-conf.val_every :]), val)
             if val > best:
                 best, best_step = val, step
                 export = fold_batchnorm(net.eval()) if conf.batchnorm else net

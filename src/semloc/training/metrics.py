@@ -3,7 +3,8 @@ repeatability under a known homography (thesis Table 9.2)."""
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field as dc_field
+from dataclasses import dataclass
+from dataclasses import field as dc_field
 
 import numpy as np
 from scipy.spatial import cKDTree

@@ -167,10 +167,17 @@ def _segments_intersect(p: np.ndarray, q: np.ndarray, margin: float = 4.0) -> bo
     def ccw(a, b, c):
         return (c[1] - a[1]) * (b[0] - a[0]) - (b[1] - a[1]) * (c[0] - a[0])
 
-    crosses = (ccw(p[0], q[0], q[1]) * ccw(p[1], q[0], q[1]) < 0) and (ccw(p[0], p[1], q[0]) * ccw(p[0], p[1], q[1]) < 0)
+    crosses = (ccw(p[0], q[0], q[1]) * ccw(p[1], q[0], q[1]) < 0) and (
+        ccw(p[0], p[1], q[0]) * ccw(p[0], p[1], q[1]) < 0
+    )
     if crosses:
         return True
-    d = min(point_seg(q[0], q[1], p[0]), point_seg(q[0], q[1], p[1]), point_seg(p[0], p[1], q[0]), point_seg(p[0], p[1], q[1]))
+    d = min(
+        point_seg(q[0], q[1], p[0]),
+        point_seg(q[0], q[1], p[1]),
+        point_seg(p[0], p[1], q[0]),
+        point_seg(p[0], p[1], q[1]),
+    )
     return d < margin
 
 

@@ -76,9 +76,11 @@ def read_pseudo_labels(path: str | Path) -> dict[str, np.ndarray]:
         raise FileNotFoundError(f"pseudo-label file not found: {path}")
     out: dict[str, np.ndarray] = {}
     with h5py.File(path, "r") as fh:
+
         def visit(name, obj):
             if isinstance(obj, h5py.Group) and "points" in obj:
                 out[name] = obj["points"][()]
+
         fh.visititems(visit)
     return out
 
@@ -160,7 +162,12 @@ def train_superpoint(conf: SuperPointTrainConfig) -> Path:
     state = load_training_state(ckpt_path)
     step = 0
     if state is not None:
-        check_same_config(state["config"], conf, ckpt_path, ignore=("steps", "max_minutes", "num_threads", "checkpoint_every", "precision"))
+        check_same_config(
+            state["config"],
+            conf,
+            ckpt_path,
+            ignore=("steps", "max_minutes", "num_threads", "checkpoint_every", "precision"),
+        )
         net.load_state_dict(state["model"])
         opt.load_state_dict(state["optimizer"])
         step = state["step"]
@@ -172,8 +179,9 @@ def train_superpoint(conf: SuperPointTrainConfig) -> Path:
     hist: list[tuple[float, float]] = []
 
     def save() -> None:
-        save_training_state(ckpt_path, {"model": net.state_dict(), "optimizer": opt.state_dict(),
-                                        "step": step, "config": to_dict(conf)})
+        save_training_state(
+            ckpt_path, {"model": net.state_dict(), "optimizer": opt.state_dict(), "step": step, "config": to_dict(conf)}
+        )
         save_state_dict(fold_batchnorm(net.eval()), out / "superpoint.pth", half=True)
 
     while step < conf.steps:
@@ -182,8 +190,10 @@ def train_superpoint(conf: SuperPointTrainConfig) -> Path:
             break
         net.train()
         rng = np.random.default_rng([conf.seed, step])
-        batch = [make_pair(items[int(i)], labels[items[int(i)].key], conf, rng)
-                 for i in rng.integers(0, len(items), conf.batch_size)]
+        batch = [
+            make_pair(items[int(i)], labels[items[int(i)].key], conf, rng)
+            for i in rng.integers(0, len(items), conf.batch_size)
+        ]
         img0 = torch.from_numpy(np.stack([b[0] for b in batch]))[:, None]
         img1 = torch.from_numpy(np.stack([b[2] for b in batch]))[:, None]
         lab0 = torch.from_numpy(np.stack([b[1] for b in batch]))
@@ -193,8 +203,13 @@ def train_superpoint(conf: SuperPointTrainConfig) -> Path:
         with autocast(conf.precision):
             out0, out1 = net(img0), net(img1)
         det = detector_loss(out0["logits"].float(), lab0) + detector_loss(out1["logits"].float(), lab1, valid1)
-        desc = descriptor_loss(F.normalize(out0["descriptors"].float(), dim=1), F.normalize(out1["descriptors"].float(), dim=1),
-                               Hs, valid1, conf)
+        desc = descriptor_loss(
+            F.normalize(out0["descriptors"].float(), dim=1),
+            F.normalize(out1["descriptors"].float(), dim=1),
+            Hs,
+            valid1,
+            conf,
+        )
         loss = det + conf.descriptor_weight * desc
         opt.zero_grad(set_to_none=True)
         loss.backward()
@@ -205,8 +220,12 @@ def train_superpoint(conf: SuperPointTrainConfig) -> Path:
         recent = np.mean(hist[-50:], axis=0)
         bar.set_postfix(det=f"{recent[0]:.3f}", desc=f"{recent[1]:.3f}")
         if step % conf.checkpoint_every == 0 or step == conf.steps:
-            log.write(step=step, detector_loss=float(recent[0]), descriptor_loss=float(recent[1]),
-                      elapsed_s=time.time() - start)
+            log.write(
+                step=step,
+                detector_loss=float(recent[0]),
+                descriptor_loss=float(recent[1]),
+                elapsed_s=time.time() - start,
+            )
             save()
     bar.close()
     save()

@@ -6,8 +6,9 @@ import argparse
 import logging
 from pathlib import Path
 
-from semloc.cliutils import add_config_args, config_help
+from semloc.cli.common import add_config_args, config_help
 from semloc.pipeline.config import PipelineConfig
+from semloc.pipeline.presets import build_pipeline_config, demo_dataset
 
 logger = logging.getLogger(__name__)
 
@@ -52,30 +53,26 @@ def register(sub: argparse._SubParsersAction) -> None:
     d.add_argument("--preset", default="small", choices=["tiny", "small", "full"], help="benchmark size")
     d.add_argument("--output", type=Path, default=DEMO_OUTPUT, help=f"output folder (default {DEMO_OUTPUT})")
     d.add_argument(
-        "--compare-filtering", nargs="?", const="none,query-drop,reference-drop,both-drop,query-weight",
+        "--compare-filtering",
+        nargs="?",
+        const="none,query-drop,reference-drop,both-drop,query-weight",
         metavar="VARIANTS",
         help="also localize with dynamic-keypoint filtering (ground-truth labels) and print the recall table "
-             "with and without it; optional comma-separated variants (none, <query|reference|both>-<drop|weight>), "
-             "default none,query-drop,reference-drop,both-drop,query-weight. Written to OUTPUT/compare-filtering",
+        "with and without it; optional comma-separated variants (none, <query|reference|both>-<drop|weight>), "
+        "default none,query-drop,reference-drop,both-drop,query-weight. Written to OUTPUT/compare-filtering",
     )
     add_config_args(d)
     d.set_defaults(func=demo_command)
-
-
-def build_pipeline_config(source: str | Path | None, overrides: list[str], base: str = "default") -> PipelineConfig:
-    """The preset ``base`` ← ``source`` (YAML file or preset name) ← ``--set`` overrides."""
-    from semloc.config import deep_merge, load_config
-    from semloc.pipeline.presets import preset_dict, resolve_config_source
-
-    data = deep_merge(preset_dict(base), resolve_config_source(source))
-    return load_config(PipelineConfig, data, overrides)
 
 
 def _report(result) -> None:
     from semloc.evaluation.evaluate import format_recall_table
 
     seconds = result.stage_seconds()
-    print("stage times (s): " + ", ".join(f"{k} {v:.1f}{' (cached)' if result.stages[k].skipped else ''}" for k, v in seconds.items()))
+    print(
+        "stage times (s): "
+        + ", ".join(f"{k} {v:.1f}{' (cached)' if result.stages[k].skipped else ''}" for k, v in seconds.items())
+    )
     if result.metrics is not None:
         print(format_recall_table(result.metrics, title=f"recall ({result.run_dir.name})"))
     print(f"poses: {result.poses}")
@@ -98,15 +95,18 @@ def demo_command(args: argparse.Namespace) -> int:
 
     variants = _filtering_variants(args.compare_filtering) if args.compare_filtering else []
     dataset = demo_dataset(args.preset, args.output / f"benchmark-{args.preset}")
-    conf = build_pipeline_config(args.config, args.overrides, base=f"synth-{'small' if args.preset == 'full' else args.preset}")
+    conf = build_pipeline_config(
+        args.config, args.overrides, base=f"synth-{'small' if args.preset == 'full' else args.preset}"
+    )
     result = run_pipeline(dataset, conf, args.output / "run")
     _report(result)
     if variants:
         from semloc.semantics.compare import compare_filtering, format_comparison
 
         # the same stage cache as the demo run: the unfiltered variant and the features are reused
-        results = compare_filtering(dataset, conf, args.output / "compare-filtering", variants,
-                                    pipeline_dir=args.output / "run")
+        results = compare_filtering(
+            dataset, conf, args.output / "compare-filtering", variants, pipeline_dir=args.output / "run"
+        )
         print("dynamic-keypoint filtering (groups " + ", ".join(conf.semantics.filter.groups) + "):")
         print(format_comparison(results))
     return 0
@@ -121,14 +121,3 @@ def _filtering_variants(text: str) -> list[str]:
         return parse_variants(text)
     except ValueError as err:
         raise SemlocError(f"--compare-filtering: {err}") from None
-
-
-def demo_dataset(preset: str, root: Path):
-    """The synthetic benchmark ``preset`` in ``root``: generated unless a complete one is there."""
-    import torchvision  # noqa: F401  -- first imported after an EGL context exists, it segfaults
-
-    from semloc.datasets.synth import load_synth_dataset
-    from semloc.synth import generate_benchmark
-
-    generate_benchmark(preset, root)  # resumable: skips what is already rendered
-    return load_synth_dataset(root)

@@ -16,7 +16,7 @@ import logging
 from dataclasses import dataclass
 from pathlib import Path
 
-from semloc.cliutils import add_config_args, build_config, config_help
+from semloc.cli.common import add_config_args, build_config, config_help
 from semloc.config import field
 from semloc.training.shapes import ShapesConfig
 
@@ -50,7 +50,9 @@ def _preview(conf: PreviewConfig) -> Path:
         tiles.append(tile)
     while len(tiles) % conf.columns:
         tiles.append(np.zeros_like(tiles[0]))
-    grid = np.concatenate([np.concatenate(tiles[r : r + conf.columns], 1) for r in range(0, len(tiles), conf.columns)], 0)
+    grid = np.concatenate(
+        [np.concatenate(tiles[r : r + conf.columns], 1) for r in range(0, len(tiles), conf.columns)], 0
+    )
     out = Path(conf.output)
     with atomic_path(out, suffix=out.suffix) as tmp:
         cv2.imwrite(str(tmp), grid)
@@ -90,12 +92,17 @@ STAGES = {
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("train", help="train and evaluate semloc's own SuperPoint",
-                       description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = sub.add_parser(
+        "train",
+        help="train and evaluate semloc's own SuperPoint",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     stages = p.add_subparsers(dest="stage", metavar="STAGE")
     for name, help_ in STAGES.items():
-        sp = stages.add_parser(name, help=help_, description=help_,
-                               epilog="--help-config lists the config keys (--set KEY=VALUE)")
+        sp = stages.add_parser(
+            name, help=help_, description=help_, epilog="--help-config lists the config keys (--set KEY=VALUE)"
+        )
         sp.add_argument("--help-config", action="store_true", help="list the config keys and exit")
         add_config_args(sp)
         sp.set_defaults(func=run, stage=name)

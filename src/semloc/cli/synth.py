@@ -6,7 +6,7 @@ import argparse
 import logging
 from pathlib import Path
 
-from semloc.cliutils import add_config_args, build_config, config_help
+from semloc.cli.common import add_config_args, build_config, config_help
 from semloc.synth.config import PRESETS, SynthConfig
 
 logger = logging.getLogger(__name__)

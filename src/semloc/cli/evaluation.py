@@ -6,7 +6,7 @@ import argparse
 import logging
 from pathlib import Path
 
-from semloc.cliutils import add_config_args, build_config, config_help
+from semloc.cli.common import add_config_args, build_config, config_help
 from semloc.evaluation.evaluate import EVALUATION_PRESETS, EvaluationConfig
 
 logger = logging.getLogger(__name__)
@@ -30,7 +30,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     group = p.add_mutually_exclusive_group()
     group.add_argument("--conditions", type=Path, help="'name condition' per line, for the per-condition split")
     group.add_argument("--dataset", type=Path, help="dataset folder: conditions (and GT if --gt is not given)")
-    p.add_argument("--preset", choices=sorted(EVALUATION_PRESETS), help="thresholds (default: from the dataset, else aachen)")
+    p.add_argument(
+        "--preset", choices=sorted(EVALUATION_PRESETS), help="thresholds (default: from the dataset, else aachen)"
+    )
     p.add_argument("--output", type=Path, help="output folder (default: <results stem>-eval next to the results)")
     add_config_args(p)
     p.set_defaults(func=run)
@@ -74,7 +76,9 @@ def _run(args: argparse.Namespace) -> int:
     if args.gt is not None:
         gt = read_poses(args.gt)
     preset = preset or ("4seasons" if relative else "aachen")
-    base = EVALUATION_PRESETS[preset](relative=True) if preset == "4seasons" and relative else EVALUATION_PRESETS[preset]()
+    base = (
+        EVALUATION_PRESETS[preset](relative=True) if preset == "4seasons" and relative else EVALUATION_PRESETS[preset]()
+    )
     conf = build_config(EvaluationConfig, base, args)
     output = args.output or args.results.with_name(args.results.stem + "-eval")
     metrics = evaluate(estimates, gt, conditions, conf, output)  # type: ignore[arg-type]

@@ -11,16 +11,16 @@ from semloc import __version__
 
 #: modules that each define ``register(subparsers)``; a new subcommand is one line here
 COMMAND_MODULES = [
-    "semloc.features.cli",
-    "semloc.matching.cli",
-    "semloc.semantics.cli",
-    "semloc.evaluation.cli",
-    "semloc.retrieval.cli",
-    "semloc.pipeline.cli",
-    "semloc.experiments.cli",
-    "semloc.report.cli",
-    "semloc.training.cli",
-    "semloc.synth.cli",
+    "semloc.cli.features",
+    "semloc.cli.matching",
+    "semloc.cli.semantics",
+    "semloc.cli.evaluation",
+    "semloc.cli.retrieval",
+    "semloc.cli.pipeline",
+    "semloc.cli.experiments",
+    "semloc.cli.report",
+    "semloc.cli.training",
+    "semloc.cli.synth",
 ]
 
 

@@ -6,7 +6,7 @@ import argparse
 import logging
 from pathlib import Path
 
-from semloc.cliutils import config_help
+from semloc.cli.common import config_help
 from semloc.experiments.config import ExperimentConfig
 
 logger = logging.getLogger(__name__)
@@ -27,8 +27,14 @@ def register(sub: argparse._SubParsersAction) -> None:
     run = ps.add_parser("run", help="run (or resume) an experiment file")
     run.add_argument("experiment", type=Path, help="experiment YAML")
     run.add_argument("--output", type=Path, help="experiment folder (default: experiments/<name>)")
-    run.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                     help="override an experiment key, e.g. --set runs=3 or --set base.features.max_keypoints=512")
+    run.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override an experiment key, e.g. --set runs=3 or --set base.features.max_keypoints=512",
+    )
     run.add_argument("--fail-fast", action="store_true", help="stop at the first failing configuration")
     run.add_argument("--report", action="store_true", help="also write the HTML report")
     run.set_defaults(func=_run)

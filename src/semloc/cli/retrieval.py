@@ -7,7 +7,7 @@ import json
 import logging
 from pathlib import Path
 
-from semloc.cliutils import add_config_args, build_config, config_help
+from semloc.cli.common import add_config_args, build_config, config_help
 from semloc.retrieval.config import RetrievalConfig
 
 logger = logging.getLogger(__name__)

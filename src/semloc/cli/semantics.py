@@ -6,7 +6,7 @@ import argparse
 import logging
 from pathlib import Path
 
-from semloc.cliutils import add_config_args, build_config, config_help
+from semloc.cli.common import add_config_args, build_config, config_help
 from semloc.semantics.config import FilterConfig, SegmentationConfig
 
 logger = logging.getLogger(__name__)
@@ -57,7 +57,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--labels", type=Path, help="shortcut for --set labels_dir=... (labels / noisy providers)")
     p.add_argument("--names", type=Path, help="text file with one image name per line (default: all images)")
     p.add_argument(
-        "--group", action="append", default=[], metavar="NAME=CLASS,CLASS",
+        "--group",
+        action="append",
+        default=[],
+        metavar="NAME=CLASS,CLASS",
         help="define an extra group of Cityscapes classes (repeatable); the four thesis groups are always written",
     )
     p.add_argument("--overwrite", action="store_true", help="redo images already in the output")
@@ -118,8 +121,14 @@ def run_segment(args: argparse.Namespace) -> int:
             raise ValueError(f"--group {spec!r} must look like NAME=CLASS,CLASS")
         name, classes = spec.split("=", 1)
         extra[name.strip()] = [c.strip() for c in classes.split(",") if c.strip()]
-    out = write_masks(args.images, build_segmenter(conf), args.output, _read_names(args.names), resolve_groups(extra),
-                      overwrite=args.overwrite)
+    out = write_masks(
+        args.images,
+        build_segmenter(conf),
+        args.output,
+        _read_names(args.names),
+        resolve_groups(extra),
+        overwrite=args.overwrite,
+    )
     logger.info("masks written to %s", out)
     return 0
 
@@ -129,8 +138,10 @@ def run_classes(args: argparse.Namespace) -> int:
 
     print(f"{'name':<22}{'id':>4}{'trainId':>9}  {'category':<13}{'inst':<6}{'ign':<5}color")
     for lab in LABELS:
-        print(f"{lab.name:<22}{lab.id:>4}{lab.train_id:>9}  {lab.category:<13}{str(lab.has_instances)[0]:<6}"
-              f"{str(lab.ignore_in_eval)[0]:<5}{lab.color}")
+        print(
+            f"{lab.name:<22}{lab.id:>4}{lab.train_id:>9}  {lab.category:<13}{str(lab.has_instances)[0]:<6}"
+            f"{str(lab.ignore_in_eval)[0]:<5}{lab.color}"
+        )
     inverse = {v: k for k, v in GROUP_ALIASES.items()}
     print("\ngroups:")
     for name, classes in THESIS_GROUPS.items():
@@ -153,7 +164,8 @@ def run_stats(args: argparse.Namespace) -> int:
     from semloc.semantics.cityscapes import parse_groups
     from semloc.semantics.filtering import format_stats_table, keypoint_statistics
 
-    stats = keypoint_statistics(args.features, args.masks, parse_groups(args.groups), _read_names(args.names),
-                                args.max_keypoints, args.margin)
+    stats = keypoint_statistics(
+        args.features, args.masks, parse_groups(args.groups), _read_names(args.names), args.max_keypoints, args.margin
+    )
     print(format_stats_table({args.features.stem: stats}))
     return 0

@@ -5,7 +5,9 @@ from __future__ import annotations
 import argparse
 from typing import TypeVar
 
-from semloc.config import describe, load_config
+from semloc.config import config_help, load_config
+
+__all__ = ["add_config_args", "build_config", "config_help"]
 
 T = TypeVar("T")
 
@@ -20,15 +22,6 @@ def add_config_args(parser: argparse.ArgumentParser) -> None:
         metavar="KEY=VALUE",
         help="override a config key (dotted, repeatable), e.g. --set max_keypoints=1024",
     )
-
-
-def config_help(cls: type, title: str = "config keys") -> str:
-    rows = describe(cls)
-    width = max((len(r[0]) for r in rows), default=10)
-    lines = [f"{title} (--set KEY=VALUE):"]
-    for key, tname, default, help_ in rows:
-        lines.append(f"  {key:<{width}}  {tname:<10} default {default:<14} {help_}")
-    return "\n".join(lines)
 
 
 def build_config(cls: type[T], base: T | dict | None, args: argparse.Namespace) -> T:

@@ -6,7 +6,7 @@ import argparse
 import logging
 from pathlib import Path
 
-from semloc.cliutils import add_config_args, build_config, config_help
+from semloc.cli.common import add_config_args, build_config, config_help
 from semloc.features.base import ExtractorConfig
 
 logger = logging.getLogger(__name__)
@@ -36,9 +36,9 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from semloc.features.extract import ExtractionFailed, extract
+    from semloc.features.presets import EXPERIMENTAL_PRESETS, EXTRACTOR_PRESETS, NATURAL_MATCHER, extractor_preset
     from semloc.io.h5 import StoreError
     from semloc.io.images import ImageReadError
-    from semloc.features.presets import EXPERIMENTAL_PRESETS, EXTRACTOR_PRESETS, NATURAL_MATCHER, extractor_preset
 
     if args.list:
         for name, conf in EXTRACTOR_PRESETS.items():
