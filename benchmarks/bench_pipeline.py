@@ -41,8 +41,9 @@ def main(argv: list[str] | None = None) -> int:
     )
 
     from semloc.evaluation.evaluate import format_recall_table
-    from semloc.pipeline.presets import build_pipeline_config, demo_dataset
+    from semloc.pipeline.presets import build_pipeline_config
     from semloc.pipeline.run import run_pipeline
+    from semloc.synth import demo_dataset
 
     t0 = time.perf_counter()
     dataset = demo_dataset(args.preset, args.output / f"benchmark-{args.preset}")

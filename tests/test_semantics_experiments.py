@@ -120,7 +120,7 @@ def e2e(sem_dataset, tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def comparison(e2e):
-    from semloc.semantics.compare import compare_filtering
+    from semloc.experiments.compare_filtering import compare_filtering
 
     results = compare_filtering(
         e2e["dataset"],

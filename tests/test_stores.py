@@ -209,19 +209,27 @@ def _semloc_command() -> list[str]:
     return [str(script)] if script.exists() else [sys.executable, "-m", "semloc.cli"]
 
 
+def _committed_files(out: Path) -> list[Path]:
+    """The store's committed files: the .h5 and its shards (each written whole, then renamed)."""
+    shards = out.with_name(out.name + ".shards")
+    return ([out] if out.exists() else []) + (sorted(shards.glob("*.h5")) if shards.exists() else [])
+
+
 def _check_store_consistent(out: Path) -> int:
-    """The .h5 (if any) opens and every entry in it is complete; returns its number of entries."""
-    if not out.exists():
-        return 0
-    names = list_entries(out)
-    with h5py.File(out, "r") as fh:
-        for name in names:
-            grp = fh[name]
-            assert set(grp.keys()) == {"keypoints", "descriptors", "scores", "image_size"}, name
-            n = grp["keypoints"].shape[0]
-            assert grp["descriptors"].shape == (128, n) and grp["scores"].shape == (n,), name
-            grp["descriptors"][()]  # readable to the end
-    return len(names)
+    """The .h5 and every shard (if any) open and every entry in them is complete; returns the
+    number of distinct entries they hold."""
+    seen: set[str] = set()
+    for path in _committed_files(out):
+        names = list_entries(path)
+        with h5py.File(path, "r") as fh:
+            for name in names:
+                grp = fh[name]
+                assert set(grp.keys()) == {"keypoints", "descriptors", "scores", "image_size"}, name
+                n = grp["keypoints"].shape[0]
+                assert grp["descriptors"].shape == (128, n) and grp["scores"].shape == (n,), name
+                grp["descriptors"][()]  # readable to the end
+        seen |= set(names)
+    return len(seen)
 
 
 def _run_and_kill(cmd: list[str], out: Path, trigger) -> bool:
@@ -258,8 +266,14 @@ def _staged(out: Path) -> int:
 
 
 def _temp_files(out: Path) -> set[Path]:
-    """Temporary copies of ``out`` that a commit writes before its atomic rename."""
-    return set(out.parent.glob(f".{out.name}.*.tmp"))
+    """Temporary files that a commit (a new shard) or the final merge write before their rename."""
+    shards = out.with_name(out.name + ".shards")
+    return set(out.parent.glob(f".{out.name}.*.tmp")) | (set(shards.glob(".*.tmp")) if shards.exists() else set())
+
+
+def _shards(out: Path) -> int:
+    shards = out.with_name(out.name + ".shards")
+    return len(list(shards.glob("*.h5"))) if shards.exists() else 0
 
 
 def test_kill9_mid_run_then_rerun_finishes(tmp_path):
@@ -282,12 +296,14 @@ def test_kill9_mid_run_then_rerun_finishes(tmp_path):
 
     def during_commit():
         leftovers = _temp_files(out)  # of an earlier killed commit; the new run removes them
-        return lambda o: o.exists() and bool(_temp_files(o) - leftovers)
+        return lambda o: _shards(o) >= 1 and bool(_temp_files(o) - leftovers)
 
     triggers = [
-        lambda: lambda o: not o.exists() and _staged(o) >= 2,  # before the first commit
-        lambda: lambda o: o.exists() and _staged(o) >= 1,  # between commits
-        during_commit,  # while a commit writes the new copy of an existing .h5
+        lambda: lambda o: not _shards(o) and _staged(o) >= 2,  # before the first commit
+        lambda: lambda o: _shards(o) >= 1 and _staged(o) >= 1,  # between commits
+        during_commit,  # while a commit writes a new shard
+        # while the final merge writes the new .h5 (the shards it reads stay until it is renamed)
+        lambda: lambda o: bool(set(o.parent.glob(f".{o.name}.*.tmp"))),
     ]
     for i, make_trigger in enumerate(triggers):
         done_before = _check_store_consistent(out) + _check_staging(out)
@@ -300,6 +316,7 @@ def test_kill9_mid_run_then_rerun_finishes(tmp_path):
     extract(images, conf, out, commit_every=3)
     assert sorted(list_entries(out)) == names
     assert not out.with_name(out.name + ".staging").exists()
+    assert not out.with_name(out.name + ".shards").exists()
     assert not _temp_files(out)  # the killed commit's copy was removed
     # ... with the same features as an uninterrupted run
     reference = extract(images, conf, tmp_path / "ref.h5")

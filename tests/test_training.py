@@ -329,12 +329,12 @@ def test_train_cli_preview(tmp_path):
 
 
 def test_run_evaluation_writes_tables(tmp_path, labelled_folder):
-    from semloc.training.evaluate import EvaluationConfig, run_evaluation
+    from semloc.training.evaluate import DetectorEvaluationConfig, run_evaluation
 
     torch.manual_seed(0)
     weights = save_state_dict(SuperPointNet(descriptor=False), tmp_path / "mp.pth")
     hp = generate_hpatches_like(tmp_path / "hp", photos=["coffee"], size=(160, 120))
-    conf = EvaluationConfig(
+    conf = DetectorEvaluationConfig(
         shapes_images=4,
         models={"random-net": str(weights)},
         hpatches=str(hp),

@@ -1,10 +1,15 @@
 """semloc: long-term visual localization with semantic segmentation.
 
-The pipeline steps are plain functions taking paths and typed configs and returning output paths::
+The steps are plain functions with one argument order — inputs, then config, then output — and
+return what they wrote (docs/api.md)::
 
     import semloc
     feats = semloc.extract("images/", semloc.extractor_preset("aliked-n16"), "feats.h5")
     matches = semloc.match("pairs.txt", feats, semloc.matcher_preset("lightglue-aliked"), "matches.h5")
+    poses = semloc.localize(queries, "model/", feats, matches, "pairs-query.txt", semloc.LocalizationConfig(), "loc/")
+    result = semloc.run_pipeline(semloc.load_dataset("data/tiny"), semloc.pipeline_preset("synth-tiny"), "out/")
+
+Names are imported on first use, so ``import semloc`` stays cheap.
 """
 
 from __future__ import annotations
@@ -20,6 +25,15 @@ _LAZY = {
     "MatcherConfig": ("semloc.matching.base", "MatcherConfig"),
     "matcher_preset": ("semloc.matching.presets", "matcher_preset"),
     "load_config": ("semloc.config", "load_config"),
+    "read_matches": ("semloc.io.h5", "read_matches"),
+    "read_pairs": ("semloc.io.pairs", "read_pairs"),
+    "write_pairs": ("semloc.io.pairs", "write_pairs"),
+    "localize": ("semloc.localization.localize", "localize"),
+    "LocalizationConfig": ("semloc.localization.config", "LocalizationConfig"),
+    "load_dataset": ("semloc.datasets", "load_dataset"),
+    "run_pipeline": ("semloc.pipeline.run", "run_pipeline"),
+    "pipeline_preset": ("semloc.pipeline.presets", "pipeline_preset"),
+    "PipelineConfig": ("semloc.pipeline.config", "PipelineConfig"),
 }
 
 

@@ -125,9 +125,27 @@ def _coerce(value: Any, tp: Any, key: str) -> Any:
     return value
 
 
+#: named presets per config class: ``{"preset": NAME, ...}`` in a dict for that class expands to
+#: the preset's values, the other keys of the dict overriding them (one preset system for the
+#: CLI's ``--preset`` and the pipeline YAMLs)
+PRESET_TABLES: dict[type, dict[str, dict[str, Any]]] = {}
+
+
+def register_presets(cls: type, table: dict[str, dict[str, Any]]) -> None:
+    """Make ``table`` the named presets of config class ``cls`` (see :data:`PRESET_TABLES`)."""
+    PRESET_TABLES[cls] = table
+
+
 def from_dict(cls: type[T], data: dict | None, prefix: str = "") -> T:
-    """Build dataclass ``cls`` from a (possibly partial) nested dict; unknown keys are errors."""
+    """Build dataclass ``cls`` from a (possibly partial) nested dict; unknown keys are errors.
+
+    A ``preset`` key names one of the class's registered presets (:func:`register_presets`)."""
     data = dict(data or {})
+    if "preset" in data and cls in PRESET_TABLES:
+        name, table = data.pop("preset"), PRESET_TABLES[cls]
+        if name not in table:
+            raise ConfigError(f"{prefix}preset: unknown preset {name!r}; available: {', '.join(sorted(table))}")
+        data = deep_merge(table[name], data)
     hints = get_type_hints(cls)
     fields = {f.name: f for f in dataclasses.fields(cls) if f.init}
     unknown = sorted(set(data) - set(fields))
@@ -303,3 +321,37 @@ def config_help(cls: type, title: str = "config keys") -> str:
     for key, tname, default, help_ in rows:
         lines.append(f"  {key:<{width}}  {tname:<10} default {default:<14} {help_}")
     return "\n".join(lines)
+
+
+class ConfigView:
+    """Read-only view of a config dataclass that allows only the named fields.
+
+    A plug-in gets its config through one, so a field it reads but did not declare (and that would
+    then be missing from its cache key) fails at once instead of silently serving stale results.
+    """
+
+    __slots__ = ("_conf", "_allowed")
+
+    def __init__(self, conf: Any, allowed: tuple[str, ...] | set[str]):
+        if isinstance(conf, ConfigView):
+            conf = conf.unwrap()
+        object.__setattr__(self, "_conf", conf)
+        object.__setattr__(self, "_allowed", frozenset(allowed))
+
+    def __getattr__(self, name: str) -> Any:
+        if name.startswith("__"):
+            raise AttributeError(name)
+        if name not in self._allowed and any(f.name == name for f in dataclasses.fields(self._conf)):
+            raise AttributeError(
+                f"config field {name!r} is read but not declared by this plug-in (add it to its `uses`)"
+            )
+        return getattr(self._conf, name)
+
+    def __setattr__(self, name: str, value: Any) -> None:
+        raise AttributeError("a plug-in's config is read-only")
+
+    def unwrap(self) -> Any:
+        return self._conf
+
+    def __repr__(self) -> str:
+        return f"ConfigView({self._conf!r})"

@@ -8,6 +8,7 @@ import logging
 import sys
 
 from semloc import __version__
+from semloc.errors import SemlocError, missing_dependency_message
 
 #: modules that each define ``register(subparsers)``; a new subcommand is one line here
 COMMAND_MODULES = [
@@ -50,12 +51,16 @@ def main(argv: list[str] | None = None) -> int:
     if not getattr(args, "func", None):
         parser.print_help()
         return 2
-    from semloc.errors import SemlocError
-
     try:
         result = args.func(args)
     except (SemlocError, FileNotFoundError) as err:
         logging.getLogger("semloc").error("%s", err)
+        return 2
+    except ModuleNotFoundError as err:
+        message = missing_dependency_message(err)
+        if message is None:
+            raise
+        logging.getLogger("semloc").error("%s", message)
         return 2
     return int(result or 0)
 

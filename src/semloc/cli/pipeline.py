@@ -7,8 +7,11 @@ import logging
 from pathlib import Path
 
 from semloc.cli.common import add_config_args, config_help
+from semloc.datasets import dataset_kinds
 from semloc.pipeline.config import PipelineConfig
-from semloc.pipeline.presets import build_pipeline_config, demo_dataset
+from semloc.pipeline.presets import build_pipeline_config
+from semloc.pipeline.stages import describe_stages
+from semloc.synth import demo_dataset
 
 logger = logging.getLogger(__name__)
 
@@ -29,11 +32,11 @@ def register(sub: argparse._SubParsersAction) -> None:
             "The defaults listed below are the built-in ones; the default preset (always applied first) "
             "and --config change some of them (see docs/pipeline.md)."
         ),
-        epilog=config_help(PipelineConfig),
+        epilog=describe_stages() + "\n\n" + config_help(PipelineConfig),
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("--dataset", type=Path, required=True, help="dataset folder (benchmark, Aachen or 4Seasons)")
-    p.add_argument("--kind", default="auto", help="dataset kind: auto | synth | aachen | fourseasons")
+    p.add_argument("--kind", default="auto", help=f"dataset kind: {' | '.join(dataset_kinds())}")
     p.add_argument("--output", type=Path, required=True, help="output folder (shared by runs: stages are cached)")
     add_config_args(p)
     p.set_defaults(func=run_command)
@@ -101,7 +104,7 @@ def demo_command(args: argparse.Namespace) -> int:
     result = run_pipeline(dataset, conf, args.output / "run")
     _report(result)
     if variants:
-        from semloc.semantics.compare import compare_filtering, format_comparison
+        from semloc.experiments.compare_filtering import compare_filtering, format_comparison
 
         # the same stage cache as the demo run: the unfiltered variant and the features are reused
         results = compare_filtering(
@@ -115,7 +118,7 @@ def demo_command(args: argparse.Namespace) -> int:
 def _filtering_variants(text: str) -> list[str]:
     """The ``--compare-filtering`` variants, checked before any work starts."""
     from semloc.errors import SemlocError
-    from semloc.semantics.compare import parse_variants
+    from semloc.experiments.compare_filtering import parse_variants
 
     try:
         return parse_variants(text)

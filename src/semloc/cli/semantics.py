@@ -6,6 +6,7 @@ import argparse
 import logging
 from pathlib import Path
 
+from semloc.cli import semantic_studies
 from semloc.cli.common import add_config_args, build_config, config_help
 from semloc.semantics.config import FilterConfig, SegmentationConfig
 
@@ -96,11 +97,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     t.add_argument("--max-keypoints", type=int, default=0, help="for the utilisation (default: from the file)")
     t.set_defaults(func=run_stats)
 
-    from semloc.experiments import filtering_sweep, masking
-    from semloc.semantics import compare
-
-    for module in (compare, masking, filtering_sweep):
-        module.register(ssub)
+    semantic_studies.register(ssub)
 
 
 @_clean_errors

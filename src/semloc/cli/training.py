@@ -76,9 +76,9 @@ def _stage(name: str):
 
         return SuperPointTrainConfig, train_superpoint
     if name == "evaluate":
-        from semloc.training.evaluate import EvaluationConfig, run_evaluation
+        from semloc.training.evaluate import DetectorEvaluationConfig, run_evaluation
 
-        return EvaluationConfig, run_evaluation
+        return DetectorEvaluationConfig, run_evaluation
     raise KeyError(name)
 
 

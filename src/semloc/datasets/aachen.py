@@ -22,10 +22,11 @@ from __future__ import annotations
 import logging
 from dataclasses import dataclass, field
 from pathlib import Path, PurePosixPath
+from typing import Any
 
 import numpy as np
 
-from semloc.datasets.base import ImageRecord, LocalizationDataset
+from semloc.datasets.base import DATASETS, DatasetReader, ImageRecord, LocalizationDataset
 from semloc.datasets.common import DatasetFormatError, first_existing, read_intrinsics_list
 from semloc.geometry import Camera, Pose, qvec_to_rotmat
 
@@ -217,3 +218,19 @@ def load_aachen(root: str | Path, version: str = "auto") -> LocalizationDataset:
 
 def is_aachen(root: Path) -> bool:
     return (root / MODEL_V11).is_dir() or (root / NVM_V10).exists()
+
+
+@DATASETS.register("aachen")
+class AachenReader(DatasetReader):
+    """3D-models/aachen_v_1_1/ or 3D-models/aachen_cvpr2018_db.nvm (Aachen Day-Night)"""
+
+    kind = "aachen"
+    default_preset = "aachen"
+    detect_order = 20
+
+    @classmethod
+    def detect(cls, root: Path) -> bool:
+        return is_aachen(root)
+
+    def load(self, root: Path, **options: Any) -> LocalizationDataset:
+        return load_aachen(root, **options)

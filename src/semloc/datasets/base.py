@@ -7,10 +7,15 @@ pipeline keys features, matches and results by these names.
 
 from __future__ import annotations
 
+import abc
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any, ClassVar
 
 from semloc.geometry import Camera, Pose
+from semloc.io.poses import write_submission
+from semloc.registry import Registry
 
 
 @dataclass
@@ -41,3 +46,51 @@ class LocalizationDataset:
 
     def conditions(self) -> list[str]:
         return sorted({q.condition for q in self.queries})
+
+
+#: dataset readers: one module per kind in ``semloc.datasets`` (found by the registry, see
+#: :mod:`semloc.registry`), third-party ones under the entry-point group ``semloc.datasets``
+DATASETS: Registry[type[DatasetReader]] = Registry(
+    "dataset kind", package="semloc.datasets", entry_points="semloc.datasets", skip=("base", "common")
+)
+
+
+class DatasetReader(abc.ABC):
+    """One class per kind of dataset: how to recognise its folder, read it, which pipeline preset
+    suits it, and which submission files its benchmark wants.
+
+    Register with ``@DATASETS.register("kind")``; :func:`semloc.datasets.load_dataset` then detects
+    and reads it, and the pipeline writes its submissions, without a branch for it anywhere.
+    """
+
+    kind: ClassVar[str] = ""
+    #: the packaged pipeline preset (``semloc run --config NAME``) this kind is meant to run with
+    default_preset: ClassVar[str] = "default"
+    #: readers are tried for detection in increasing order
+    detect_order: ClassVar[int] = 100
+
+    @classmethod
+    @abc.abstractmethod
+    def detect(cls, root: Path) -> bool:
+        """Whether ``root`` holds a dataset of this kind (from its marker files)."""
+
+    @classmethod
+    def describe_markers(cls) -> str:
+        """The marker files :meth:`detect` looks for (for the "cannot tell the kind" message)."""
+        return cls.__doc__.splitlines()[0] if cls.__doc__ else cls.kind
+
+    @abc.abstractmethod
+    def load(self, root: Path, **options: Any) -> LocalizationDataset:
+        """Read the dataset in ``root``."""
+
+    def write_submissions(
+        self, dataset: LocalizationDataset, estimates: Mapping[str, Pose], output_dir: Path, name_style: str = "full"
+    ) -> list[Path]:
+        """The benchmark's submission files; by default visuallocalization.net's ``submission.txt``."""
+        return [write_submission(output_dir / "submission.txt", dict(estimates), name_style=name_style)]
+
+
+def reader_for(dataset: LocalizationDataset) -> DatasetReader:
+    """The reader that made ``dataset`` (``meta["kind"]``; the built-in benchmark when unset)."""
+    kind = str(dataset.meta.get("kind") or "synth")
+    return DATASETS.get(kind)()

@@ -27,11 +27,13 @@ from __future__ import annotations
 
 import logging
 import re
+from collections.abc import Mapping
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
-from semloc.datasets.base import ImageRecord, LocalizationDataset
+from semloc.datasets.base import DATASETS, DatasetReader, ImageRecord, LocalizationDataset
 from semloc.datasets.common import DatasetFormatError, first_existing
 from semloc.geometry import Camera, Pose
 from semloc.io.poses import (
@@ -245,3 +247,27 @@ def relative_submission(dataset: LocalizationDataset, estimates: dict[str, Pose]
             logger.warning("%s: %d of %d queries have no estimate", rel_path, missing, len(info["pairs"]))
         written.append(write_relocalization(output_dir / Path(rel_path).name, entries))
     return written
+
+
+@DATASETS.register("fourseasons")
+class FourSeasonsReader(DatasetReader):
+    """reference/poses.txt (4Seasons)"""
+
+    kind = "fourseasons"
+    default_preset = "4seasons"
+    detect_order = 30
+
+    @classmethod
+    def detect(cls, root: Path) -> bool:
+        return is_fourseasons(root)
+
+    def load(self, root: Path, **options: Any) -> LocalizationDataset:
+        return load_fourseasons(root, **options)
+
+    def write_submissions(
+        self, dataset: LocalizationDataset, estimates: Mapping[str, Pose], output_dir: Path, name_style: str = "full"
+    ) -> list[Path]:
+        written = super().write_submissions(dataset, estimates, output_dir, name_style)
+        if dataset.meta.get("relocalization"):  # the relocalization task's relative-pose files
+            written += relative_submission(dataset, dict(estimates), output_dir / "4seasons")
+        return written

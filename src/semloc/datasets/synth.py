@@ -13,11 +13,12 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
 
-from semloc.datasets.base import ImageRecord, LocalizationDataset
+from semloc.datasets.base import DATASETS, DatasetReader, ImageRecord, LocalizationDataset
 from semloc.datasets.common import DatasetFormatError
 from semloc.geometry import Camera, Pose
 
@@ -94,6 +95,7 @@ def load_synth_dataset(root: str | Path, sequences: list[str] | None = None) -> 
         else:
             raise SynthDatasetError(f"{root / 'sequences.txt'}:{k}: role must be reference or query, got {role!r}")
     meta = dict(info)
+    meta["kind"] = "synth"
     meta.update(depth_dir=root / "depth", instance_dir=root / "instances", depth_scale=float(info["depth_scale"]))
     return LocalizationDataset(
         name=info.get("name", root.name),
@@ -151,3 +153,19 @@ def backproject(camera: Camera, pose: Pose, depth: np.ndarray, pixels: np.ndarra
     rays = np.stack([(px[:, 0] - K[0, 2]) / K[0, 0], (px[:, 1] - K[1, 2]) / K[1, 1], np.ones(len(px))], 1)
     Xc = rays * z[:, None]
     return pose.inverse().transform(Xc)
+
+
+@DATASETS.register("synth")
+class SynthReader(DatasetReader):
+    """dataset.json (the semloc benchmark, written by ``semloc synth``)"""
+
+    kind = "synth"
+    default_preset = "synth-small"
+    detect_order = 10
+
+    @classmethod
+    def detect(cls, root: Path) -> bool:
+        return (root / "dataset.json").exists()
+
+    def load(self, root: Path, **options: Any) -> LocalizationDataset:
+        return load_synth_dataset(root, **options)

@@ -18,7 +18,6 @@ Outputs in ``output_dir``::
 
 from __future__ import annotations
 
-import argparse
 import csv
 import io
 import json
@@ -320,55 +319,3 @@ def _atomic_png(path: Path):
     from semloc.io.atomic import atomic_path
 
     return atomic_path(path, suffix=".png")
-
-
-# -- CLI ----------------------------------------------------------------------------------------------
-
-
-def register(sub: argparse._SubParsersAction) -> None:
-    from semloc.config import config_help
-
-    p = sub.add_parser(
-        "sweep",
-        help="thesis §10.3: recall vs share of kept static keypoints, with and without dynamic ones",
-        description="Run the pipeline once, then re-match and re-localize random subsets of the query keypoints.",
-        epilog=config_help(SweepConfig, "sweep keys (--sweep KEY=VALUE)"),
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
-    p.add_argument("--dataset", type=Path, required=True, help="dataset folder")
-    p.add_argument("--output", type=Path, required=True, help="output folder")
-    p.add_argument("--kind", default="auto", help="dataset kind: auto | synth | aachen | fourseasons")
-    p.add_argument("--config", help="pipeline YAML config or preset name (see `semloc run --help`)")
-    p.add_argument(
-        "--set",
-        dest="overrides",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="override a pipeline key, e.g. --set features.max_keypoints=1024",
-    )
-    p.add_argument("--pipeline-output", type=Path, help="stage cache of the pipeline (default OUTPUT/pipeline)")
-    p.add_argument(
-        "--sweep",
-        dest="sweep_overrides",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="override a sweep key, e.g. --sweep runs=3 --sweep static_levels=[1,0.5,0.1]",
-    )
-    p.set_defaults(func=_run)
-
-
-def _run(args: argparse.Namespace) -> int:
-    from semloc.config import load_config
-    from semloc.datasets import load_dataset
-    from semloc.pipeline.presets import build_pipeline_config
-
-    conf = build_pipeline_config(args.config, args.overrides)
-    sweep = load_config(SweepConfig, {}, args.sweep_overrides)
-    files = run_filtering_sweep(load_dataset(args.dataset, args.kind), conf, sweep, args.output, args.pipeline_output)
-    print(Path(files["stats"]).read_text())
-    print(Path(files["csv"]).read_text())
-    for kind, path in files.items():
-        logger.info("%s: %s", kind, path)
-    return 0

@@ -14,7 +14,6 @@ Outputs in the experiment folder, beside the framework's files (``plan.json``, `
 
 from __future__ import annotations
 
-import argparse
 import csv
 import io
 import logging
@@ -28,7 +27,7 @@ from semloc.config import deep_merge
 from semloc.experiments.config import ConfigurationSpec, ExperimentConfig
 from semloc.experiments.records import RunRecord, threshold_label
 from semloc.io.atomic import atomic_write_text
-from semloc.semantics.cityscapes import combination_name, group_combinations, parse_groups
+from semloc.semantics.cityscapes import combination_name, group_combinations
 
 logger = logging.getLogger(__name__)
 
@@ -160,39 +159,3 @@ def run_masking(exp: ExperimentConfig, exp_dir: str | Path, runner=None, analyze
         analysis["experiment"] = exp.name
         write_analysis(exp_dir, analysis, exp.name)
     return write_masking_table(exp_dir, result.records, exp.conditions)
-
-
-def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser(
-        "masking",
-        help="thesis Table 8.1: localize with every combination of groups masked out of the images",
-        description="Run the pipeline unmasked and with each non-empty combination of --groups blacked out.",
-    )
-    p.add_argument("--dataset", required=True, help="dataset folder handed to the pipeline")
-    p.add_argument("--output", type=Path, required=True, help="experiment folder")
-    p.add_argument("--groups", default="hvsn", help="groups to combine (default hvsn: the thesis's 15 combinations)")
-    p.add_argument("--runs", type=int, default=1, help="seeded runs per combination")
-    p.add_argument("--provider", default="labels", help="segmentation provider (labels, noisy, segformer, onnx)")
-    p.add_argument("--config", default="", help="pipeline preset the base starts from, e.g. synth-small")
-    p.add_argument("--base", type=Path, help="YAML with the base pipeline config (merged over --config)")
-    p.add_argument(
-        "--set",
-        dest="overrides",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="override a base pipeline key (dotted), e.g. --set features.max_keypoints=512",
-    )
-    p.set_defaults(func=_run)
-
-
-def _run(args: argparse.Namespace) -> int:
-    from semloc.config import apply_overrides, read_yaml
-
-    base = apply_overrides(read_yaml(args.base) if args.base else {}, args.overrides)
-    exp = masking_experiment(
-        args.dataset, base, parse_groups(args.groups), args.runs, provider=args.provider, preset=args.config
-    )
-    table = run_masking(exp, args.output)
-    print(table.read_text())
-    return 0

@@ -40,6 +40,7 @@ def _load_aliked(variant: str) -> torch.nn.Module:
 
 @EXTRACTORS.register("aliked")
 class ALIKED(Extractor):
+    uses = ("nms_radius",)
     name = "aliked"
     family = "aliked"
     descriptor_dim = 128

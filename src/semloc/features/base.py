@@ -15,26 +15,31 @@ from typing import Any, ClassVar
 import cv2
 import numpy as np
 
-from semloc.config import field
+from semloc.config import ConfigView, field
 from semloc.registry import Registry
 
+#: extractor plug-ins: one module per model in this package (``semloc.features.<name>``), found by the
+#: registry itself (see :mod:`semloc.registry`); third-party ones under the entry-point group below
 EXTRACTORS: Registry = Registry(
     "extractor",
-    modules=[
-        "semloc.features.sift",
-        "semloc.features.aliked",
-        "semloc.features.disk",
-        "semloc.features.xfeat",
-        "semloc.features.superpoint",
-    ],
-    hints={
-        "sift": "semloc.features.sift",
-        "aliked": "semloc.features.aliked",
-        "disk": "semloc.features.disk",
-        "xfeat": "semloc.features.xfeat",
-        "superpoint": "semloc.features.superpoint",
-    },
+    package="semloc.features",
+    entry_points="semloc.extractors",
+    skip=("base", "extract", "presets", "torchutils"),
 )
+
+#: ExtractorConfig fields every extractor is subject to (applied by :class:`Extractor` and the store)
+SHARED_FIELDS = (
+    "model",
+    "max_keypoints",
+    "detection_threshold",
+    "resize_max",
+    "resize_force",
+    "grayscale",
+    "remove_borders",
+    "as_half",
+)
+#: fields that change where a model runs, not what it computes: readable by every model, never in cache keys
+RUNTIME_FIELDS = ("device",)
 
 
 @dataclass
@@ -101,12 +106,15 @@ class Extractor(abc.ABC):
     """
 
     name: ClassVar[str] = ""
+    #: the ExtractorConfig fields this model reads besides :data:`SHARED_FIELDS`; they, and only
+    #: they, enter the cache key (:func:`extractor_key`), and reading any other field is an error
+    uses: ClassVar[tuple[str, ...]] = ()
     descriptor_dim: ClassVar[int] = 0
     #: descriptor family a matcher must be built for (e.g. "aliked", "disk", "sift", "superpoint")
     family: ClassVar[str] = ""
 
     def __init__(self, conf: ExtractorConfig):
-        self.conf = conf
+        self.conf: ExtractorConfig = ConfigView(conf, SHARED_FIELDS + RUNTIME_FIELDS + ("variant",) + self.uses)  # type: ignore[assignment]
 
     def info(self) -> dict[str, Any]:
         """What a matcher needs to know about these features (stored in the features file)."""
@@ -115,7 +123,7 @@ class Extractor(abc.ABC):
             "family": self.family,
             "variant": self.conf.variant,
             "descriptor_dim": self.descriptor_dim,
-            "conf": dataclasses.asdict(self.conf),
+            "conf": dataclasses.asdict(self.conf.unwrap()),  # type: ignore[attr-defined]
         }
 
     def __call__(self, image: np.ndarray) -> Features:
@@ -161,3 +169,10 @@ class Extractor(abc.ABC):
 def build_extractor(conf: ExtractorConfig) -> Extractor:
     cls = EXTRACTORS.get(conf.model)
     return cls(conf)
+
+
+def extractor_key(conf: ExtractorConfig) -> dict[str, Any]:
+    """What identifies the features ``conf`` makes: the shared fields, the variant and the fields the
+    model in use declares (:attr:`Extractor.uses`) — not the knobs of other models, not the device."""
+    cls = EXTRACTORS.get(conf.model)
+    return {f: getattr(conf, f) for f in (*SHARED_FIELDS, "variant", *cls.uses)}

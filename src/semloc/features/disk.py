@@ -28,6 +28,7 @@ def _load_disk(weights: str) -> torch.nn.Module:
 
 @EXTRACTORS.register("disk")
 class DISK(Extractor):
+    uses = ("nms_radius",)
     name = "disk"
     family = "disk"
     descriptor_dim = 128

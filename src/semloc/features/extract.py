@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import logging
 import time
 from collections.abc import Iterable
@@ -12,10 +11,9 @@ import h5py
 import numpy as np
 from tqdm import tqdm
 
-from semloc.config import to_dict
 from semloc.errors import SemlocError
 from semloc.features.base import Extractor, ExtractorConfig, Features, build_extractor
-from semloc.io.h5 import H5Store, StoreError, read_attrs, read_staged_attrs
+from semloc.io.h5 import H5Store, read_attrs
 from semloc.io.images import ImageReadError, list_images, read_image
 
 logger = logging.getLogger(__name__)
@@ -53,15 +51,11 @@ def read_features(path: str | Path, name: str) -> Features:
     return Features(kpts, scores, desc, size)  # type: ignore[arg-type]
 
 
-def _made_with_other_conf(stored: object, info: dict) -> bool:
-    """Whether a stored extractor description (``semloc_features`` attribute) has another conf."""
-    if not isinstance(stored, dict):
-        return False
-    # the device only changes where the model runs, not what it computes
-    ignored = ("device",)
-    a = {k: v for k, v in (stored.get("conf") or {}).items() if k not in ignored}
-    b = {k: v for k, v in json.loads(json.dumps(to_dict(info["conf"]), default=str)).items() if k not in ignored}
-    return a != b
+def features_producer(info: dict) -> dict:
+    """The identity a features file is made with: the extractor description without the device
+    (which only changes where the model runs, not what it computes)."""
+    conf = {k: v for k, v in dict(info.get("conf") or {}).items() if k != "device"}
+    return {"stage": "features", **{k: v for k, v in info.items() if k != "conf"}, "conf": conf}
 
 
 def features_info(path: str | Path) -> dict:
@@ -93,25 +87,16 @@ def extract(
     names = sorted(names) if names is not None else list_images(images)
     extractor = extractor or build_extractor(conf)
     info = extractor.info()
-    staged_differ = _made_with_other_conf((read_staged_attrs(output) or {}).get("semloc_features"), info)
-    if not overwrite:
-        stored = read_attrs(output).get("semloc_features") if output.exists() else None
-        if _made_with_other_conf(stored, info):
-            raise StoreError(
-                f"{output} holds features made with another config ({stored.get('extractor')} "
-                f"{stored.get('variant')}); use another output or --overwrite"
-            )
-        if staged_differ:
-            raise StoreError(
-                f"{output}: an interrupted run with another config left staged features; "
-                "rerun it with the same config, or use --overwrite"
-            )
     failures: dict[str, str] = {}
     timings: list[float] = []
-    with H5Store(output, overwrite=overwrite, attrs={"semloc_features": info}, commit_every=commit_every) as store:
-        if staged_differ:
-            logger.warning("%s: discarding features staged by an interrupted run with another config", output.name)
-            store.discard_staged()
+    store = H5Store(
+        output,
+        overwrite=overwrite,
+        attrs={"semloc_features": info},
+        commit_every=commit_every,
+        producer=features_producer(info),
+    )
+    with store:
         todo = [n for n in names if n not in store]
         if len(todo) < len(names):
             logger.info("%s: %d of %d images already done", output.name, len(names) - len(todo), len(names))

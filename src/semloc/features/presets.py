@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from semloc.config import ConfigError, deep_merge, from_dict
+from semloc.config import ConfigError, deep_merge, from_dict, register_presets
 from semloc.features.base import ExtractorConfig
 
 EXTRACTOR_PRESETS: dict[str, dict] = {
@@ -11,35 +11,35 @@ EXTRACTOR_PRESETS: dict[str, dict] = {
         "variant": "aliked-n16",
         "max_keypoints": 2048,
         "resize_max": 1024,
-        "nms_radius": 2,
+        "nms_radius": 4,
     },
     "aliked-n16-640": {
         "model": "aliked",
         "variant": "aliked-n16",
         "max_keypoints": 1024,
         "resize_max": 640,
-        "nms_radius": 2,
+        "nms_radius": 4,
     },
     "aliked-n16-1024": {
         "model": "aliked",
         "variant": "aliked-n16",
         "max_keypoints": 4096,
         "resize_max": 1024,
-        "nms_radius": 2,
+        "nms_radius": 4,
     },
     "aliked-n32": {
         "model": "aliked",
         "variant": "aliked-n32",
         "max_keypoints": 2048,
         "resize_max": 1024,
-        "nms_radius": 2,
+        "nms_radius": 4,
     },
     "aliked-t16": {
         "model": "aliked",
         "variant": "aliked-t16",
         "max_keypoints": 2048,
         "resize_max": 1024,
-        "nms_radius": 2,
+        "nms_radius": 4,
     },
     "disk": {"model": "disk", "max_keypoints": 2048, "resize_max": 1024, "remove_borders": 0, "nms_radius": 2},
     "xfeat": {"model": "xfeat", "max_keypoints": 2048, "resize_max": 1024, "remove_borders": 0, "nms_radius": 2},
@@ -92,6 +92,8 @@ EXTRACTOR_PRESETS: dict[str, dict] = {
         "grayscale": True,
     },
 }
+
+register_presets(ExtractorConfig, EXTRACTOR_PRESETS)
 
 #: research variants of thesis Chapter 9 (semantic SuperPoint training, docs/superpoint.md): shipped
 #: so the experiments can be reproduced, but trained on a short CPU budget and weaker than the main

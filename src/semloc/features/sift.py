@@ -61,6 +61,7 @@ def root_sift(desc: np.ndarray) -> np.ndarray:
 
 @EXTRACTORS.register("sift")
 class SIFT(Extractor):
+    uses = ("max_keypoints", "options")
     name = "sift"
     family = "sift"
     descriptor_dim = 128

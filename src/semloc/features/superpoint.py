@@ -29,7 +29,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from semloc.config import ConfigError
+from semloc.errors import CheckpointError
 from semloc.features.base import EXTRACTORS, Extractor, ExtractorConfig
 
 logger = logging.getLogger(__name__)
@@ -49,10 +49,6 @@ PACKAGED_WEIGHTS: dict[str, str] = {
     "semloc-masked": "superpoint-semloc-masked.pth",
     "semloc-pseudo-filtered": "superpoint-semloc-pseudo-filtered.pth",
 }
-
-
-class CheckpointError(ConfigError):
-    """A SuperPoint/MagicPoint checkpoint is missing, unreadable or does not fit the network."""
 
 
 class SuperPointNet(nn.Module):
@@ -308,6 +304,8 @@ class SuperPoint(Extractor):
     """SuperPoint keypoints (heatmap NMS with ``nms_radius``, ``detection_threshold`` on the
     heatmap probability) and 256-D descriptors. Weights: ``weights`` = a checkpoint path in the
     public SuperPoint state-dict format, or ``variant`` = a packaged semloc model."""
+
+    uses = ("nms_radius", "weights")
 
     name = "superpoint"
     family = "superpoint"

@@ -42,6 +42,7 @@ def _stride_size(width: int, height: int) -> tuple[int, int]:
 
 @EXTRACTORS.register("xfeat")
 class XFeat(Extractor):
+    uses = ("nms_radius",)
     name = "xfeat"
     family = "xfeat"
     descriptor_dim = 64

@@ -8,18 +8,28 @@ Layouts (see docs/formats.md):
 * matches file: one group per pair ``name0.replace('/', '-')`` / ``name1.replace('/', '-')`` with
   ``matches0`` (int32, index into image 1 or -1) and ``matching_scores0`` (float32).
 
-Crash safety: the ``.h5`` file itself is only ever replaced by an atomic rename of a complete copy,
-so it always opens and never holds a half-written entry. New entries are first written one file
-each into ``<name>.h5.staging/`` (temp file + rename), and merged into the ``.h5`` by
-:meth:`H5Store.commit` (every ``commit_every`` entries and when the store closes). A run killed with
-``kill -9`` loses at most the entry in flight; the next run sees the staged entries, skips them and
-merges them. The root attributes of the run that staged entries are kept beside them
-(``attrs.json``, see :func:`read_staged_attrs`) so a rerun can tell whether they were made with
-the same settings.
+Crash safety and cost. The ``.h5`` file itself is only ever replaced by an atomic rename of a complete
+file, so it always opens and never holds a half-written entry. An entry goes through three places:
+
+1. :meth:`H5Store.put` writes it as one file in ``<name>.h5.staging/`` (temp file + rename);
+2. :meth:`H5Store.commit` (every ``commit_every`` entries) packs the staged entries into one new shard
+   ``<name>.h5.shards/NNNNNN.h5`` (temp file + rename) and deletes them;
+3. :meth:`H5Store.close` merges the previous ``.h5``, every shard and the last staged entries into the
+   new ``.h5`` once (one shard and nothing else: the shard is renamed).
+
+So each entry is written at most three times whatever the store's size (the old design copied the
+whole file at every commit: quadratic). A run killed with ``kill -9`` loses at most the entry in
+flight; the next run sees the shards and staged entries, skips them and merges them.
+
+Identity: a store made with ``producer=`` (a JSON-able description of the code and config that make
+its entries) records it in the file, its shards and its staging folder, and refuses to be extended by
+a run with another producer (:class:`StoreError`, one line); ``overwrite=True`` starts a new store
+instead (the old file is replaced at close, other runs' leftovers are discarded).
 """
 
 from __future__ import annotations
 
+import errno
 import fcntl
 import hashlib
 import io
@@ -27,6 +37,7 @@ import json
 import logging
 import os
 import shutil
+import zipfile
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -46,21 +57,36 @@ class StoreError(SemlocError, RuntimeError):
 
 #: file in the staging folder holding the root attributes of the run that staged its entries
 STAGED_ATTRS = "attrs.json"
+#: root attribute holding the producer identity of a store
+PRODUCER_ATTR = "semloc_producer"
+
+
+def _staging_dir(path: Path) -> Path:
+    return path.with_name(path.name + ".staging")
+
+
+def _shards_dir(path: Path) -> Path:
+    return path.with_name(path.name + ".shards")
 
 
 def read_staged_attrs(path: str | Path) -> dict[str, Any] | None:
-    """Root attributes of the (interrupted) run whose entries wait in ``path``'s staging folder.
-
-    None when nothing is staged or the run did not record them.
-    """
-    staging = Path(path).with_name(Path(path).name + ".staging")
+    """Root attributes of the (interrupted) run whose entries wait in ``path``'s staging folder or
+    shards. None when nothing is waiting or the run did not record them."""
+    path = Path(path)
+    staging = _staging_dir(path)
     attrs_file = staging / STAGED_ATTRS
-    if not attrs_file.exists() or not any(staging.glob("*.npz")):
-        return None
-    try:
-        return json.loads(attrs_file.read_text())
-    except (OSError, json.JSONDecodeError):
-        return None
+    if attrs_file.exists() and any(staging.glob("*.npz")):
+        try:
+            return dict(json.loads(attrs_file.read_text()))
+        except (OSError, json.JSONDecodeError):
+            return None
+    shards = sorted(_shards_dir(path).glob("*.h5"))
+    if shards:
+        try:
+            return read_attrs(shards[0])
+        except OSError:
+            return None
+    return None
 
 
 def names_to_pair(name0: str, name1: str) -> str:
@@ -83,15 +109,40 @@ def list_entries(path: str | Path) -> list[str]:
 
 def _encode_attr(value: Any) -> Any:
     if isinstance(value, (dict, list, tuple)):
-        return json.dumps(value)
+        return json.dumps(value, sort_keys=True, default=str)
     return value
+
+
+def _canonical(value: Any) -> Any:
+    """A JSON round trip, so a producer compares equal however it was built."""
+    return json.loads(json.dumps(value, sort_keys=True, default=str))
+
+
+def _write_npz(dest: Path, payload: dict[str, np.ndarray]) -> int:
+    """One staged entry as a deflated ``.npz`` (level 1: cheap, about the size of the final gzip)."""
+    buf = io.BytesIO()
+    with zipfile.ZipFile(buf, "w", compression=zipfile.ZIP_DEFLATED, compresslevel=1) as zf:
+        for name, arr in payload.items():
+            with zf.open(name + ".npy", "w", force_zip64=True) as fh:
+                np.lib.format.write_array(fh, np.asanyarray(arr), allow_pickle=False)
+    data = buf.getvalue()
+    with atomic_path(dest) as tmp:
+        tmp.write_bytes(data)
+    return len(data)
+
+
+def _no_space(err: OSError, path: Path) -> StoreError | None:
+    if err.errno in (errno.ENOSPC, errno.EDQUOT) or "No space left" in str(err) or "file too large" in str(err).lower():
+        return StoreError(f"no space left on device while writing {path}")
+    return None
 
 
 class H5Store:
     """A store of named entries, each a dict of numpy arrays plus scalar attributes.
 
-    Use as a context manager; entries already present (in the file or staged) are reported by
-    ``key in store`` so callers can skip finished work.
+    Use as a context manager; entries already present (in the file, its shards or staged) are
+    reported by ``key in store`` so callers can skip finished work. ``bytes_written`` counts every
+    byte this store wrote (staged entries, shards, the final file).
     """
 
     def __init__(
@@ -100,36 +151,82 @@ class H5Store:
         overwrite: bool = False,
         attrs: dict[str, Any] | None = None,
         commit_every: int = 500,
+        producer: dict[str, Any] | None = None,
     ):
         self.path = Path(path)
-        self.staging = self.path.with_name(self.path.name + ".staging")
+        self.staging = _staging_dir(self.path)
+        self.shards = _shards_dir(self.path)
         self.overwrite = overwrite
         self.attrs = dict(attrs or {})
-        self.commit_every = commit_every
-        self._lock_fh = None
+        self.producer = _canonical(producer) if producer is not None else None
+        if self.producer is not None:
+            self.attrs[PRODUCER_ATTR] = self.producer
+        self.commit_every = max(1, int(commit_every))
+        self.bytes_written = 0
+        self._lock_fh: Any = None
         self._existing: set[str] = set()
+        self._sharded: dict[str, Path] = {}
         self._staged: dict[str, Path] = {}
         self._written: set[str] = set()
         self._since_commit = 0
+        self._drop_existing = False
 
     # -- lifecycle ---------------------------------------------------------------------------
     def open(self) -> H5Store:
         self.path.parent.mkdir(parents=True, exist_ok=True)
         lock_path = self.path.with_name(self.path.name + ".lock")
-        self._lock_fh = open(lock_path, "w")
+        self._lock_fh = open(lock_path, "w")  # noqa: SIM115 -- held until close()
         try:
             fcntl.flock(self._lock_fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError as err:
             self._lock_fh.close()
             self._lock_fh = None
             raise StoreError(f"{self.path} is being written by another process") from err
+        try:
+            self._load_state()
+        except BaseException:
+            self._release()
+            raise
+        return self
+
+    def _load_state(self) -> None:
         if self.path.exists():
             try:
                 self._existing = set(list_entries(self.path))
+                stored = read_attrs(self.path).get(PRODUCER_ATTR)
             except OSError as err:
                 raise StoreError(
                     f"{self.path} exists but is not a readable HDF5 file ({err}); move it away or choose another output"
                 ) from err
+            if self.overwrite:
+                self._existing, self._drop_existing = set(), True
+            elif self.producer is not None and stored is not None and stored != self.producer:
+                raise StoreError(self._mismatch(self.path, stored))
+        # leftovers of killed writes: never read (we hold the lock, so nothing is writing them)
+        for pattern_dir in (self.staging, self.shards, self.path.parent):
+            if pattern_dir.exists():
+                for f in pattern_dir.glob(".*.tmp"):
+                    if pattern_dir != self.path.parent or f.name.startswith(f".{self.path.name}."):
+                        f.unlink()
+        waiting = read_staged_attrs(self.path)
+        waiting_producer = (waiting or {}).get(PRODUCER_ATTR)
+        other = self.producer is not None and waiting_producer is not None and waiting_producer != self.producer
+        if other and not self.overwrite:
+            raise StoreError(
+                f"{self.path}: an interrupted run with another config left entries in "
+                f"{self.shards.name}/ or {self.staging.name}/; rerun it with the same config, or overwrite"
+            )
+        if self.overwrite:
+            self._discard_waiting()
+        for shard in sorted(self.shards.glob("*.h5")) if self.shards.exists() else []:
+            try:
+                keys = list_entries(shard)
+            except OSError:
+                logger.warning("dropping unreadable shard %s", shard)
+                shard.unlink()
+                continue
+            for key in keys:
+                self._sharded[key] = shard
         self.staging.mkdir(exist_ok=True)
         for f in sorted(self.staging.glob("*.npz")):
             try:
@@ -140,28 +237,42 @@ class H5Store:
                 f.unlink()
                 continue
             self._staged[key] = f
-        for f in self.staging.glob(".*.tmp"):
-            f.unlink()  # leftovers of a write that was killed
-        for f in self.path.parent.glob(f".{self.path.name}.*.tmp"):
-            f.unlink()  # a commit that was killed (we hold the lock: no commit is running)
-        if self._staged:
-            logger.info("%s: %d staged entries from an interrupted run", self.path.name, len(self._staged))
+        if self._staged or self._sharded:
+            logger.info(
+                "%s: %d entries from an interrupted run", self.path.name, len(set(self._staged) | set(self._sharded))
+            )
         else:
             (self.staging / STAGED_ATTRS).unlink(missing_ok=True)
-        return self
+
+    def _mismatch(self, where: Path, stored: Any) -> str:
+        return (
+            f"{where} holds entries made with another config ({_describe(stored)}; this run: "
+            f"{_describe(self.producer)}); use another output or overwrite"
+        )
+
+    def _discard_waiting(self) -> None:
+        if self.shards.exists():
+            shutil.rmtree(self.shards)
+        if self.staging.exists():
+            for f in self.staging.iterdir():
+                f.unlink()
 
     def close(self) -> None:
         try:
             if self._lock_fh is not None:
-                self.commit()
+                self.finalize()
         finally:
-            if self._lock_fh is not None:
-                if not self._staged and self.staging.exists() and not any(self.staging.iterdir()):
-                    self.staging.rmdir()
-                self.path.with_name(self.path.name + ".lock").unlink(missing_ok=True)
-                fcntl.flock(self._lock_fh, fcntl.LOCK_UN)
-                self._lock_fh.close()
-                self._lock_fh = None
+            self._release()
+
+    def _release(self) -> None:
+        if self._lock_fh is None:
+            return
+        if self.staging.exists() and not any(self.staging.iterdir()):
+            self.staging.rmdir()
+        self.path.with_name(self.path.name + ".lock").unlink(missing_ok=True)
+        fcntl.flock(self._lock_fh, fcntl.LOCK_UN)
+        self._lock_fh.close()
+        self._lock_fh = None
 
     def __enter__(self) -> H5Store:
         return self.open()
@@ -173,18 +284,21 @@ class H5Store:
     def __contains__(self, key: str) -> bool:
         if self.overwrite:
             return key in self._written
-        return key in self._existing or key in self._staged
+        return key in self._existing or key in self._sharded or key in self._staged
 
     def keys(self) -> set[str]:
-        return self._existing | set(self._staged)
+        return self._existing | set(self._sharded) | set(self._staged)
 
     def discard_staged(self) -> None:
-        """Delete the staged (not yet committed) entries, e.g. ones made with other settings."""
+        """Delete the entries of an interrupted run (staged and sharded), e.g. made with other settings."""
         for f in self._staged.values():
             f.unlink(missing_ok=True)
         (self.staging / STAGED_ATTRS).unlink(missing_ok=True)
-        self._written -= set(self._staged)
+        for shard in set(self._sharded.values()):
+            shard.unlink(missing_ok=True)
+        self._written -= set(self._staged) | set(self._sharded)
         self._staged.clear()
+        self._sharded.clear()
         self._since_commit = 0
 
     # -- writes ------------------------------------------------------------------------------
@@ -196,12 +310,14 @@ class H5Store:
         payload = {k: np.asarray(v) for k, v in arrays.items()}
         payload["__key__"] = np.array(key)
         payload["__attrs__"] = np.array(json.dumps(attrs or {}, default=str))
-        if not self._staged:  # first entry of a new batch: record the settings it is made with
-            atomic_write_text(self.staging / STAGED_ATTRS, json.dumps(self.attrs, default=str))
-        buf = io.BytesIO()
-        np.savez(buf, **payload)
-        with atomic_path(dest) as tmp:
-            tmp.write_bytes(buf.getvalue())
+        try:
+            if not self._staged:  # first entry of a new batch: record the settings it is made with
+                self.bytes_written += len(
+                    atomic_write_text(self.staging / STAGED_ATTRS, json.dumps(self.attrs, default=str)).read_bytes()
+                )
+            self.bytes_written += _write_npz(dest, payload)
+        except OSError as err:
+            raise (_no_space(err, dest) or err) from err
         self._staged[key] = dest
         self._written.add(key)
         self._since_commit += 1
@@ -209,49 +325,129 @@ class H5Store:
             self.commit()
 
     def commit(self) -> None:
-        """Merge staged entries into the HDF5 file (copy + append + atomic rename)."""
-        if not self._staged and self.path.exists() and not self._attrs_changed():
+        """Pack the staged entries into a new shard (written once, atomically)."""
+        if not self._staged:
             return
-        with atomic_path(self.path, suffix=".h5.tmp") as tmp:
-            if self.path.exists():
-                shutil.copyfile(self.path, tmp)
-                mode = "a"
-            else:
-                mode = "w"
-            with h5py.File(tmp, mode) as fh:
-                for key, value in self.attrs.items():
-                    fh.attrs[key] = _encode_attr(value)
-                for key in sorted(self._staged):
-                    with np.load(self._staged[key], allow_pickle=False) as data:
-                        if key in fh:
-                            del fh[key]
-                        grp = fh.require_group(key)
-                        for name in data.files:
-                            if name.startswith("__"):
-                                continue
-                            arr = data[name]
-                            if arr.ndim >= 1 and arr.size > 64:
-                                grp.create_dataset(name, data=arr, compression="gzip", compression_opts=3)
-                            else:
-                                grp.create_dataset(name, data=arr)
-                        for akey, aval in json.loads(str(data["__attrs__"])).items():
-                            grp.attrs[akey] = _encode_attr(aval)
-        for f in self._staged.values():
+        self.shards.mkdir(exist_ok=True)
+        number = 1 + max((int(p.stem) for p in self.shards.glob("*.h5") if p.stem.isdigit()), default=0)
+        shard = self.shards / f"{number:06d}.h5"
+        try:
+            with atomic_path(shard, suffix=".h5.tmp") as tmp:
+                with h5py.File(tmp, "w") as fh:
+                    self._write_attrs(fh)
+                    for key in sorted(self._staged):
+                        _put_npz(fh, key, self._staged[key])
+                self.bytes_written += tmp.stat().st_size
+        except OSError as err:
+            raise (_no_space(err, shard) or err) from err
+        for key, f in self._staged.items():
+            self._sharded[key] = shard
             f.unlink(missing_ok=True)
         (self.staging / STAGED_ATTRS).unlink(missing_ok=True)
         _fsync_dir(self.staging)
-        self._existing |= set(self._staged)
         self._staged.clear()
         self._since_commit = 0
 
+    def finalize(self) -> None:
+        """Merge the previous file, every shard and the staged entries into the ``.h5`` (once)."""
+        if not self._staged and not self._sharded and not self._drop_existing:
+            if not self.path.exists() or self._attrs_changed():
+                self._merge()  # an empty store is still a file (e.g. no pairs to match)
+            return
+        shards = sorted(set(self._sharded.values()))
+        only_shard = not self._staged and len(shards) == 1 and (self._drop_existing or not self.path.exists())
+        if only_shard and not self._attrs_changed_in(shards[0]):
+            os.replace(shards[0], self.path)
+            _fsync_dir(self.path.parent)
+        else:
+            self._merge()
+        self._existing |= set(self._sharded) | set(self._staged)
+        for shard in shards:
+            shard.unlink(missing_ok=True)
+        for f in self._staged.values():
+            f.unlink(missing_ok=True)
+        (self.staging / STAGED_ATTRS).unlink(missing_ok=True)
+        if self.shards.exists() and not any(self.shards.iterdir()):
+            self.shards.rmdir()
+        self._sharded.clear()
+        self._staged.clear()
+        self._drop_existing = False
+        self._since_commit = 0
+
+    def _merge(self) -> None:
+        newer = set(self._sharded) | set(self._staged)
+        try:
+            with atomic_path(self.path, suffix=".h5.tmp") as tmp:
+                with h5py.File(tmp, "w") as out:
+                    self._write_attrs(out)
+                    if self.path.exists() and not self._drop_existing:
+                        with h5py.File(self.path, "r") as old:
+                            for key in sorted(self._existing - newer):
+                                _copy_group(old, out, key)
+                    by_shard: dict[Path, list[str]] = {}
+                    for key, shard in self._sharded.items():
+                        if key not in self._staged:
+                            by_shard.setdefault(shard, []).append(key)
+                    for shard, keys in sorted(by_shard.items()):
+                        with h5py.File(shard, "r") as src:
+                            for key in sorted(keys):
+                                _copy_group(src, out, key)
+                    for key in sorted(self._staged):
+                        _put_npz(out, key, self._staged[key])
+                self.bytes_written += tmp.stat().st_size
+        except OSError as err:
+            raise (_no_space(err, self.path) or err) from err
+
+    def _write_attrs(self, fh: h5py.File) -> None:
+        for key, value in self.attrs.items():
+            fh.attrs[key] = _encode_attr(value)
+
     def _attrs_changed(self) -> bool:
+        return self._attrs_changed_in(self.path)
+
+    def _attrs_changed_in(self, path: Path) -> bool:
         if not self.attrs:
             return False
-        with h5py.File(self.path, "r") as fh:
+        with h5py.File(path, "r") as fh:
             for key, value in self.attrs.items():
                 if key not in fh.attrs or fh.attrs[key] != _encode_attr(value):
                     return True
         return False
+
+
+def _describe(producer: Any) -> str:
+    if isinstance(producer, dict):
+        short = {k: producer[k] for k in ("stage", "model", "extractor", "matcher", "name") if k in producer}
+        digest = hashlib.sha1(json.dumps(producer, sort_keys=True, default=str).encode()).hexdigest()[:8]
+        return ", ".join(f"{k} {v}" for k, v in short.items()) + (" " if short else "") + f"#{digest}"
+    return str(producer)
+
+
+def _put_npz(fh: h5py.File, key: str, staged: Path) -> None:
+    with np.load(staged, allow_pickle=False) as data:
+        if key in fh:
+            del fh[key]
+        grp = fh.require_group(key)
+        for name in data.files:
+            if name.startswith("__"):
+                continue
+            arr = data[name]
+            if arr.ndim >= 1 and arr.size > 64:
+                grp.create_dataset(name, data=arr, compression="gzip", compression_opts=3)
+            else:
+                grp.create_dataset(name, data=arr)
+        for akey, aval in json.loads(str(data["__attrs__"])).items():
+            grp.attrs[akey] = _encode_attr(aval)
+
+
+def _copy_group(src: h5py.File, dst: h5py.File, key: str) -> None:
+    """Copy one entry (raw chunks, no recompression); parents of nested names are created."""
+    parent = key.rsplit("/", 1)[0] if "/" in key else ""
+    if parent:
+        dst.require_group(parent)
+    if key in dst:
+        del dst[key]
+    src.copy(src[key], dst[parent] if parent else dst, name=key.rsplit("/", 1)[-1])
 
 
 def read_entry(path: str | Path, key: str) -> dict[str, np.ndarray]:

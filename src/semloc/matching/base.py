@@ -8,28 +8,18 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from semloc.config import field
+from semloc.config import ConfigView, field
 from semloc.errors import SemlocError
 from semloc.features.base import Features
 from semloc.registry import Registry
 
+#: matcher plug-ins: one module per model in this package, found by the registry (:mod:`semloc.registry`)
 MATCHERS: Registry = Registry(
-    "matcher",
-    modules=[
-        "semloc.matching.nn",
-        "semloc.matching.sinkhorn",
-        "semloc.matching.lightglue",
-        "semloc.matching.lighterglue",
-        "semloc.matching.superglue",
-    ],
-    hints={
-        "nn": "semloc.matching.nn",
-        "sinkhorn": "semloc.matching.sinkhorn",
-        "lightglue": "semloc.matching.lightglue",
-        "lighterglue": "semloc.matching.lighterglue",
-        "superglue": "semloc.matching.superglue",
-    },
+    "matcher", package="semloc.matching", entry_points="semloc.matchers", skip=("base", "match", "presets")
 )
+
+#: fields that change where a matcher runs, not what it computes (never in cache keys)
+RUNTIME_FIELDS = ("device",)
 
 
 class IncompatibleFeaturesError(SemlocError, ValueError):
@@ -60,11 +50,14 @@ class MatcherConfig:
 
 class Matcher(abc.ABC):
     name: ClassVar[str] = ""
+    #: the MatcherConfig fields this matcher reads; they, and only they (with ``model``), enter the
+    #: cache key (:func:`matcher_key`), and reading any other field is an error
+    uses: ClassVar[tuple[str, ...]] = ()
     #: feature families this matcher accepts; empty = any descriptor
     accepts: ClassVar[tuple[str, ...]] = ()
 
     def __init__(self, conf: MatcherConfig):
-        self.conf = conf
+        self.conf: MatcherConfig = ConfigView(conf, ("model", *RUNTIME_FIELDS, *self.uses))  # type: ignore[assignment]
 
     def check(self, info: dict[str, Any]) -> None:
         """Raise :class:`IncompatibleFeaturesError` if features described by ``info`` don't fit."""
@@ -93,3 +86,10 @@ class Matcher(abc.ABC):
 
 def build_matcher(conf: MatcherConfig) -> Matcher:
     return MATCHERS.get(conf.model)(conf)
+
+
+def matcher_key(conf: MatcherConfig) -> dict[str, Any]:
+    """What identifies the matches ``conf`` makes: the model and the fields it declares
+    (:attr:`Matcher.uses`) — a change to ``ratio_threshold`` under LightGlue changes nothing."""
+    cls = MATCHERS.get(conf.model)
+    return {f: getattr(conf, f) for f in ("model", *cls.uses)}

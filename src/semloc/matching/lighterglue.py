@@ -61,6 +61,8 @@ def build_lighterglue(conf: MatcherConfig) -> torch.nn.Module:
 class LighterGlue(Matcher):
     """LighterGlue (XFeat's small LightGlue); ``depth_confidence``, ``width_confidence``, ``filter_threshold``."""
 
+    uses = ("depth_confidence", "width_confidence", "filter_threshold")
+
     name = "lighterglue"
     accepts = ("xfeat",)
 

@@ -45,6 +45,8 @@ def expected_descriptor_dim(family: str) -> int:
 class LightGlue(Matcher):
     """LightGlue with ``depth_confidence``, ``width_confidence`` and ``filter_threshold`` from the config."""
 
+    uses = ("features", "depth_confidence", "width_confidence", "filter_threshold")
+
     name = "lightglue"
     accepts = ("aliked", "disk")
 

@@ -11,10 +11,10 @@ import numpy as np
 from tqdm import tqdm
 
 from semloc.features.base import Features
-from semloc.features.extract import features_info, read_features
+from semloc.features.extract import features_info, features_producer, read_features
 from semloc.io.h5 import H5Store, names_to_pair
 from semloc.io.pairs import read_pairs
-from semloc.matching.base import Matcher, MatcherConfig, build_matcher
+from semloc.matching.base import Matcher, MatcherConfig, build_matcher, matcher_key
 
 logger = logging.getLogger(__name__)
 
@@ -59,7 +59,15 @@ def match(
         return cache[key]
 
     timings: list[float] = []
-    with H5Store(output, overwrite=overwrite) as store:
+    # the store refuses to mix in pairs matched by another matcher or from other features
+    producer = {
+        "stage": "matches",
+        "matcher": matcher_key(conf),
+        "features": features_producer(features_info(features)),
+        "features_ref": features_producer(features_info(features_ref)),
+        "filter": getattr(feature_filter, "identity", None) if feature_filter is not None else None,
+    }
+    with H5Store(output, overwrite=overwrite, producer=producer, attrs={"semloc_matches": producer}) as store:
         seen: set[frozenset] = set()
         todo = []
         for n0, n1 in pair_list:

@@ -46,6 +46,8 @@ def nearest_neighbours(
 class NearestNeighbor(Matcher):
     """Mutual nearest neighbour with ratio test and/or distance threshold; any descriptor."""
 
+    uses = ("mutual", "ratio_threshold", "distance_threshold")
+
     name = "nn"
 
     def _match(self, f0, f1):

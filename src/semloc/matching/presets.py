@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from semloc.config import ConfigError, deep_merge, from_dict
+from semloc.config import ConfigError, deep_merge, from_dict, register_presets
 from semloc.matching.base import MatcherConfig
 
 MATCHER_PRESETS: dict[str, dict] = {
@@ -22,6 +22,8 @@ MATCHER_PRESETS: dict[str, dict] = {
     "superglue": {"model": "superglue", "sinkhorn_iterations": 50, "match_threshold": 0.2},
     "superglue-fast": {"model": "superglue", "sinkhorn_iterations": 5, "match_threshold": 0.2},
 }
+
+register_presets(MatcherConfig, MATCHER_PRESETS)
 
 
 def matcher_preset(name: str, overrides: dict | None = None) -> MatcherConfig:

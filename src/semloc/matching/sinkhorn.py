@@ -133,6 +133,8 @@ class SinkhornMatcher(Matcher):
     ignoring rivals within ``options.dustbin_radius`` px, default 4, of the best candidate).
     """
 
+    uses = ("sinkhorn_iterations", "temperature", "match_threshold", "options")
+
     name = "sinkhorn"
 
     def __init__(self, conf):

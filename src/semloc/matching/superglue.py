@@ -39,7 +39,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from semloc.features.superpoint import CheckpointError
+from semloc.errors import CheckpointError
 from semloc.matching.base import MATCHERS, IncompatibleFeaturesError, Matcher, MatcherConfig
 from semloc.matching.sinkhorn import assignment_to_matches, log_optimal_transport
 
@@ -258,6 +258,8 @@ def load_superglue(path: str | Path, options: Mapping[str, Any] | None = None) -
 @MATCHERS.register("superglue")
 class SuperGlue(Matcher):
     """SuperGlue with a user-given checkpoint (``weights``); ``sinkhorn_iterations``, ``match_threshold``."""
+
+    uses = ("sinkhorn_iterations", "match_threshold", "weights", "options")
 
     name = "superglue"
 

@@ -7,7 +7,6 @@ from importlib import resources
 from pathlib import Path
 
 from semloc.config import ConfigError, deep_merge, from_dict, load_config, read_yaml
-from semloc.datasets.base import LocalizationDataset
 from semloc.pipeline.config import PipelineConfig
 
 
@@ -51,14 +50,3 @@ def build_pipeline_config(source: str | Path | None, overrides: list[str], base:
     """The preset ``base`` ← ``source`` (YAML file or preset name) ← ``--set`` overrides."""
     data = deep_merge(preset_dict(base), resolve_config_source(source))
     return load_config(PipelineConfig, data, overrides)
-
-
-def demo_dataset(preset: str, root: Path) -> LocalizationDataset:
-    """The synthetic benchmark ``preset`` in ``root``: generated unless a complete one is there."""
-    import torchvision  # noqa: F401  -- first imported after an EGL context exists, it segfaults
-
-    from semloc.datasets.synth import load_synth_dataset
-    from semloc.synth import generate_benchmark
-
-    generate_benchmark(preset, root)  # resumable: skips what is already rendered
-    return load_synth_dataset(root)

@@ -8,15 +8,17 @@ import json
 import logging
 import shutil
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
-from semloc.config import config_hash, from_dict, save_yaml, to_dict
-from semloc.datasets.base import LocalizationDataset
+from semloc.config import config_hash, save_yaml, to_dict
+from semloc.datasets.base import LocalizationDataset, reader_for
+from semloc.evaluation.evaluate import evaluate
 from semloc.io.atomic import atomic_path, atomic_write_text
-from semloc.localization.config import LocalizationConfig
+from semloc.io.poses import read_submission
 from semloc.pipeline.config import PipelineConfig
-from semloc.pipeline.stages import Stage, effective_localization, filtered_sides, plan_stages, run_stage
+from semloc.pipeline.stages import STAGES, Stage, StageRun, StageSpec, StageTableError, plan_stages, run_stage
 
 logger = logging.getLogger(__name__)
 
@@ -42,108 +44,6 @@ class PipelineResult:
         return {name: st.seconds for name, st in self.stages.items()}
 
 
-# -- stage functions: each takes its folder and returns {output name: path} ------------------------
-
-
-def _segmentation(dataset: LocalizationDataset, conf: PipelineConfig, out: Path) -> dict[str, Path]:
-    from semloc.semantics.masks import write_masks
-    from semloc.semantics.providers import build_segmenter
-
-    sem = conf.semantics
-    names = sorted({r.name for r in dataset.references + dataset.queries})
-    segmenter = build_segmenter(sem.segmentation, dataset.label_dir)
-    return {"masks": write_masks(dataset.image_dir, segmenter, out / "masks.h5", names, sem.all_groups())}
-
-
-def _side_names(dataset: LocalizationDataset, side: str) -> list[str]:
-    refs, queries = [r.name for r in dataset.references], [q.name for q in dataset.queries]
-    return {"query": queries, "reference": refs, "both": refs + queries, "none": []}[side]
-
-
-def _features(dataset: LocalizationDataset, conf: PipelineConfig, masks: Path | None, out: Path) -> dict[str, Path]:
-    from semloc.features.extract import extract
-
-    transform = None
-    if masks is not None and conf.semantics.mask_groups:
-        from semloc.semantics.masking import MaskImages
-
-        transform = MaskImages(masks, conf.semantics.mask_groups, _side_names(dataset, conf.semantics.mask_side))
-    names = sorted({r.name for r in dataset.references + dataset.queries})
-    try:
-        path = extract(dataset.image_dir, conf.features, out / "features.h5", names=names, image_transform=transform)
-    finally:
-        if transform is not None:
-            transform.close()
-    return {"features": path}
-
-
-def _filter(
-    dataset: LocalizationDataset, conf: PipelineConfig, features: Path, masks: Path, out: Path
-) -> dict[str, Path]:
-    from semloc.semantics.filtering import filter_features
-
-    filt = conf.semantics.filter
-    names = _side_names(dataset, filt.side)
-    return {"features": filter_features(features, masks, filt, names, out / "features.h5")}
-
-
-def _reference_pairs(dataset: LocalizationDataset, conf: PipelineConfig, out: Path) -> dict[str, Path]:
-    from semloc.pairs import make_pairs
-
-    return {"pairs": make_pairs(dataset.references, conf.reference_pairs, out / "pairs-ref.txt")}
-
-
-def _match(pairs: Path, features: Path, features_ref: Path, conf: PipelineConfig, out: Path) -> dict[str, Path]:
-    from semloc.matching.match import match
-
-    return {"matches": match(pairs, features, conf.matching, out / "matches.h5", features_ref=features_ref)}
-
-
-def _mapping(
-    dataset: LocalizationDataset, conf: PipelineConfig, features: Path, matches: Path, pairs: Path, out: Path
-) -> dict[str, Path]:
-    from semloc.mapping import build_model
-
-    model = build_model(
-        dataset.references, dataset.image_dir, features, matches, pairs, conf.mapping, out, seed=conf.mapping.seed
-    )
-    return {"model": model, "stats": out / "stats.json"}
-
-
-def _query_pairs(dataset: LocalizationDataset, conf: PipelineConfig, features: Path, out: Path) -> dict[str, Path]:
-    from semloc.pairs import pairs_exhaustive, query_pairs_from_poses
-
-    qp = conf.query_pairs
-    refs, queries = dataset.references, dataset.queries
-    if qp.method == "retrieval":
-        from semloc.retrieval import retrieve
-
-        path = retrieve(
-            features, [r.name for r in refs], [q.name for q in queries], conf.retrieval, out, images=dataset.image_dir
-        )
-    elif qp.method == "poses":
-        path = query_pairs_from_poses(queries, refs, out / "pairs-query.txt", conf.retrieval.num_loc, qp.max_angle)
-    else:
-        path = pairs_exhaustive([q.name for q in queries], out / "pairs-query.txt", [r.name for r in refs])
-    return {"pairs": path}
-
-
-def _localization(
-    dataset: LocalizationDataset,
-    conf: PipelineConfig,
-    model: Path,
-    features: Path,
-    matches: Path,
-    pairs: Path,
-    out: Path,
-) -> dict[str, Path]:
-    from semloc.localization import localize
-
-    loc_conf = from_dict(LocalizationConfig, effective_localization(conf))
-    poses = localize(dataset.queries, model, features, matches, pairs, loc_conf, out, seed=conf.seed)
-    return {"poses": poses, "log": out / "log.jsonl", "summary": out / "summary.json"}
-
-
 # -- the pipeline ------------------------------------------------------------------------------------
 
 
@@ -157,9 +57,6 @@ def _check_dataset(dataset: LocalizationDataset) -> None:
 
 
 def _evaluate(dataset: LocalizationDataset, conf: PipelineConfig, poses: Path, out: Path) -> dict | None:
-    from semloc.evaluation.evaluate import evaluate
-    from semloc.io.poses import read_submission
-
     gt = {q.name: q.pose for q in dataset.queries if q.pose is not None}
     if not gt:
         logger.info("no query ground truth: evaluation skipped")
@@ -175,62 +72,45 @@ def _copy(src: Path, dst: Path) -> Path:
 
 
 def _write_submissions(dataset: LocalizationDataset, conf: PipelineConfig, poses: Path, run_dir: Path) -> list[Path]:
-    """The benchmark's submission files: visuallocalization.net format (``submission.txt``, names
-    as ``conf.submission_names``) and, for 4Seasons, the relative-pose files."""
-    from semloc.io.poses import read_submission, write_submission
-
-    estimates = read_submission(poses)
-    written = [write_submission(run_dir / "submission.txt", estimates, name_style=conf.submission_names)]
-    if dataset.meta.get("kind") == "fourseasons" and dataset.meta.get("relocalization"):
-        from semloc.datasets.fourseasons import relative_submission
-
-        written += relative_submission(dataset, estimates, run_dir / "4seasons")
-    return written
+    """The benchmark's submission files, as the dataset's reader wants them (names as
+    ``conf.submission_names``)."""
+    return reader_for(dataset).write_submissions(dataset, read_submission(poses), run_dir, conf.submission_names)
 
 
-def run_pipeline(dataset: LocalizationDataset, conf: PipelineConfig, output_dir: str | Path) -> PipelineResult:
-    """Run (or resume) the whole pipeline; finished stages are reused. Writes into ``output_dir``:
-    the stage folders, ``runs/<config hash>/`` (resolved ``config.yaml``, ``poses.txt``,
-    ``result.json``, evaluation files) and copies of the latest run's ``config.yaml``,
-    ``poses.txt`` and ``result.json`` at the top."""
+def run_pipeline(
+    dataset: LocalizationDataset,
+    conf: PipelineConfig,
+    output_dir: str | Path,
+    table: Sequence[StageSpec] | None = None,
+) -> PipelineResult:
+    """Run (or resume) the stages of ``table`` (default: :data:`~semloc.pipeline.stages.STAGES`);
+    finished stages are reused. Writes into ``output_dir``: the stage folders, ``runs/<config hash>/``
+    (resolved ``config.yaml``, ``poses.txt``, ``result.json``, evaluation files) and copies of the
+    latest run's ``config.yaml``, ``poses.txt`` and ``result.json`` at the top."""
     _check_dataset(dataset)
     t0 = time.perf_counter()
     output_dir = Path(output_dir)
-    stages = plan_stages(conf, dataset, output_dir)
-    run_dir = output_dir / "runs" / config_hash({"config": to_dict(conf), "dataset": stages["features"].key["dataset"]})
+    table = STAGES if table is None else tuple(table)
+    stages = plan_stages(conf, dataset, output_dir, table)
+    run_dir = (
+        output_dir / "runs" / config_hash({"config": to_dict(conf), "stages": {n: s.hash for n, s in stages.items()}})
+    )
     save_yaml(conf, run_dir / "config.yaml")
 
-    masks = None
-    if "segmentation" in stages:
-        masks = run_stage(stages["segmentation"], lambda d: _segmentation(dataset, conf, d))["masks"]
-    features = run_stage(stages["features"], lambda d: _features(dataset, conf, masks, d))["features"]
-    ref_feats = query_feats = loc_feats = features
-    if "filter" in stages:
-        filtered = loc_feats = run_stage(stages["filter"], lambda d: _filter(dataset, conf, features, masks, d))[
-            "features"
-        ]
-        ref_filtered, query_filtered = filtered_sides(conf)
-        ref_feats = filtered if ref_filtered else features
-        query_feats = filtered if query_filtered else features
-    ref_pairs = run_stage(stages["reference_pairs"], lambda d: _reference_pairs(dataset, conf, d))["pairs"]
-    ref_matches = run_stage(stages["reference_matches"], lambda d: _match(ref_pairs, ref_feats, ref_feats, conf, d))[
-        "matches"
-    ]
-    model = run_stage(stages["mapping"], lambda d: _mapping(dataset, conf, ref_feats, ref_matches, ref_pairs, d))[
-        "model"
-    ]
-    query_pairs = run_stage(stages["query_pairs"], lambda d: _query_pairs(dataset, conf, features, d))["pairs"]
-    query_matches = run_stage(stages["query_matches"], lambda d: _match(query_pairs, query_feats, ref_feats, conf, d))[
-        "matches"
-    ]
-    loc = run_stage(
-        stages["localization"], lambda d: _localization(dataset, conf, model, loc_feats, query_matches, query_pairs, d)
-    )
+    for stage in stages.values():
+        spec = stage.spec
+        assert spec is not None
+        inputs = {arg: stages[ref.split(".")[0]].outputs[ref.split(".", 1)[1]] for arg, ref in stage.inputs.items()}
+        run_stage(stage, lambda d, spec=spec, inputs=inputs: spec.fn(StageRun(spec, dataset, conf, d, inputs)))
+    if "localization" not in stages:
+        raise StageTableError("the stage table has no localization stage")
+    loc = stages["localization"].outputs
 
     poses = _copy(loc["poses"], run_dir / "poses.txt")
     submissions = _write_submissions(dataset, conf, loc["poses"], run_dir)
     metrics = _evaluate(dataset, conf, loc["poses"], run_dir / "evaluation")
     result = PipelineResult(output_dir, run_dir, poses, loc["log"], stages, metrics, time.perf_counter() - t0)
+    model_stats = stages["mapping"].outputs.get("stats") if "mapping" in stages else None
     summary = {
         "dataset": dataset.name,
         "seed": conf.seed,
@@ -243,7 +123,7 @@ def run_pipeline(dataset: LocalizationDataset, conf: PipelineConfig, output_dir:
             for n, s in stages.items()
         },
         "localization": json.loads(Path(loc["summary"]).read_text()),
-        "model": json.loads(Path(stages["mapping"].outputs["stats"]).read_text()),
+        "model": json.loads(Path(model_stats).read_text()) if model_stats else None,
         "metrics": {k: v for k, v in (metrics or {}).items() if k != "queries"} or None,
         "seconds": round(result.seconds, 3),
     }

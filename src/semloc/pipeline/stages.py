@@ -1,55 +1,201 @@
-"""Stage planning: every stage's output folder is keyed by the hash of its own config and all of
-its upstream stages' configs, so runs that differ only downstream share the upstream outputs.
+"""The pipeline as one declarative table of stages, and the one cache policy that goes with it.
+
+Each row of :data:`STAGES` (a :class:`StageSpec`) says: the stage's name, the function that computes
+it into a folder, the config it reads (the resolved config of the one plug-in in use), the upstream
+outputs it takes, the parts of the dataset it reads, what it writes, and a version number. Planning
+(:func:`plan_stages`), cache keys, wiring (:func:`semloc.pipeline.run.run_pipeline`), ``semloc run
+--help`` and the studies all derive from the table; a study is the table with a row inserted or
+replaced (:func:`replace_stage`, :func:`insert_stage`), so it shares the cache.
+
+On disk::
 
     <output_dir>/<stage>/<hash>/...          outputs of one stage
-    <output_dir>/<stage>/<hash>/stage.json   marker written when the stage finished: its key
-                                             (config + upstream hashes), outputs and run time
+    <output_dir>/<stage>/<hash>/stage.json   written when the stage finished: its key, outputs, time
 
-A stage whose marker exists is skipped (its outputs are reused).
+The key of a stage (its ``<hash>``) is the hash of: the stage's resolved config, its upstream stages'
+keys, the stage version, the semloc version, and the fingerprint of the dataset parts it reads
+(:class:`DatasetFingerprint`: cameras, poses and names of references and queries, image and label
+file sizes + modification times). A benchmark regenerated into the same folder, an edited pose or a
+fixed bug (a bumped stage version) therefore gets new folders: nothing stale is ever reused. A stage
+whose marker exists is skipped; inside a stage, the stores resume half-done work only when it was
+made by the same producer (see :class:`semloc.io.h5.H5Store`).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import logging
+import os
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from semloc.config import config_hash, to_dict
-from semloc.datasets.base import LocalizationDataset
+import numpy as np
+
+from semloc import __version__
+from semloc.config import config_hash, from_dict, to_dict
+from semloc.datasets.base import ImageRecord, LocalizationDataset
+from semloc.errors import SemlocError
+from semloc.features.base import extractor_key
+from semloc.features.extract import extract
 from semloc.io.atomic import atomic_write_text
+from semloc.localization import localize
+from semloc.localization.config import LocalizationConfig
+from semloc.mapping import build_model
+from semloc.matching.base import matcher_key
+from semloc.matching.match import match
+from semloc.pairs import make_pairs, pairs_exhaustive, query_pairs_from_poses
 from semloc.pipeline.config import PipelineConfig
+from semloc.retrieval import retrieve
+from semloc.semantics.filtering import filter_features
+from semloc.semantics.masking import MaskImages
+from semloc.semantics.masks import write_masks
+from semloc.semantics.providers import build_segmenter
 
 logger = logging.getLogger(__name__)
 
 MARKER = "stage.json"
 
-#: stage names in execution order
-STAGE_ORDER = (
-    "segmentation",
-    "features",
-    "filter",
-    "reference_pairs",
-    "reference_matches",
-    "mapping",
-    "query_pairs",
-    "query_matches",
-    "localization",
-)
+
+class StageTableError(SemlocError, ValueError):
+    """A stage table that cannot be planned (an input from a stage that does not run before it)."""
+
+
+# -- the dataset fingerprint --------------------------------------------------------------------------
+
+
+def _sha(obj: Any) -> str:
+    return hashlib.sha1(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+def _camera(rec: ImageRecord) -> list[Any]:
+    cam = rec.camera
+    return [cam.model, cam.width, cam.height, [float(v) for v in cam.params]]
+
+
+def _pose(rec: ImageRecord) -> list[float] | None:
+    if rec.pose is None:
+        return None
+    return [round(float(v), 12) for v in (*np.asarray(rec.pose.R).ravel(), *np.asarray(rec.pose.t).ravel())]
+
+
+def file_stamp(path: str | Path | None) -> list[Any] | None:
+    """Size and modification time of a file (None when unset or missing): a cheap content identity."""
+    if not path:
+        return None
+    try:
+        st = os.stat(path)
+    except OSError:
+        return None
+    return [str(path), st.st_size, st.st_mtime_ns]
+
+
+class DatasetFingerprint:
+    """Content identity of the parts of a dataset a stage reads, each computed once per run.
+
+    Parts: ``references`` (names, cameras, poses), ``queries`` (names, cameras), ``query_poses``
+    (ground-truth query poses: only the oracle pairs read them), ``images`` (size and mtime of every
+    reference and query image), ``labels`` (the same for label maps), ``meta`` (the reader's own
+    identity, e.g. the benchmark's seed).
+    """
+
+    PARTS = ("references", "queries", "query_poses", "images", "labels", "meta")
+
+    def __init__(self, dataset: LocalizationDataset):
+        self.dataset = dataset
+        self._cache: dict[str, str] = {}
+
+    def part(self, name: str) -> str:
+        if name not in self.PARTS:
+            raise StageTableError(f"unknown dataset part {name!r}; parts: {', '.join(self.PARTS)}")
+        if name not in self._cache:
+            self._cache[name] = _sha(self._compute(name))
+        return self._cache[name]
+
+    def parts(self, names: Sequence[str]) -> dict[str, str]:
+        return {n: self.part(n) for n in sorted(set(names))}
+
+    def _compute(self, name: str) -> Any:
+        ds = self.dataset
+        if name == "references":
+            return [[r.name, _camera(r), _pose(r)] for r in sorted(ds.references, key=lambda r: r.name)]
+        if name == "queries":
+            return [[q.name, _camera(q)] for q in sorted(ds.queries, key=lambda q: q.name)]
+        if name == "query_poses":
+            return [[q.name, _pose(q)] for q in sorted(ds.queries, key=lambda q: q.name)]
+        if name == "images":
+            names = sorted({r.name for r in ds.references + ds.queries})
+            return [[n, *(file_stamp(Path(ds.image_dir) / n) or [None])[1:]] for n in names]
+        if name == "labels":
+            if ds.label_dir is None:
+                return None
+            names = sorted({r.name for r in ds.references + ds.queries})
+            return [[n, *(file_stamp(Path(ds.label_dir) / Path(n).with_suffix(".png")) or [None])[1:]] for n in names]
+        return {k: v for k, v in sorted(ds.meta.items()) if isinstance(v, (str, int, float, bool, type(None)))}
+
+
+# -- the table ------------------------------------------------------------------------------------------
+
+
+@dataclass
+class StageRun:
+    """What a stage function gets: the dataset, the whole config, its folder and its inputs' paths."""
+
+    spec: StageSpec
+    dataset: LocalizationDataset
+    conf: PipelineConfig
+    dir: Path
+    inputs: dict[str, Path]
+
+    def input(self, name: str) -> Path:
+        return self.inputs[name]
+
+
+def _nothing(conf: PipelineConfig) -> dict[str, str]:
+    return {}
+
+
+def _always(conf: PipelineConfig) -> bool:
+    return True
+
+
+@dataclass(frozen=True)
+class StageSpec:
+    """One row of the stage table.
+
+    ``config(conf)`` is the part of the pipeline config the stage's result depends on (resolved: only
+    the plug-in in use); ``inputs(conf)`` maps the function's argument names to ``"stage.output"`` of
+    upstream stages; ``dataset`` names the :class:`DatasetFingerprint` parts it reads; ``version`` is
+    bumped whenever the stage's code changes what it computes.
+    """
+
+    name: str
+    fn: Callable[[StageRun], dict[str, Path]]
+    config: Callable[[PipelineConfig], Any]
+    outputs: tuple[str, ...]
+    inputs: Callable[[PipelineConfig], dict[str, str]] = _nothing
+    dataset: tuple[str, ...] | Callable[[PipelineConfig], tuple[str, ...]] = ()
+    version: int = 1
+    applies: Callable[[PipelineConfig], bool] = _always
+    help: str = ""
 
 
 @dataclass
 class Stage:
+    """A planned stage: its spec, key, folder and (once run) outputs."""
+
     name: str
     key: dict[str, Any]
     root: Path
     outputs: dict[str, Path] = field(default_factory=dict)
     seconds: float = 0.0
     skipped: bool = False
+    spec: StageSpec | None = None
+    inputs: dict[str, str] = field(default_factory=dict)
 
     @property
     def hash(self) -> str:
@@ -63,100 +209,51 @@ class Stage:
         return (self.dir / MARKER).exists()
 
 
-def _digest(names: list[str]) -> str:
-    return hashlib.sha1("\n".join(sorted(names)).encode()).hexdigest()[:12]
-
-
-def dataset_key(dataset: LocalizationDataset) -> dict[str, str]:
-    """What identifies a dataset for caching: its image folder and the names of its images."""
+def stage_key(
+    spec: StageSpec, conf: PipelineConfig, upstream: dict[str, str], fingerprint: DatasetFingerprint
+) -> dict[str, Any]:
+    """The cache identity of a stage: config, upstream keys, stage + semloc version, dataset parts."""
     return {
-        "name": dataset.name,
-        "image_dir": str(Path(dataset.image_dir).resolve()),
-        "references": _digest([r.name for r in dataset.references]),
-        "queries": _digest([q.name for q in dataset.queries]),
+        "stage": spec.name,
+        "version": spec.version,
+        "semloc": __version__,
+        "config": to_dict(spec.config(conf)),
+        "inputs": upstream,
+        "dataset": fingerprint.parts(spec.dataset(conf) if callable(spec.dataset) else spec.dataset),
     }
 
 
-def effective_localization(conf: PipelineConfig) -> dict[str, Any]:
-    """Localization config as run: weighted RANSAC is switched on when semantic filtering is in
-    weight mode (query keypoint weights and reference 3D-point weights; otherwise unused)."""
-    loc = to_dict(conf.localization)
-    filt = conf.semantics.filter
-    if filt.mode == "weight" and filt.side != "none":
-        loc["weighted"] = True
-    return loc
-
-
-def filtered_sides(conf: PipelineConfig) -> tuple[bool, bool]:
-    """``(reference, query)``: whether that side is matched with the filter's features. Only drop
-    mode changes keypoints; weight mode keeps every keypoint and descriptor, so matching and mapping
-    are those of the unfiltered features and only localization reads the filter's file."""
-    filt = conf.semantics.filter
-    drop = filt.side != "none" and filt.mode == "drop"
-    return drop and filt.side in ("reference", "both"), drop and filt.side in ("query", "both")
-
-
-def plan_stages(conf: PipelineConfig, dataset: LocalizationDataset, output_dir: str | Path) -> dict[str, Stage]:
-    """The stages ``run_pipeline`` will run for ``conf`` (only those that apply), with their folders."""
+def plan_stages(
+    conf: PipelineConfig,
+    dataset: LocalizationDataset,
+    output_dir: str | Path,
+    table: Sequence[StageSpec] | None = None,
+    fingerprint: DatasetFingerprint | None = None,
+) -> dict[str, Stage]:
+    """The stages of ``table`` (default :data:`STAGES`) that apply to ``conf``, in order, with keys."""
     root = Path(output_dir)
-    sem = conf.semantics
-    ds = dataset_key(dataset)
+    fingerprint = fingerprint or DatasetFingerprint(dataset)
     stages: dict[str, Stage] = {}
-
-    def add(name: str, key: dict[str, Any]) -> Stage:
-        stages[name] = Stage(name, key, root)
-        return stages[name]
-
-    seg = None
-    if sem.enabled:
-        seg = add(
-            "segmentation", {"dataset": ds, "segmentation": to_dict(sem.segmentation), "groups": to_dict(sem.groups)}
+    for spec in STAGES if table is None else table:
+        if not spec.applies(conf):
+            continue
+        wiring = spec.inputs(conf)
+        upstream: dict[str, str] = {}
+        for arg, ref in sorted(wiring.items()):
+            stage_name, _, output = ref.partition(".")
+            if stage_name not in stages:
+                raise StageTableError(
+                    f"stage {spec.name}: input {arg} = {ref}, but stage {stage_name} does not run before it"
+                )
+            up = stages[stage_name]
+            if up.spec is not None and output not in up.spec.outputs:
+                raise StageTableError(
+                    f"stage {spec.name}: input {arg} = {ref}, but {stage_name} has no output {output!r}"
+                )
+            upstream[arg] = f"{up.hash}.{output}"
+        stages[spec.name] = Stage(
+            spec.name, stage_key(spec, conf, upstream, fingerprint), root, spec=spec, inputs=wiring
         )
-    masking = (
-        {"groups": list(sem.mask_groups), "side": sem.mask_side, "masks": seg.hash}
-        if (sem.mask_groups and seg)
-        else None
-    )
-    feats = add("features", {"dataset": ds, "features": to_dict(conf.features), "masking": masking})
-    # the features each side is matched with (filtered_sides); a filtered file holds every image
-    # but only filters its side, so an unfiltered side keeps the upstream key
-    ref_feats = query_feats = loc_feats = feats
-    if sem.filter.side != "none":
-        filt = loc_feats = add("filter", {"features": feats.hash, "masks": seg.hash, "filter": to_dict(sem.filter)})
-        ref_filtered, query_filtered = filtered_sides(conf)
-        ref_feats = filt if ref_filtered else feats
-        query_feats = filt if query_filtered else feats
-    ref_pairs = add("reference_pairs", {"dataset": ds, "reference_pairs": to_dict(conf.reference_pairs)})
-    ref_matches = add(
-        "reference_matches", {"features": ref_feats.hash, "pairs": ref_pairs.hash, "matching": to_dict(conf.matching)}
-    )
-    mapping = add("mapping", {"matches": ref_matches.hash, "mapping": to_dict(conf.mapping)})
-    if conf.query_pairs.method == "retrieval":
-        qp_key = {"features": feats.hash, "retrieval": to_dict(conf.retrieval)}
-    elif conf.query_pairs.method == "poses":
-        qp_key = {"dataset": ds, "oracle": to_dict(conf.query_pairs), "num": conf.retrieval.num_loc}
-    else:
-        qp_key = {"dataset": ds, "exhaustive": True}
-    query_pairs = add("query_pairs", qp_key)
-    query_matches = add(
-        "query_matches",
-        {
-            "features": query_feats.hash,
-            "features_ref": ref_feats.hash,
-            "pairs": query_pairs.hash,
-            "matching": to_dict(conf.matching),
-        },
-    )
-    add(
-        "localization",
-        {
-            "model": mapping.hash,
-            "matches": query_matches.hash,
-            "features": loc_feats.hash,
-            "localization": effective_localization(conf),
-            "seed": conf.seed,
-        },
-    )
     return stages
 
 
@@ -186,3 +283,311 @@ def run_stage(stage: Stage, fn: Callable[[Path], dict[str, Path]]) -> dict[str, 
     atomic_write_text(marker, json.dumps(info, indent=2, default=str) + "\n")
     logger.info("stage %-17s %s: done in %.1f s", stage.name, stage.hash, stage.seconds)
     return stage.outputs
+
+
+# -- what each stage reads from the config ------------------------------------------------------------
+
+
+def effective_localization(conf: PipelineConfig) -> dict[str, Any]:
+    """Localization config as run: weighted RANSAC is switched on when semantic filtering is in
+    weight mode (query keypoint weights and reference 3D-point weights; otherwise unused)."""
+    loc = to_dict(conf.localization)
+    filt = conf.semantics.filter
+    if filt.mode == "weight" and filt.side != "none":
+        loc["weighted"] = True
+    return loc
+
+
+def filtered_sides(conf: PipelineConfig) -> tuple[bool, bool]:
+    """``(reference, query)``: whether that side is matched with the filter's features. Only drop
+    mode changes keypoints; weight mode keeps every keypoint and descriptor, so matching and mapping
+    are those of the unfiltered features and only localization reads the filter's file."""
+    filt = conf.semantics.filter
+    drop = filt.side != "none" and filt.mode == "drop"
+    return drop and filt.side in ("reference", "both"), drop and filt.side in ("query", "both")
+
+
+def _ref_features(conf: PipelineConfig) -> str:
+    return "filter.features" if filtered_sides(conf)[0] else "features.features"
+
+
+def _query_features(conf: PipelineConfig) -> str:
+    return "filter.features" if filtered_sides(conf)[1] else "features.features"
+
+
+def _loc_features(conf: PipelineConfig) -> str:
+    return "filter.features" if conf.semantics.filter.side != "none" else "features.features"
+
+
+def _masking(conf: PipelineConfig) -> bool:
+    return bool(conf.semantics.mask_groups) and conf.semantics.enabled
+
+
+def _features_config(conf: PipelineConfig) -> dict[str, Any]:
+    sem = conf.semantics
+    masking = {"groups": list(sem.mask_groups), "side": sem.mask_side} if _masking(conf) else None
+    return {
+        "features": extractor_key(conf.features),
+        "weights": file_stamp(conf.features.weights),
+        "masking": masking,
+    }
+
+
+def _matching_config(conf: PipelineConfig) -> dict[str, Any]:
+    return {"matching": matcher_key(conf.matching), "weights": file_stamp(conf.matching.weights)}
+
+
+def _query_pairs_config(conf: PipelineConfig) -> dict[str, Any]:
+    qp = conf.query_pairs
+    if qp.method == "retrieval":
+        return {
+            "method": "retrieval",
+            "retrieval": to_dict(conf.retrieval),
+            "checkpoint": file_stamp(conf.retrieval.checkpoint),
+        }
+    if qp.method == "poses":
+        return {"method": "poses", "oracle": to_dict(qp), "num": conf.retrieval.num_loc}
+    return {"method": "exhaustive"}
+
+
+def _query_pairs_dataset(conf: PipelineConfig) -> tuple[str, ...]:
+    if conf.query_pairs.method == "poses":  # the oracle reads the query ground truth
+        return ("references", "queries", "query_poses")
+    return ("references", "queries")
+
+
+# -- stage functions: each computes into run.dir and returns {output name: path} -----------------------
+
+
+def _all_names(dataset: LocalizationDataset) -> list[str]:
+    return sorted({r.name for r in dataset.references + dataset.queries})
+
+
+def _side_names(dataset: LocalizationDataset, side: str) -> list[str]:
+    refs, queries = [r.name for r in dataset.references], [q.name for q in dataset.queries]
+    return {"query": queries, "reference": refs, "both": refs + queries, "none": []}[side]
+
+
+def _segmentation(run: StageRun) -> dict[str, Path]:
+    sem, ds = run.conf.semantics, run.dataset
+    segmenter = build_segmenter(sem.segmentation, ds.label_dir)
+    return {"masks": write_masks(ds.image_dir, segmenter, run.dir / "masks.h5", _all_names(ds), sem.all_groups())}
+
+
+def _features(run: StageRun) -> dict[str, Path]:
+    sem, ds = run.conf.semantics, run.dataset
+    transform = None
+    if "masks" in run.inputs:
+        transform = MaskImages(run.input("masks"), sem.mask_groups, _side_names(ds, sem.mask_side))
+    try:
+        path = extract(
+            ds.image_dir, run.conf.features, run.dir / "features.h5", names=_all_names(ds), image_transform=transform
+        )
+    finally:
+        if transform is not None:
+            transform.close()
+    return {"features": path}
+
+
+def _filter(run: StageRun) -> dict[str, Path]:
+    filt = run.conf.semantics.filter
+    names = _side_names(run.dataset, filt.side)
+    return {
+        "features": filter_features(run.input("features"), run.input("masks"), filt, names, run.dir / "features.h5")
+    }
+
+
+def _reference_pairs(run: StageRun) -> dict[str, Path]:
+    return {"pairs": make_pairs(run.dataset.references, run.conf.reference_pairs, run.dir / "pairs-ref.txt")}
+
+
+def _match(run: StageRun) -> dict[str, Path]:
+    matches = match(
+        run.input("pairs"),
+        run.input("features"),
+        run.conf.matching,
+        run.dir / "matches.h5",
+        features_ref=run.input("features_ref"),
+    )
+    return {"matches": matches}
+
+
+def _mapping(run: StageRun) -> dict[str, Path]:
+    conf, ds = run.conf, run.dataset
+    model = build_model(
+        ds.references,
+        ds.image_dir,
+        run.input("features"),
+        run.input("matches"),
+        run.input("pairs"),
+        conf.mapping,
+        run.dir,
+        seed=conf.mapping.seed,
+    )
+    return {"model": model, "stats": run.dir / "stats.json"}
+
+
+def _query_pairs(run: StageRun) -> dict[str, Path]:
+    conf, ds = run.conf, run.dataset
+    qp = conf.query_pairs
+    refs, queries = ds.references, ds.queries
+    if qp.method == "retrieval":
+        path = retrieve(
+            run.input("features"),
+            [r.name for r in refs],
+            [q.name for q in queries],
+            conf.retrieval,
+            run.dir,
+            images=ds.image_dir,
+        )
+    elif qp.method == "poses":
+        path = query_pairs_from_poses(queries, refs, run.dir / "pairs-query.txt", conf.retrieval.num_loc, qp.max_angle)
+    else:
+        path = pairs_exhaustive([q.name for q in queries], run.dir / "pairs-query.txt", [r.name for r in refs])
+    return {"pairs": path}
+
+
+def _localization(run: StageRun) -> dict[str, Path]:
+    loc_conf = from_dict(LocalizationConfig, effective_localization(run.conf))
+    poses = localize(
+        run.dataset.queries,
+        run.input("model"),
+        run.input("features"),
+        run.input("matches"),
+        run.input("pairs"),
+        loc_conf,
+        run.dir,
+        seed=run.conf.seed,
+    )
+    return {"poses": poses, "log": run.dir / "log.jsonl", "summary": run.dir / "summary.json"}
+
+
+#: the default pipeline, in execution order
+STAGES: tuple[StageSpec, ...] = (
+    StageSpec(
+        "segmentation",
+        _segmentation,
+        config=lambda c: {"segmentation": to_dict(c.semantics.segmentation), "groups": to_dict(c.semantics.groups)},
+        outputs=("masks",),
+        dataset=("images", "labels"),
+        applies=lambda c: c.semantics.enabled,
+        help="semantic label maps → per-group masks (semantics.segmentation)",
+    ),
+    StageSpec(
+        "features",
+        _features,
+        config=_features_config,
+        outputs=("features",),
+        inputs=lambda c: {"masks": "segmentation.masks"} if _masking(c) else {},
+        dataset=("images",),
+        help="local features of every reference and query image (features)",
+    ),
+    StageSpec(
+        "filter",
+        _filter,
+        config=lambda c: {"filter": to_dict(c.semantics.filter)},
+        outputs=("features",),
+        inputs=lambda c: {"features": "features.features", "masks": "segmentation.masks"},
+        dataset=("references", "queries"),
+        applies=lambda c: c.semantics.filter.side != "none",
+        help="dynamic-keypoint filtering: drop or down-weight keypoints on humans / vehicles (semantics.filter)",
+    ),
+    StageSpec(
+        "reference_pairs",
+        _reference_pairs,
+        config=lambda c: to_dict(c.reference_pairs),
+        outputs=("pairs",),
+        dataset=("references",),
+        help="which reference images are matched for the model (reference_pairs)",
+    ),
+    StageSpec(
+        "reference_matches",
+        _match,
+        config=_matching_config,
+        outputs=("matches",),
+        inputs=lambda c: {
+            "pairs": "reference_pairs.pairs",
+            "features": _ref_features(c),
+            "features_ref": _ref_features(c),
+        },
+        help="reference pairs matched (matching)",
+    ),
+    StageSpec(
+        "mapping",
+        _mapping,
+        config=lambda c: to_dict(c.mapping),
+        outputs=("model", "stats"),
+        inputs=lambda c: {
+            "features": _ref_features(c),
+            "matches": "reference_matches.matches",
+            "pairs": "reference_pairs.pairs",
+        },
+        dataset=("references",),
+        help="3D model triangulated from the known poses, or SfM (mapping)",
+    ),
+    StageSpec(
+        "query_pairs",
+        _query_pairs,
+        config=_query_pairs_config,
+        outputs=("pairs",),
+        inputs=lambda c: {"features": "features.features"} if c.query_pairs.method == "retrieval" else {},
+        dataset=_query_pairs_dataset,
+        help="query → reference pairs: global retrieval top-n (retrieval, query_pairs)",
+    ),
+    StageSpec(
+        "query_matches",
+        _match,
+        config=_matching_config,
+        outputs=("matches",),
+        inputs=lambda c: {
+            "pairs": "query_pairs.pairs",
+            "features": _query_features(c),
+            "features_ref": _ref_features(c),
+        },
+        help="query pairs matched (matching)",
+    ),
+    StageSpec(
+        "localization",
+        _localization,
+        config=lambda c: {"localization": effective_localization(c), "seed": c.seed},
+        outputs=("poses", "log", "summary"),
+        inputs=lambda c: {
+            "model": "mapping.model",
+            "features": _loc_features(c),
+            "matches": "query_matches.matches",
+            "pairs": "query_pairs.pairs",
+        },
+        dataset=("queries",),
+        help="2D–3D correspondences + seeded PnP-RANSAC per query (localization, seed)",
+    ),
+)
+
+#: stage names in execution order
+STAGE_ORDER = tuple(s.name for s in STAGES)
+
+
+def replace_stage(table: Sequence[StageSpec], name: str, **changes: Any) -> tuple[StageSpec, ...]:
+    """``table`` with row ``name`` changed (``fn=``, ``config=``, ``version=`` ...): a study's table."""
+    if name not in {s.name for s in table}:
+        raise StageTableError(f"no stage {name!r} in the table; stages: {', '.join(s.name for s in table)}")
+    return tuple(dataclasses.replace(s, **changes) if s.name == name else s for s in table)
+
+
+def insert_stage(table: Sequence[StageSpec], spec: StageSpec, before: str) -> tuple[StageSpec, ...]:
+    """``table`` with ``spec`` inserted before row ``before``."""
+    names = [s.name for s in table]
+    if before not in names:
+        raise StageTableError(f"no stage {before!r} in the table; stages: {', '.join(names)}")
+    i = names.index(before)
+    return (*table[:i], spec, *table[i:])
+
+
+def describe_stages(table: Sequence[StageSpec] | None = None) -> str:
+    """The stage table as text (``semloc run --help``)."""
+    rows = STAGES if table is None else table
+    width = max(len(s.name) for s in rows)
+    lines = ["stages (OUTPUT/<stage>/<key>/; a key covers config, inputs, version, semloc version, dataset):"]
+    for s in rows:
+        parts = "" if callable(s.dataset) or not s.dataset else f" reads {', '.join(s.dataset)}"
+        lines.append(f"  {s.name:<{width}}  v{s.version}  → {', '.join(s.outputs)}{parts}; {s.help}")
+    return "\n".join(lines)

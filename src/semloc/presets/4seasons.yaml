@@ -1,13 +1,9 @@
 # 4Seasons: 10 localization pairs per query (its reference frame and neighbours, as in the
 # thesis), translation-only recall at 0.10 / 0.20 / 0.50 m.
 features:
-  model: aliked
-  variant: aliked-n16
-  max_keypoints: 2048
-  resize_max: 1024
+  preset: aliked-n16   # semloc extract --list
 matching:
-  model: lightglue
-  features: aliked
+  preset: lightglue-aliked   # semloc match --list
 reference_pairs:
   method: poses
   num_pairs: 20

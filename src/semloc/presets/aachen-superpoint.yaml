@@ -4,16 +4,9 @@
 # No weights ship with semloc: give local checkpoints with
 #   --set features.weights=/path/superpoint.pth --set matching.weights=/path/superglue_outdoor.pth
 features:
-  model: superpoint
-  max_keypoints: 4096
-  nms_radius: 3
-  detection_threshold: 0.005
-  resize_max: 1024
-  grayscale: true
+  preset: superpoint   # semloc extract --list
 matching:
-  model: superglue
-  sinkhorn_iterations: 50
-  match_threshold: 0.2
+  preset: superglue   # semloc match --list
 reference_pairs:
   method: poses
   num_pairs: 20

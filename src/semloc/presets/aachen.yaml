@@ -4,13 +4,9 @@
 # Aachen recall thresholds (0.25 m, 2 deg) / (0.5 m, 5 deg) / (5 m, 10 deg).
 # With SuperPoint + SuperGlue checkpoints use the aachen-superpoint preset.
 features:
-  model: aliked
-  variant: aliked-n16
-  max_keypoints: 4096
-  resize_max: 1024
+  preset: aliked-n16-1024   # semloc extract --list
 matching:
-  model: lightglue
-  features: aliked
+  preset: lightglue-aliked   # semloc match --list
 reference_pairs:
   method: poses
   num_pairs: 20

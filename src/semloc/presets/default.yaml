@@ -1,13 +1,9 @@
 # semloc default pipeline: offline ALIKED-n16 + LightGlue, triangulation from known reference poses,
 # VLAD retrieval (top 50), pycolmap LO-RANSAC (12 px). Every key: `semloc run --help`.
 features:
-  model: aliked
-  variant: aliked-n16
-  max_keypoints: 2048
-  resize_max: 1024
+  preset: aliked-n16   # semloc extract --list
 matching:
-  model: lightglue
-  features: aliked
+  preset: lightglue-aliked   # semloc match --list
 reference_pairs:
   method: poses
   num_pairs: 20

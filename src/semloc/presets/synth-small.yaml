@@ -2,13 +2,9 @@
 # Fewer pairs than the Aachen settings keep it to minutes on a laptop CPU; 3 deg of
 # triangulation angle filters the poorly conditioned points of the forward-moving car sequences.
 features:
-  model: aliked
-  variant: aliked-n16
-  max_keypoints: 1024
-  resize_max: 640
+  preset: aliked-n16-640   # semloc extract --list
 matching:
-  model: lightglue
-  features: aliked
+  preset: lightglue-aliked   # semloc match --list
 reference_pairs:
   method: poses
   num_pairs: 8

@@ -3,14 +3,10 @@
 # the precision in original pixels), the epipolar check and RANSAC thresholds are scaled down
 # for the small images, and points need 3 deg of triangulation angle (forward-moving cameras).
 features:
-  model: aliked
-  variant: aliked-n16
-  max_keypoints: 1024
-  resize_max: 640
+  preset: aliked-n16-640   # semloc extract --list
   resize_force: true
 matching:
-  model: lightglue
-  features: aliked
+  preset: lightglue-aliked   # semloc match --list
 reference_pairs:
   method: poses
   num_pairs: 5

@@ -30,7 +30,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from semloc.errors import SemlocError
+from semloc.errors import CheckpointError
 from semloc.registry import Registry
 from semloc.retrieval.netvlad import NetVLAD
 
@@ -39,10 +39,6 @@ ARCHITECTURES: Registry[Callable[..., nn.Module]] = Registry("global descriptor 
 ARCHITECTURES.register("netvlad")(NetVLAD)
 
 _META_KEY = "semloc_global_descriptor"
-
-
-class CheckpointError(SemlocError, ValueError):
-    """A checkpoint file cannot be used; the message names the file."""
 
 
 def save_checkpoint(path: str | Path, module: nn.Module, arch: str, input: str = "descriptors", **kwargs: Any) -> Path:

@@ -43,7 +43,7 @@ from semloc.semantics.config import SegmentationConfig
 
 logger = logging.getLogger(__name__)
 
-SEGMENTERS: Registry = Registry("segmenter", modules=["semloc.semantics.providers"])
+SEGMENTERS: Registry = Registry("segmenter")  # every provider is defined in this module
 
 
 class SegmentationError(SemlocError, RuntimeError):

@@ -11,6 +11,9 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from semloc.datasets.base import LocalizationDataset
+from semloc.datasets.synth import load_synth_dataset
+
 
 def generate_benchmark(
     preset: str, root: str | Path, seed: int = 0, overrides: list[str] | None = None, overwrite: bool = False
@@ -27,4 +30,12 @@ def generate_benchmark(
     return generate(conf, root, overwrite=overwrite)
 
 
-__all__ = ["generate_benchmark"]
+def demo_dataset(preset: str, root: str | Path) -> LocalizationDataset:
+    """The benchmark ``preset`` in ``root``: generated unless a complete one is there, then read."""
+    import torchvision  # noqa: F401  -- first imported after an EGL context exists, it segfaults
+
+    generate_benchmark(preset, root)  # resumable: skips what is already rendered
+    return load_synth_dataset(root)
+
+
+__all__ = ["demo_dataset", "generate_benchmark"]

@@ -41,7 +41,7 @@ TEST_SEED_OFFSET = 20_000
 
 
 @dataclass
-class EvaluationConfig:
+class DetectorEvaluationConfig:
     shapes_images: int = field(1000, help="held-out Synthetic Shapes images (thesis: 1000)")
     noise_sigma: float = field(0.08, help="Gaussian noise std of the 'noise' Synthetic Shapes set")
     correct_distance: float = field(2.0, help="mAP: a detection within this many px of a GT point is correct")
@@ -145,7 +145,9 @@ def shapes_test_set(n: int, noise_sigma: float, seed: int = 0, shapes: ShapesCon
     return [s.image for s in samples], [s.points for s in samples]
 
 
-def shapes_map(detector: Detector, images: list[np.ndarray], gts: list[np.ndarray], conf: EvaluationConfig) -> float:
+def shapes_map(
+    detector: Detector, images: list[np.ndarray], gts: list[np.ndarray], conf: DetectorEvaluationConfig
+) -> float:
     acc = APAccumulator(dist=conf.correct_distance)
     for img, gt in zip(images, gts):
         xy, scores = heatmap_points(detector(img), conf.map_nms, conf.map_max_keypoints, border=0)
@@ -157,7 +159,7 @@ def shapes_map(detector: Detector, images: list[np.ndarray], gts: list[np.ndarra
 
 
 def hpatches_repeatability(
-    points: PointDetector, sequences: list[Sequence], conf: EvaluationConfig, desc: str = "repeatability"
+    points: PointDetector, sequences: list[Sequence], conf: DetectorEvaluationConfig, desc: str = "repeatability"
 ) -> dict[str, float]:
     """Mean repeatability over the pairs (1, k) of illumination (``i``) and viewpoint (``v``) sequences."""
     scores: dict[str, list[float]] = {"i": [], "v": []}
@@ -205,7 +207,7 @@ def format_table(rows: dict[str, dict[str, float]], columns: list[str], title: s
 # -- the whole evaluation ----------------------------------------------------------------------
 
 
-def table_9_1(conf: EvaluationConfig) -> dict[str, dict[str, float]]:
+def table_9_1(conf: DetectorEvaluationConfig) -> dict[str, dict[str, float]]:
     """mAP on clean and noisy held-out shapes for every model and the classical detectors."""
     sets = {
         "no noise": shapes_test_set(conf.shapes_images, 0.0, conf.seed),
@@ -232,7 +234,7 @@ def _cached(detector: Detector) -> Detector:
     return detect
 
 
-def table_9_2(conf: EvaluationConfig, sequences: list[Sequence]) -> dict[str, dict[str, float]]:
+def table_9_2(conf: DetectorEvaluationConfig, sequences: list[Sequence]) -> dict[str, dict[str, float]]:
     """Repeatability on illumination (IS) and viewpoint (VS) sequences at each NMS radius."""
     heat = {name: network_detector(path) for name, path in conf.models.items()}
     heat.update(classical_detectors(conf.seed))
@@ -253,7 +255,7 @@ def table_9_2(conf: EvaluationConfig, sequences: list[Sequence]) -> dict[str, di
     return rows
 
 
-def dynamic_table(conf: EvaluationConfig) -> dict[str, dict[str, float]]:
+def dynamic_table(conf: DetectorEvaluationConfig) -> dict[str, dict[str, float]]:
     """Share of keypoints on dynamic classes per model, on the given benchmark images."""
     from semloc.io.images import list_images, read_image
     from semloc.training.data import _read_labels
@@ -269,7 +271,7 @@ def dynamic_table(conf: EvaluationConfig) -> dict[str, dict[str, float]]:
     return rows
 
 
-def run_evaluation(conf: EvaluationConfig) -> Path:
+def run_evaluation(conf: DetectorEvaluationConfig) -> Path:
     """Tables 9.1 and 9.2 (and the dynamic share when benchmark images are given) → tables.md."""
     import json
 

@@ -11,7 +11,6 @@ reference model's 3D points observed on dynamic objects.
 
 from __future__ import annotations
 
-import argparse
 import json
 import logging
 from collections.abc import Sequence
@@ -167,43 +166,3 @@ def format_comparison(results: Sequence[VariantResult]) -> str:
             f"{r.dynamic_query_keypoints} of {r.query_keypoints} | {r.dynamic_points} of {r.points} |"
         )
     return "\n".join(lines) + "\n"
-
-
-def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser(
-        "compare",
-        help="recall table with and without dynamic-keypoint filtering (query / reference / both, drop / weight)",
-        description="Run the pipeline once per filtering variant and print recall and dynamic-inlier counts.",
-    )
-    p.add_argument("--dataset", type=Path, required=True, help="dataset folder")
-    p.add_argument("--output", type=Path, required=True, help="output folder (stage cache shared by the variants)")
-    p.add_argument("--kind", default="auto", help="dataset kind: auto | synth | aachen | fourseasons")
-    p.add_argument("--config", help="pipeline YAML config or preset name (see `semloc run --help`)")
-    p.add_argument(
-        "--set",
-        dest="overrides",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="override a pipeline key, e.g. --set semantics.segmentation.provider=labels",
-    )
-    p.add_argument("--pipeline-output", type=Path, help="stage cache of the pipeline (default OUTPUT/pipeline)")
-    p.add_argument(
-        "--variants",
-        default=",".join(DEFAULT_VARIANTS),
-        help="comma-separated: none, <query|reference|both>-<drop|weight>",
-    )
-    p.set_defaults(func=_run)
-
-
-def _run(args: argparse.Namespace) -> int:
-    from semloc.datasets import load_dataset
-    from semloc.pipeline.presets import build_pipeline_config
-
-    conf = build_pipeline_config(args.config, args.overrides)
-    variants = parse_variants(args.variants)
-    results = compare_filtering(
-        load_dataset(args.dataset, args.kind), conf, args.output, variants, pipeline_dir=args.pipeline_output
-    )
-    print(format_comparison(results))
-    return 0
