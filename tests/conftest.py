@@ -106,7 +106,10 @@ def tiny_benchmark(tmp_path_factory) -> Path:
     """The rendered ``tiny`` benchmark (semloc.synth), generated once per test session; returns its root."""
     from semloc.synth import generate_benchmark
 
-    root = tmp_path_factory.mktemp("synth-tiny")
+    # SEMLOC_TEST_TINY=DIR keeps the rendered benchmark between sessions (generation resumes and
+    # re-renders whatever does not match the config); the tests only read it
+    keep = os.environ.get("SEMLOC_TEST_TINY")
+    root = Path(keep) if keep else tmp_path_factory.mktemp("synth-tiny")
     generate_benchmark("tiny", root, seed=0)
     return root
 

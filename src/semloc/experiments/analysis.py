@@ -33,7 +33,9 @@ from semloc.experiments.stats import (
     rank_methods,
     wilcoxon_greater,
 )
+from semloc.geometry import Pose
 from semloc.io.atomic import atomic_write_text
+from semloc.io.poses import read_submission, write_submission
 
 logger = logging.getLogger(__name__)
 
@@ -448,7 +450,7 @@ def write_combined_submission(exp_dir: str | Path, analysis: dict, records: list
     combined = analysis.get("combined")
     if not combined:
         return None
-    lines: list[str] = []
+    merged: dict[str, Pose] = {}
     sources = {}
     for cond, cid in combined["combined_from"].items():
         runs = sorted((r for r in records if r.config_id == cid), key=lambda r: r.seed)
@@ -459,8 +461,8 @@ def write_combined_submission(exp_dir: str | Path, analysis: dict, records: list
         poses = Path(run.artifacts["poses"])
         wanted = _names_by_condition([run]).get(cond, set())
         keys = wanted | {Path(n).name for n in wanted}
-        picked = [ln for ln in poses.read_text().splitlines() if ln.strip() and ln.split()[0] in keys]
-        lines.extend(picked)
+        picked = {name: pose for name, pose in read_submission(poses).items() if name in keys}
+        merged.update(picked)
         sources[cond] = {
             "config_id": cid,
             "label": analysis["configs"][cid]["label"],
@@ -470,4 +472,4 @@ def write_combined_submission(exp_dir: str | Path, analysis: dict, records: list
         }
     out = Path(exp_dir) / "combined"
     atomic_write_text(out / "sources.json", json.dumps({"note": COMBINED_NOTE, "sources": sources}, indent=1))
-    return atomic_write_text(out / "poses.txt", "\n".join(lines) + "\n")
+    return write_submission(out / "poses.txt", merged, name_style="full")

@@ -16,6 +16,7 @@ import cv2
 import numpy as np
 
 from semloc.config import ConfigView, field
+from semloc.io.features import Features
 from semloc.registry import Registry
 
 #: extractor plug-ins: one module per model in this package (``semloc.features.<name>``), found by the
@@ -59,33 +60,6 @@ class ExtractorConfig:
     as_half: bool = field(True, help="store descriptors as float16")
     device: str = field("cpu", help="torch device")
     options: dict[str, Any] = field({}, help="model-specific options")
-
-
-@dataclass
-class Features:
-    keypoints: np.ndarray  # (N, 2) float32, original-image pixels
-    scores: np.ndarray  # (N,) float32
-    descriptors: np.ndarray  # (N, D) float32
-    image_size: tuple[int, int]  # (width, height) of the original image
-
-    def __post_init__(self) -> None:
-        self.keypoints = np.asarray(self.keypoints, np.float32).reshape(-1, 2)
-        self.scores = np.asarray(self.scores, np.float32).reshape(-1)
-        self.descriptors = np.asarray(self.descriptors, np.float32)
-        if self.descriptors.ndim == 1:
-            self.descriptors = self.descriptors.reshape(len(self.keypoints), -1)
-        n = len(self.keypoints)
-        if len(self.scores) != n or len(self.descriptors) != n:
-            raise ValueError(
-                f"inconsistent features: {n} keypoints, {len(self.scores)} scores, {len(self.descriptors)} descriptors"
-            )
-        self.image_size = (int(self.image_size[0]), int(self.image_size[1]))
-
-    def __len__(self) -> int:
-        return len(self.keypoints)
-
-    def subset(self, index: np.ndarray) -> Features:
-        return Features(self.keypoints[index], self.scores[index], self.descriptors[index], self.image_size)
 
 
 def resize_scale(width: int, height: int, resize_max: int, resize_force: bool) -> float:

@@ -7,16 +7,18 @@ import time
 from collections.abc import Iterable
 from pathlib import Path
 
-import h5py
 import numpy as np
 from tqdm import tqdm
 
 from semloc.errors import SemlocError
-from semloc.features.base import Extractor, ExtractorConfig, Features, build_extractor
-from semloc.io.h5 import H5Store, read_attrs
+from semloc.features.base import Extractor, ExtractorConfig, build_extractor
+from semloc.io.features import features_info, features_producer, features_to_arrays, read_features
+from semloc.io.h5 import H5Store
 from semloc.io.images import ImageReadError, list_images, read_image
 
 logger = logging.getLogger(__name__)
+
+__all__ = ["ExtractionFailed", "extract", "features_info", "features_producer", "features_to_arrays", "read_features"]
 
 
 class ExtractionFailed(SemlocError, RuntimeError):
@@ -26,42 +28,6 @@ class ExtractionFailed(SemlocError, RuntimeError):
         self.failures = failures
         lines = "\n".join(f"  {k}: {v}" for k, v in sorted(failures.items()))
         super().__init__(f"{len(failures)} image(s) failed:\n{lines}")
-
-
-def features_to_arrays(feats: Features, as_half: bool) -> dict[str, np.ndarray]:
-    desc = feats.descriptors.T  # hloc layout: D×N
-    return {
-        "keypoints": feats.keypoints.astype(np.float32),
-        "descriptors": desc.astype(np.float16 if as_half else np.float32),
-        "scores": feats.scores.astype(np.float32),
-        "image_size": np.array(feats.image_size, np.int32),
-    }
-
-
-def read_features(path: str | Path, name: str) -> Features:
-    """Load one image's features from a features file (descriptors returned N×D float32)."""
-    with h5py.File(path, "r") as fh:
-        if name not in fh:
-            raise KeyError(f"image {name!r} not found in features file {path}")
-        grp = fh[name]
-        kpts = grp["keypoints"][()]
-        desc = grp["descriptors"][()].astype(np.float32).T
-        scores = grp["scores"][()] if "scores" in grp else np.ones(len(kpts), np.float32)
-        size = tuple(int(v) for v in grp["image_size"][()])
-    return Features(kpts, scores, desc, size)  # type: ignore[arg-type]
-
-
-def features_producer(info: dict) -> dict:
-    """The identity a features file is made with: the extractor description without the device
-    (which only changes where the model runs, not what it computes)."""
-    conf = {k: v for k, v in dict(info.get("conf") or {}).items() if k != "device"}
-    return {"stage": "features", **{k: v for k, v in info.items() if k != "conf"}, "conf": conf}
-
-
-def features_info(path: str | Path) -> dict:
-    """The extractor description stored in a features file's root attributes."""
-    attrs = read_attrs(path)
-    return attrs.get("semloc_features", {}) if isinstance(attrs.get("semloc_features"), dict) else {}
 
 
 def extract(

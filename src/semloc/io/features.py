@@ -1,0 +1,110 @@
+"""Features files (hloc layout, docs/formats.md): the one place that knows how features are stored.
+
+One group per image name (slashes nest groups) with ``keypoints`` (N×2 float32, original-image
+pixels, pixel centres at integer coordinates), ``descriptors`` (D×N, descriptor-major as in hloc;
+float16 or float32), ``scores`` (N) and ``image_size`` (w, h); optional ``weights`` (N) from semantic
+weight mode. The root attribute ``semloc_features`` describes the extractor and its config.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import h5py
+import numpy as np
+
+from semloc.io.h5 import read_attrs
+
+
+@dataclass
+class Features:
+    keypoints: np.ndarray  # (N, 2) float32, original-image pixels
+    scores: np.ndarray  # (N,) float32
+    descriptors: np.ndarray  # (N, D) float32
+    image_size: tuple[int, int]  # (width, height) of the original image
+
+    def __post_init__(self) -> None:
+        self.keypoints = np.asarray(self.keypoints, np.float32).reshape(-1, 2)
+        self.scores = np.asarray(self.scores, np.float32).reshape(-1)
+        self.descriptors = np.asarray(self.descriptors, np.float32)
+        if self.descriptors.ndim == 1:
+            self.descriptors = self.descriptors.reshape(len(self.keypoints), -1)
+        n = len(self.keypoints)
+        if len(self.scores) != n or len(self.descriptors) != n:
+            raise ValueError(
+                f"inconsistent features: {n} keypoints, {len(self.scores)} scores, {len(self.descriptors)} descriptors"
+            )
+        self.image_size = (int(self.image_size[0]), int(self.image_size[1]))
+
+    def __len__(self) -> int:
+        return len(self.keypoints)
+
+    def subset(self, index: np.ndarray) -> Features:
+        return Features(self.keypoints[index], self.scores[index], self.descriptors[index], self.image_size)
+
+
+def features_to_arrays(feats: Features, as_half: bool) -> dict[str, np.ndarray]:
+    desc = feats.descriptors.T  # hloc layout: D×N
+    return {
+        "keypoints": feats.keypoints.astype(np.float32),
+        "descriptors": desc.astype(np.float16 if as_half else np.float32),
+        "scores": feats.scores.astype(np.float32),
+        "image_size": np.array(feats.image_size, np.int32),
+    }
+
+
+def read_features(path: str | Path, name: str) -> Features:
+    """Load one image's features from a features file (descriptors returned N×D float32)."""
+    with h5py.File(path, "r") as fh:
+        return _read_group(fh, name, Path(path))
+
+
+def _read_group(fh: h5py.File, name: str, path: Path) -> Features:
+    if name not in fh:
+        raise KeyError(f"image {name!r} not found in features file {path}")
+    grp = fh[name]
+    kpts = grp["keypoints"][()]
+    desc = grp["descriptors"][()].astype(np.float32).T
+    scores = grp["scores"][()] if "scores" in grp else np.ones(len(kpts), np.float32)
+    w, h = (int(v) for v in grp["image_size"][()])
+    return Features(kpts, scores, desc, (w, h))
+
+
+def features_producer(info: dict) -> dict:
+    """The identity a features file is made with: the extractor description without the device
+    (which only changes where the model runs, not what it computes)."""
+    conf = {k: v for k, v in dict(info.get("conf") or {}).items() if k != "device"}
+    return {"stage": "features", **{k: v for k, v in info.items() if k != "conf"}, "conf": conf}
+
+
+def features_info(path: str | Path) -> dict:
+    """The extractor description stored in a features file's root attributes."""
+    attrs = read_attrs(path)
+    return attrs.get("semloc_features", {}) if isinstance(attrs.get("semloc_features"), dict) else {}
+
+
+class FeaturesFile:
+    """A features file opened once for many reads (``with FeaturesFile(path) as f: f.read(name)``)."""
+
+    def __init__(self, path: str | Path):
+        self.path = Path(path)
+        self._fh: h5py.File | None = None
+
+    def __enter__(self) -> FeaturesFile:
+        self._fh = h5py.File(self.path, "r")
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        if self._fh is not None:
+            self._fh.close()
+            self._fh = None
+
+    def __contains__(self, name: str) -> bool:
+        assert self._fh is not None, "open the file with `with`"
+        return name in self._fh
+
+    def read(self, name: str) -> Features:
+        assert self._fh is not None, "open the file with `with`"
+        return _read_group(self._fh, name, self.path)
