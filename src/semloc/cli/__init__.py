@@ -21,6 +21,8 @@ COMMAND_MODULES = [
     "semloc.cli.report",
     "semloc.cli.training",
     "semloc.cli.synth",
+    "semloc.cli.map",
+    "semloc.cli.localize",
 ]
 
 

@@ -145,6 +145,41 @@ def read_submission(path: str | Path) -> dict[str, Pose]:
     return poses
 
 
+CSV_HEADER = ("name", "qw", "qx", "qy", "qz", "tx", "ty", "tz")
+
+
+def read_csv_poses(path: str | Path) -> dict[str, Pose]:
+    """CSV ``name,qw,qx,qy,qz,tx,ty,tz`` (world → camera, w first; an optional header line with these
+    column names) → {name: pose}. Malformed lines raise :class:`PoseFileError` with ``file:line``."""
+    path = Path(path)
+    if not path.exists():
+        raise PoseFileError(f"pose file not found: {path}")
+    poses: dict[str, Pose] = {}
+    for lineno, raw in enumerate(path.read_text().splitlines(), 1):
+        line = raw.strip()
+        if not line or line.startswith("#"):
+            continue
+        fields = [f.strip() for f in line.split(",")]
+        if [f.lower() for f in fields] == list(CSV_HEADER):
+            continue
+        if len(fields) != 8:
+            raise PoseFileError(f"{path}:{lineno}: expected 'name,qw,qx,qy,qz,tx,ty,tz' (8 fields), got {len(fields)}")
+        values = _floats(path, lineno, fields[1:], "pose")
+        if fields[0] in poses:
+            raise PoseFileError(f"{path}:{lineno}: duplicate entry for {fields[0]!r}")
+        poses[fields[0]] = Pose(qvec_to_rotmat(_quaternion(path, lineno, values[:4])), values[4:])
+    return poses
+
+
+def line_of(path: str | Path, name: str) -> int:
+    """The number of the first line of a pose file whose first field is ``name`` (0 if none)."""
+    for lineno, raw in enumerate(Path(path).read_text().splitlines(), 1):
+        first = raw.strip().replace(",", " ").split(maxsplit=1)
+        if first and first[0] == name:
+            return lineno
+    return 0
+
+
 # -- 4Seasons ----------------------------------------------------------------------------------
 
 

@@ -28,7 +28,7 @@ from tqdm import tqdm
 from semloc.config import config_hash, to_dict
 from semloc.errors import SemlocError
 from semloc.io.atomic import atomic_path, atomic_write_text
-from semloc.io.h5 import H5Store
+from semloc.io.h5 import H5Store, read_attrs
 from semloc.io.pairs import write_pairs
 from semloc.retrieval.config import RetrievalConfig
 from semloc.retrieval.vlad import (
@@ -393,3 +393,35 @@ def _apply_pca(
 
         compute_global_descriptors(all_names, project, out, {**attrs, "pca": pca_path.name}, desc="PCA whitening")
     return out
+
+
+# -- one new image against stored descriptors (persistent maps) ----------------------------------
+
+
+def describe_new_image(features: Path, name: str, conf: RetrievalConfig, meta: dict, retrieval_dir: Path) -> np.ndarray:
+    """The global descriptor of image ``name`` of ``features`` made exactly like the references'
+    descriptors of an earlier :func:`retrieve` run (``meta``: its ``pairs-query-*.json``, in
+    ``retrieval_dir`` with the vocabulary / PCA files). Nothing is written."""
+    features, retrieval_dir = Path(features), Path(retrieval_dir)
+    with LocalDescriptors(features, conf) as read:
+        if conf.method in ("vlad", "netvlad"):
+            vocab = retrieval_dir / str(meta["vocabulary"])
+            if not vocab.exists():
+                raise RetrievalError(f"vocabulary {vocab} not found")
+            with np.load(vocab) as data:
+                centroids, alpha = data["centroids"], float(data["alpha"])
+            if conf.method == "vlad":
+                describe = _vlad_describer(read, centroids, conf)
+            else:
+                describe = _netvlad_describer(read, centroids, float(meta.get("alpha") or alpha), conf)
+        else:
+            if conf.checkpoint_input != "descriptors":
+                raise RetrievalError("image-input retrieval checkpoints are not supported for single new images")
+            describe = _checkpoint_describer(read, conf, None)
+        with single_torch_thread(conf.method == "netvlad" and conf.device == "cpu"):
+            desc = describe(name).astype(np.float32)
+    pca_name = read_attrs(retrieval_dir / str(meta["global_descriptors"])).get("pca")
+    if pca_name:
+        with np.load(retrieval_dir / str(pca_name)) as data:
+            desc = PCAWhitening.from_arrays(data)(desc).astype(np.float32)
+    return desc

@@ -1,0 +1,118 @@
+"""``semloc localize --map MAP PHOTO...``: localize new photos against a built map (the map is not modified)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "localize",
+        help="localize photos against a map built with 'semloc map build'",
+        description=(
+            "One JSON record per photo (name, success, qvec w,x,y,z and tvec world to camera, camera centre, camera "
+            "and its source exif|given|default-fov, matches, inliers, retrieved references, timings, reason on "
+            "failure). Intrinsics: --intrinsics, else EXIF, else a default field of view. The map is only read."
+        ),
+    )
+    p.add_argument("--map", type=Path, required=True, help="map folder")
+    p.add_argument("photos", type=Path, nargs="+", metavar="PHOTO", help="photos to localize")
+    p.add_argument(
+        "--intrinsics",
+        metavar="JSON|FILE",
+        help="camera of the photos: a JSON object {model, width, height, params} (COLMAP order), a file holding "
+        "one, or a file with 'name MODEL W H params...' lines (per photo, by file name)",
+    )
+    p.add_argument("--output", type=Path, required=True, help="results file")
+    p.add_argument(
+        "--format",
+        choices=["jsonl", "txt"],
+        default="jsonl",
+        help="jsonl: one JSON record per photo; txt: visuallocalization.net 'name qw qx qy qz tx ty tz' lines "
+        "(localized photos only) and the JSON records next to it as OUTPUT.jsonl",
+    )
+    p.add_argument(
+        "--relative-to",
+        type=Path,
+        metavar="DIR",
+        help="name each photo by its path relative to DIR (default: its file name)",
+    )
+    p.add_argument("--device", help="torch device for the models (default: the map's, cpu)")
+    p.set_defaults(func=localize_command)
+
+
+def _intrinsics(value: str | None, names: list[str]) -> dict[str, object]:
+    """{photo name: intrinsics dict or Camera} from --intrinsics."""
+    from semloc.datasets.common import read_intrinsics_list
+    from semloc.errors import SemlocError
+
+    if value is None:
+        return {}
+    text, where = value, "--intrinsics"
+    path = Path(value)
+    if not value.lstrip().startswith("{") and path.is_file():
+        text, where = path.read_text(), str(path)
+        if not text.lstrip().startswith("{"):
+            cams = read_intrinsics_list(path)
+            missing = [n for n in names if n not in cams]
+            if missing:
+                raise SemlocError(f"{path}: no camera for photo {missing[0]!r}")
+            return {n: cams[n] for n in names}
+    elif not value.lstrip().startswith("{"):
+        raise SemlocError(f"--intrinsics: {value!r} is neither a JSON object nor an existing file")
+    try:
+        data = json.loads(text)
+    except json.JSONDecodeError as err:
+        raise SemlocError(f"{where}: not valid JSON ({err.msg} at line {err.lineno} column {err.colno})") from None
+    return {n: data for n in names}
+
+
+def _name(photo: Path, root: Path | None) -> str:
+    from semloc.errors import SemlocError
+
+    if root is None:
+        return photo.name
+    try:
+        return photo.resolve().relative_to(root.resolve()).as_posix()
+    except ValueError:
+        raise SemlocError(f"photo {photo} is not under --relative-to {root}") from None
+
+
+def localize_command(args: argparse.Namespace) -> int:
+    import logging
+
+    from semloc.errors import SemlocError
+    from semloc.io.atomic import atomic_write_text
+    from semloc.io.poses import format_pose_line
+    from semloc.map import Map
+
+    log = logging.getLogger("semloc.localize")
+    for photo in args.photos:
+        if not photo.is_file():
+            raise SemlocError(f"photo not found: {photo}")
+    names = [_name(p, args.relative_to) for p in args.photos]
+    if len(set(names)) != len(names):
+        raise SemlocError("two photos share a name; results are keyed by name (use --relative-to)")
+    intrinsics = _intrinsics(args.intrinsics, names)
+    m = Map.load(args.map, device=args.device)
+    records, lines = [], []
+    for photo, name in zip(args.photos, names, strict=True):
+        res = m.localize(photo, intrinsics=intrinsics.get(name), name=name)  # type: ignore[arg-type]
+        records.append(res.to_json())
+        if res.success and res.pose is not None:
+            lines.append(format_pose_line(res.name, res.pose))
+            print(f"{res.name}: localized, {res.num_inliers} inliers, centre {[round(c, 3) for c in res.center or []]}")
+        else:
+            print(f"{res.name}: NOT localized ({res.reason})")
+            log.warning("%s: not localized: %s", res.name, res.reason)
+    jsonl = "".join(r + "\n" for r in records)
+    if args.format == "txt":
+        atomic_write_text(args.output, "".join(line + "\n" for line in lines))
+        atomic_write_text(args.output.with_name(args.output.name + ".jsonl"), jsonl)
+    else:
+        atomic_write_text(args.output, jsonl)
+    ok = sum(1 for r in records if json.loads(r)["success"])
+    print(f"{ok}/{len(records)} photos localized; results: {args.output}")
+    return 0
