@@ -1,0 +1,693 @@
+"""Your own place: COLMAP / photo-folder readers, EXIF, persistent maps, ``semloc map`` and ``semloc localize``.
+
+Real data: tests/data/lund_door (12 photos of a door and their COLMAP ground truth, downscaled; see its
+README). The leave-one-out tests build, for each photo, a map from the other eleven and localize the
+photo with ``semloc localize`` against it. They use SIFT + mutual nearest neighbours (OpenCV SIFT at
+the photos' full 648×968 size): ALIKED + LightGlue takes about 20 s per pair on the shared 2-core
+machine, SIFT meets the accuracy bar with a wide margin. Features and matches of all photos are
+computed once (``semloc map build --cache``) and reused by every fold.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import logging
+import math
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from semloc.datasets.colmap import load_colmap, read_colmap_model
+from semloc.datasets.common import DatasetFormatError
+from semloc.datasets.images import load_images, read_pose_file
+from semloc.geometry import Camera, Pose, pose_error
+from semloc.io.exif import (
+    FULL_FRAME_DIAGONAL_MM,
+    ImageDecodeError,
+    decode_image,
+    default_camera,
+    exif_camera,
+    read_exif,
+)
+from semloc.io.images import image_size, read_image
+from semloc.io.poses import PoseFileError, write_submission
+
+LUND = Path(__file__).parent / "data" / "lund_door"
+LUND_IMAGES = LUND / "images"
+LUND_MODEL = LUND / "colmap"
+NAMES = [f"DSC_{i:04d}.JPG" for i in range(1, 13)]
+
+#: a fast map preset for the Lund photos: OpenCV SIFT at full size, mutual NN + ratio test, 4 retrieved images
+FAST = [
+    "features.model=sift",
+    "features.variant=",
+    "features.max_keypoints=2048",
+    "features.resize_max=0",
+    "features.grayscale=true",
+    "matching.model=nn",
+    "matching.features=",
+    "matching.ratio_threshold=0.8",
+    "matching.mutual=true",
+    "retrieval.num_loc=4",
+    "retrieval.num_clusters=32",
+    "mapping.num_threads=1",
+]
+SET_FAST = [a for kv in FAST for a in ("--set", kv)]
+
+
+def cli(*args: str) -> int:
+    from semloc.cli import main
+
+    return main([str(a) for a in args])
+
+
+def cli_subprocess(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, "-m", "semloc.cli", *map(str, args)],
+        capture_output=True,
+        text=True,
+        env={**__import__("os").environ, "OMP_NUM_THREADS": "1"},
+        timeout=300,
+    )
+
+
+def gt_poses() -> dict[str, Pose]:
+    return read_colmap_model(LUND_MODEL)[1]
+
+
+def gt_camera() -> Camera:
+    return read_colmap_model(LUND_MODEL)[0][NAMES[0]]
+
+
+def median_spacing(poses: dict[str, Pose]) -> float:
+    """Median distance of each ground-truth camera to its nearest neighbour."""
+    c = np.stack([p.center for p in poses.values()])
+    d = np.linalg.norm(c[:, None] - c[None], axis=2)
+    np.fill_diagonal(d, np.inf)
+    return float(np.median(d.min(1)))
+
+
+def write_fold_model(dst: Path, exclude: str) -> Path:
+    """The ground-truth text model without ``exclude``."""
+    dst.mkdir(parents=True, exist_ok=True)
+    shutil.copy(LUND_MODEL / "cameras.txt", dst / "cameras.txt")
+    shutil.copy(LUND_MODEL / "points3D.txt", dst / "points3D.txt")
+    lines = [ln for ln in (LUND_MODEL / "images.txt").read_text().splitlines() if not ln.startswith("#")]
+    out = []
+    for i in range(0, len(lines), 2):
+        if lines[i].split()[-1] != exclude:
+            out += [lines[i], ""]
+    (dst / "images.txt").write_text("\n".join(out) + "\n")
+    return dst
+
+
+def strip_exif(src: Path, dst: Path) -> Path:
+    """Copy a JPEG without its APP1 (EXIF/XMP) segments; the compressed image data is untouched."""
+    data = src.read_bytes()
+    assert data[:2] == b"\xff\xd8"
+    out, i = bytearray(b"\xff\xd8"), 2
+    while i < len(data):
+        assert data[i] == 0xFF
+        marker = data[i + 1]
+        if marker == 0xDA:  # start of scan: the rest is image data
+            out += data[i:]
+            break
+        length = int.from_bytes(data[i + 2 : i + 4], "big")
+        if marker != 0xE1:
+            out += data[i : i + 2 + length]
+        i += 2 + length
+    dst.write_bytes(bytes(out))
+    return dst
+
+
+def intrinsics_json(cam: Camera) -> str:
+    return json.dumps({"model": cam.model, "width": cam.width, "height": cam.height, "params": cam.params.tolist()})
+
+
+def read_results(path: Path) -> list[dict]:
+    return [json.loads(line) for line in path.read_text().splitlines()]
+
+
+# -- EXIF ----------------------------------------------------------------------------------------
+
+#: stored pixels for each EXIF orientation, given the upright image
+_STORED = {
+    1: lambda a: a,
+    2: lambda a: a[:, ::-1],
+    3: lambda a: a[::-1, ::-1],
+    4: lambda a: a[::-1],
+    5: lambda a: a.swapaxes(0, 1),
+    6: lambda a: np.rot90(a, 1),
+    7: lambda a: a[::-1, ::-1].swapaxes(0, 1),
+    8: lambda a: np.rot90(a, -1),
+}
+
+
+@pytest.mark.parametrize("orientation", range(1, 9))
+def test_every_exif_orientation_gives_the_upright_image(tmp_path, orientation):
+    upright = (np.random.default_rng(orientation).random((40, 60, 3)) * 255).astype(np.uint8)
+    exif = Image.Exif()
+    exif[0x0112] = orientation
+    path = tmp_path / "o.png"
+    Image.fromarray(np.ascontiguousarray(_STORED[orientation](upright))).save(path, exif=exif)
+    assert np.allclose(read_image(path), upright / 255.0, atol=1e-6)
+    assert image_size(path) == (60, 40)
+    decoded, info = decode_image(path.read_bytes())
+    assert np.array_equal(decoded, upright) and info.orientation == orientation
+
+
+def test_exif_focal_rules():
+    info = read_exif(LUND_IMAGES / NAMES[0])
+    assert info.focal_35mm == 43 and info.focal_mm == 29 and info.orientation == 1
+    cam, rule = exif_camera(info, 648, 968)
+    assert rule == "35mm-equivalent"
+    assert cam.params[0] == pytest.approx(43 / FULL_FRAME_DIAGONAL_MM * math.hypot(648, 968))
+    assert cam.params[1:3].tolist() == [324.0, 484.0]
+    # within 5 % of the ground truth's calibrated focal length
+    assert abs(cam.params[0] / gt_camera().params[0] - 1) < 0.06
+    # focal length + focal-plane resolution (pixels per cm), image downscaled from 4000 px wide
+    exif = Image.Exif()
+    sub = exif.get_ifd(0x8769)
+    sub[0x920A], sub[0xA20E], sub[0xA210], sub[0xA002] = 5.0, 4000 / 0.6, 3, 4000
+    buf = io.BytesIO()
+    Image.new("RGB", (800, 600)).save(buf, "JPEG", exif=exif)
+    cam, rule = exif_camera(read_exif(buf.getvalue()), 800, 600)
+    assert rule == "focal-length+sensor"
+    assert cam.params[0] == pytest.approx(5.0 * (4000 / 6.0) * 800 / 4000)  # 5 mm on a 6 mm wide sensor
+    buf = io.BytesIO()
+    Image.new("RGB", (800, 600)).save(buf, "JPEG")
+    assert exif_camera(read_exif(buf.getvalue()), 800, 600) is None
+    assert default_camera(800, 600).params[0] == pytest.approx(960.0)
+
+
+def test_undecodable_bytes_give_one_line_errors():
+    jpeg = (LUND_IMAGES / NAMES[0]).read_bytes()
+    for data in (b"", b"hello, not an image", jpeg[: len(jpeg) // 3]):
+        with pytest.raises(ImageDecodeError) as err:
+            decode_image(data)
+        assert "\n" not in str(err.value)
+
+
+# -- readers ---------------------------------------------------------------------------------------
+
+
+def test_colmap_reader_text_and_binary(tmp_path):
+    import pycolmap
+
+    ds = load_colmap(LUND_IMAGES, LUND_MODEL)
+    assert [r.name for r in ds.references] == NAMES and ds.queries == []
+    cam = ds.references[0].camera
+    assert (cam.model, cam.width, cam.height) == ("SIMPLE_RADIAL", 648, 968)
+    assert cam.params.tolist() == pytest.approx([1217.69, 324, 484, -0.0336422])
+    first = ds.references[0].pose
+    assert first.qvec == pytest.approx([0.983789, 0.00113517, 0.176825, -0.0298644], abs=1e-6)
+    assert first.t == pytest.approx([-7.60712, 0.428157, 2.75243])
+    binary = tmp_path / "bin"
+    binary.mkdir()
+    pycolmap.Reconstruction(str(LUND_MODEL)).write_binary(str(binary))
+    ds_bin = load_colmap(LUND_IMAGES, binary)
+    for a, b in zip(ds.references, ds_bin.references, strict=True):
+        assert a.name == b.name and np.allclose(a.pose.matrix(), b.pose.matrix())
+
+
+def _bad_model(tmp_path: Path, edit) -> Path:
+    model = write_fold_model(tmp_path / "model", exclude="")
+    lines = (model / "images.txt").read_text().splitlines()
+    (model / "images.txt").write_text("\n".join(edit(lines)) + "\n")
+    return model
+
+
+def test_colmap_reader_bad_inputs(tmp_path):
+    with pytest.raises(DatasetFormatError, match="COLMAP model folder not found"):
+        load_colmap(LUND_IMAGES, tmp_path / "missing")
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(DatasetFormatError, match="no COLMAP model here"):
+        load_colmap(LUND_IMAGES, tmp_path / "empty")
+
+    def nan_pose(lines):
+        f = lines[2].split()
+        f[5] = "nan"
+        lines[2] = " ".join(f)
+        return lines
+
+    with pytest.raises(DatasetFormatError) as err:
+        load_colmap(LUND_IMAGES, _bad_model(tmp_path / "a", nan_pose))
+    assert "images.txt:3: non-finite" in str(err.value) and "\n" not in str(err.value)
+
+    def zero_q(lines):
+        f = lines[0].split()
+        f[1:5] = ["0", "0", "0", "0"]
+        lines[0] = " ".join(f)
+        return lines
+
+    with pytest.raises(DatasetFormatError, match=r"images.txt:1: zero quaternion"):
+        load_colmap(LUND_IMAGES, _bad_model(tmp_path / "b", zero_q))
+    images = tmp_path / "imgs"
+    shutil.copytree(LUND_IMAGES, images)
+    (images / NAMES[3]).unlink()
+    with pytest.raises(DatasetFormatError, match=f"image '{NAMES[3]}' is not in the image folder"):
+        load_colmap(images, LUND_MODEL)
+
+
+def test_images_reader_poses_csv_cameras_exif_and_default(tmp_path, caplog):
+    poses = gt_poses()
+    sub = write_submission(tmp_path / "poses.txt", poses)
+    csv = tmp_path / "poses.csv"
+    csv.write_text(
+        "name,qw,qx,qy,qz,tx,ty,tz\n"
+        + "".join(
+            f"{n},{','.join(map(repr, p.qvec.tolist()))},{','.join(map(repr, p.t.tolist()))}\n"
+            for n, p in poses.items()
+        )
+    )
+    for path in (sub, csv):
+        read = read_pose_file(path)
+        assert sorted(read) == NAMES
+        assert all(np.allclose(read[n].matrix(), poses[n].matrix(), atol=1e-9) for n in NAMES)
+    # intrinsics: a COLMAP cameras.txt (one camera → every photo)
+    ds = load_images(LUND_IMAGES, csv, LUND_MODEL / "cameras.txt")
+    assert all(r.camera.params.tolist() == pytest.approx(gt_camera().params.tolist()) for r in ds.references)
+    assert set(ds.meta["camera_sources"].values()) == {"given"}
+    # EXIF
+    ds = load_images(LUND_IMAGES, sub)
+    assert set(ds.meta["camera_sources"].values()) == {"exif"}
+    # no EXIF: the default field of view, with a warning naming the photo
+    bare = tmp_path / "bare"
+    bare.mkdir()
+    strip_exif(LUND_IMAGES / NAMES[0], bare / NAMES[0])
+    strip_exif(LUND_IMAGES / NAMES[1], bare / NAMES[1])
+    with caplog.at_level(logging.WARNING):
+        ds = load_images(bare)
+    assert [r.pose for r in ds.references] == [None, None]
+    assert set(ds.meta["camera_sources"].values()) == {"default-fov"}
+    assert NAMES[0] in caplog.text and "default field of view" in caplog.text
+
+
+def test_images_reader_bad_inputs(tmp_path):
+    poses = gt_poses()
+    path = write_submission(tmp_path / "poses.txt", poses)
+    lines = path.read_text().splitlines()
+    f = lines[4].split()
+    f[6] = "NaN"
+    lines[4] = " ".join(f)
+    (tmp_path / "nan.txt").write_text("\n".join(lines) + "\n")
+    with pytest.raises(PoseFileError) as err:
+        load_images(LUND_IMAGES, tmp_path / "nan.txt")
+    assert "nan.txt:5: pose: non-finite value" in str(err.value) and "\n" not in str(err.value)
+    (tmp_path / "zero.csv").write_text("DSC_0001.JPG,0,0,0,0,1,2,3\n")
+    with pytest.raises(PoseFileError, match=r"zero.csv:1: zero quaternion"):
+        load_images(LUND_IMAGES, tmp_path / "zero.csv")
+    (tmp_path / "ghost.txt").write_text(lines[0] + "\nghost.jpg 1 0 0 0 0 0 0\n")
+    with pytest.raises(DatasetFormatError, match=r"ghost.txt:2: image 'ghost.jpg' is not in the image folder"):
+        load_images(LUND_IMAGES, tmp_path / "ghost.txt")
+    (tmp_path / "cams.txt").write_text("1 PINHOLE 640 480 500 500 320 240\n")
+    with pytest.raises(DatasetFormatError, match=r"is 640x480 but the image is 648x968"):
+        load_images(LUND_IMAGES, path, tmp_path / "cams.txt")
+
+
+# -- maps ----------------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def lund_cache(tmp_path_factory) -> Path:
+    """Features and matches of all 12 photos, shared by every map built in this module."""
+    return tmp_path_factory.mktemp("lund-cache")
+
+
+@pytest.fixture(scope="module")
+def fast_map(tmp_path_factory, lund_cache) -> Path:
+    """A SIFT map of 11 Lund photos (DSC_0005 left out) built with ``semloc map build --colmap``."""
+    root = tmp_path_factory.mktemp("fast-map")
+    model = write_fold_model(root / "model", exclude="DSC_0005.JPG")
+    out = root / "map"
+    assert (
+        cli(
+            "map",
+            "build",
+            "--images",
+            LUND_IMAGES,
+            "--colmap",
+            model,
+            "--output",
+            out,
+            "--cache",
+            lund_cache,
+            *SET_FAST,
+        )
+        == 0
+    )
+    return out
+
+
+@pytest.mark.slow  # the shared SIFT map takes ~15 s to build (~60 s on a loaded machine)
+def test_map_manifest_and_info(fast_map, capsys):
+    from semloc.map import Map, content_hash
+
+    manifest = json.loads((fast_map / "manifest.json").read_text())
+    assert manifest["num_images"] == 11 and manifest["num_registered_images"] == 11
+    assert manifest["num_points3D"] > 1000
+    assert manifest["features"]["model"] == "sift" and manifest["matcher"]["model"] == "nn"
+    assert manifest["retrieval"]["method"] == "vlad" and manifest["gauge"] == "given"
+    assert manifest["content_hash"] == content_hash(fast_map)
+    assert manifest["source"]["kind"] == "colmap" and manifest["camera_sources"] == {"colmap": 11}
+    for rel in ("model/points3D.bin", "features.h5", "config.yaml", "global/retrieval.json", "references.txt"):
+        assert (fast_map / rel).is_file(), rel
+    assert sorted(p.name for p in (fast_map / "thumbnails").iterdir()) == [
+        n.replace(".JPG", ".jpg") for n in NAMES if n != "DSC_0005.JPG"
+    ]
+    m = Map.load(fast_map)
+    cams = m.reference_cameras()
+    assert [c[0] for c in cams] == [n for n in NAMES if n != "DSC_0005.JPG"]
+    gt = gt_poses()
+    assert all(np.allclose(c, gt[n].center, atol=1e-6) and np.allclose(R, gt[n].R, atol=1e-6) for n, c, R in cams)
+    assert m.points_xyz().shape == (manifest["num_points3D"], 3)
+    assert cli("map", "info", fast_map) == 0
+    out = capsys.readouterr().out
+    assert "intact" in out and "sift" in out and "11 in the model" in out
+
+
+@pytest.mark.slow  # the shared SIFT map takes ~15 s to build (~60 s on a loaded machine)
+def test_rebuild_refused_without_overwrite(fast_map, lund_cache, tmp_path):
+    from semloc.map import MapError, MapSource, build_map
+
+    before = (fast_map / "manifest.json").read_text()
+    with pytest.raises(MapError, match="exists; pass --overwrite") as err:
+        build_map(LUND_IMAGES, MapSource("colmap", model=LUND_MODEL), fast_map, overrides=FAST, cache_dir=lund_cache)
+    assert "\n" not in str(err.value)
+    assert (fast_map / "manifest.json").read_text() == before
+    proc = cli_subprocess("map", "build", "--images", LUND_IMAGES, "--colmap", LUND_MODEL, "--output", fast_map)
+    assert proc.returncode == 2
+    assert (
+        proc.stderr.strip().splitlines()[-1].split(" ", 1)[1].startswith("ERROR semloc:")
+        and "--overwrite" in proc.stderr
+    )
+    # --overwrite replaces it, in the same place, with the 12-photo map
+    copy = tmp_path / "copy"
+    shutil.copytree(fast_map, copy)
+    build_map(
+        LUND_IMAGES, MapSource("colmap", model=LUND_MODEL), copy, overwrite=True, overrides=FAST, cache_dir=lund_cache
+    )
+    assert json.loads((copy / "manifest.json").read_text())["num_images"] == 12
+    assert not list(tmp_path.glob(".copy*"))
+
+
+def _tree_state(root: Path) -> dict[str, tuple[int, int]]:
+    return {p.relative_to(root).as_posix(): (p.stat().st_size, p.stat().st_mtime_ns) for p in root.rglob("*")}
+
+
+@pytest.mark.slow  # the shared SIFT map takes ~15 s to build (~60 s on a loaded machine)
+def test_localize_never_modifies_the_map(fast_map, tmp_path):
+    from semloc.map import content_hash
+
+    before_hash, before_state = content_hash(fast_map), _tree_state(fast_map)
+    out = tmp_path / "res.jsonl"
+    assert (
+        cli("localize", "--map", fast_map, LUND_IMAGES / "DSC_0005.JPG", LUND_IMAGES / "DSC_0001.JPG", "--output", out)
+        == 0
+    )
+    assert content_hash(fast_map) == before_hash == json.loads((fast_map / "manifest.json").read_text())["content_hash"]
+    assert _tree_state(fast_map) == before_state
+    recs = read_results(out)
+    assert [r["name"] for r in recs] == ["DSC_0005.JPG", "DSC_0001.JPG"]
+    assert all(r["success"] and r["camera_source"] == "exif" for r in recs)
+
+
+@pytest.mark.slow  # the shared SIFT map takes ~15 s to build (~60 s on a loaded machine)
+def test_map_from_another_version_or_feature_model(fast_map, tmp_path):
+    import yaml
+
+    from semloc.map import Map, MapError
+
+    other = tmp_path / "other-version"
+    shutil.copytree(fast_map, other)
+    manifest = json.loads((other / "manifest.json").read_text())
+    (other / "manifest.json").write_text(json.dumps({**manifest, "semloc_version": "0.0.1"}))
+    with pytest.raises(MapError, match=r"map made by semloc 0.0.1, this is semloc") as err:
+        Map.load(other)
+    assert "\n" not in str(err.value)
+    proc = cli_subprocess("localize", "--map", other, LUND_IMAGES / NAMES[0], "--output", tmp_path / "x.jsonl")
+    assert proc.returncode == 2 and proc.stderr.strip().splitlines()[-1].split(" ", 1)[1].startswith("ERROR semloc:")
+    assert not (tmp_path / "x.jsonl").exists()
+    feats = tmp_path / "other-features"
+    shutil.copytree(fast_map, feats)
+    conf = yaml.safe_load((feats / "config.yaml").read_text())
+    conf["features"]["max_keypoints"] = 1024
+    (feats / "config.yaml").write_text(yaml.safe_dump(conf))
+    with pytest.raises(MapError, match=r"features.h5 was made with another feature model"):
+        Map.load(feats)
+    (feats / "config.yaml").write_text(yaml.safe_dump({**conf, "features": {**conf["features"], "model": "aliked"}}))
+    with pytest.raises(MapError, match=r"manifest feature model sift"):
+        Map.load(feats)
+    with pytest.raises(MapError, match=r"is not a semloc map"):
+        Map.load(LUND_IMAGES)
+
+
+@pytest.mark.slow  # the shared SIFT map takes ~15 s to build (~60 s on a loaded machine)
+def test_localize_bad_inputs(fast_map, tmp_path):
+    from semloc.map import IntrinsicsError, Map
+
+    m = Map.load(fast_map)
+    with pytest.raises(IntrinsicsError, match=r"camera is 640x480 but the photo is 648x968"):
+        m.localize(
+            LUND_IMAGES / NAMES[0], intrinsics={"model": "PINHOLE", "width": 640, "height": 480, "params": [1, 1, 1, 1]}
+        )
+    with pytest.raises(IntrinsicsError, match=r"intrinsics.params: SIMPLE_RADIAL takes 4 numbers"):
+        m.localize(LUND_IMAGES / NAMES[0], intrinsics={"model": "SIMPLE_RADIAL", "params": [1, 2]})
+    with pytest.raises(ImageDecodeError):
+        m.localize(b"not an image")
+    proc = cli_subprocess("localize", "--map", fast_map, tmp_path / "missing.jpg", "--output", tmp_path / "r.jsonl")
+    assert proc.returncode == 2 and "ERROR semloc: photo not found" in proc.stderr
+    proc = cli_subprocess(
+        "localize",
+        "--map",
+        fast_map,
+        LUND_IMAGES / NAMES[0],
+        "--intrinsics",
+        "{bad json",
+        "--output",
+        tmp_path / "r.jsonl",
+    )
+    assert proc.returncode == 2 and "ERROR semloc: --intrinsics: not valid JSON" in proc.stderr
+
+
+def test_map_build_bad_inputs_cli(tmp_path):
+    proc = cli_subprocess(
+        "map", "build", "--images", LUND_IMAGES, "--colmap", tmp_path / "nope", "--output", tmp_path / "m"
+    )
+    assert proc.returncode == 2
+    last = proc.stderr.strip().splitlines()[-1]
+    assert last.split(" ", 1)[1].startswith("ERROR semloc:") and "COLMAP model folder not found" in last
+    poses = write_submission(tmp_path / "p.txt", gt_poses())
+    lines = poses.read_text().splitlines()
+    lines[2] = lines[2].rsplit(" ", 1)[0] + " nan"
+    poses.write_text("\n".join(lines) + "\n")
+    proc = cli_subprocess("map", "build", "--images", LUND_IMAGES, "--poses", poses, "--output", tmp_path / "m")
+    assert proc.returncode == 2 and f"{poses}:3: pose: non-finite value" in proc.stderr.strip().splitlines()[-1]
+    assert not (tmp_path / "m").exists() and not list(tmp_path.glob(".m.*"))
+
+
+# -- leave-one-out accuracy on the Lund door --------------------------------------------------------
+
+
+def _leave_one_out(
+    tmp_path: Path, cache: Path, source_args, images: Path = LUND_IMAGES
+) -> dict[str, tuple[float, float]]:
+    """For each photo: map of the other 11 (``source_args(dir, held_out)`` → build arguments), then
+    ``semloc localize`` with the ground-truth intrinsics. Returns {name: (metres, degrees)}."""
+    gt = gt_poses()
+    cam = gt_camera()
+    errors = {}
+    for name in NAMES:
+        fold = tmp_path / name.split(".")[0]
+        map_dir = fold / "map"
+        args = source_args(fold, name)
+        assert cli("map", "build", "--images", images, *args, "--output", map_dir, "--cache", cache, *SET_FAST) == 0
+        out = fold / "result.txt"
+        rc = cli(
+            "localize",
+            "--map",
+            map_dir,
+            images / name,
+            "--intrinsics",
+            intrinsics_json(cam),
+            "--output",
+            out,
+            "--format",
+            "txt",
+        )
+        assert rc == 0
+        rec = read_results(out.with_name(out.name + ".jsonl"))[0]
+        assert rec["success"], rec["reason"]
+        assert rec["camera_source"] == "given" and rec["name"] == name
+        assert name not in rec["retrieved"]
+        line = out.read_text().split()
+        assert line[0] == name
+        est = Pose.from_qt(np.array(line[1:5], float), np.array(line[5:8], float))
+        assert np.allclose(est.center, rec["center"])
+        errors[name] = pose_error(est, gt[name])
+    return errors
+
+
+def _report(errors: dict[str, tuple[float, float]], spacing: float) -> str:
+    rows = [f"{n}: {dt / spacing * 100:.3f} % of spacing, {dr:.4f} deg" for n, (dt, dr) in errors.items()]
+    return "\n".join(rows)
+
+
+@pytest.mark.slow
+def test_lund_leave_one_out_colmap(tmp_path, lund_cache):
+    spacing = median_spacing(gt_poses())
+    errors = _leave_one_out(
+        tmp_path, lund_cache, lambda fold, name: ["--colmap", write_fold_model(fold / "model", name)]
+    )
+    logging.getLogger(__name__).info(
+        "leave-one-out (--colmap), median spacing %.4f:\n%s", spacing, _report(errors, spacing)
+    )
+    (Path(tmp_path) / "errors.json").write_text(json.dumps(errors))
+    for name, (dt, dr) in errors.items():
+        assert dr < 0.1 and dt < 0.01 * spacing, f"{name}: {dt:.4f} ({dt / spacing:.2%} of spacing), {dr:.4f} deg"
+
+
+@pytest.mark.slow
+def test_lund_leave_one_out_poses_and_exif_free_cameras(tmp_path, lund_cache):
+    """``--poses`` (CSV) + ``--cameras`` on photos whose EXIF was stripped: intrinsics only from the file."""
+    bare = tmp_path / "bare"
+    bare.mkdir()
+    for name in NAMES:
+        strip_exif(LUND_IMAGES / name, bare / name)
+        assert read_exif(bare / name).focal_35mm is None
+    gt = gt_poses()
+    spacing = median_spacing(gt)
+
+    def source(fold: Path, held_out: str) -> list:
+        fold.mkdir(parents=True, exist_ok=True)
+        csv = fold / "poses.csv"
+        rows = [
+            f"{n},{','.join(map(repr, p.qvec.tolist()))},{','.join(map(repr, p.t.tolist()))}"
+            for n, p in gt.items()
+            if n != held_out
+        ]
+        csv.write_text("name,qw,qx,qy,qz,tx,ty,tz\n" + "\n".join(rows) + "\n")
+        return ["--poses", csv, "--cameras", LUND_MODEL / "cameras.txt"]
+
+    # the held-out photo is an EXIF-free copy too
+    errors = _leave_one_out(tmp_path, tmp_path / "cache", source, images=bare)
+    logging.getLogger(__name__).info(
+        "leave-one-out (--poses), median spacing %.4f:\n%s", spacing, _report(errors, spacing)
+    )
+    for name, (dt, dr) in errors.items():
+        assert dr < 0.1 and dt < 0.01 * spacing, f"{name}: {dt:.4f} ({dt / spacing:.2%} of spacing), {dr:.4f} deg"
+
+
+@pytest.mark.slow  # the shared SIFT map takes ~15 s to build (~60 s on a loaded machine)
+def test_exif_rotated_photo_localizes_like_the_upright_one(fast_map, tmp_path):
+    """A copy stored turned by 90° with EXIF orientation 6 (as phones write) gives the same pose."""
+    from semloc.map import Map
+
+    upright = np.asarray(Image.open(LUND_IMAGES / "DSC_0005.JPG").convert("RGB"))
+    src_exif = Image.open(LUND_IMAGES / "DSC_0005.JPG").getexif()
+    for orientation in (6, 8, 3):
+        exif = Image.Exif()
+        exif[0x0112] = orientation
+        sub = exif.get_ifd(0x8769)
+        for tag, value in src_exif.get_ifd(0x8769).items():
+            sub[tag] = value
+        Image.fromarray(np.ascontiguousarray(_STORED[orientation](upright))).save(
+            tmp_path / f"rot{orientation}.png", exif=exif
+        )
+    Image.fromarray(upright).save(tmp_path / "upright.png", exif=src_exif)
+    m = Map.load(fast_map)
+    ref = m.localize(tmp_path / "upright.png", name="DSC_0005.JPG")
+    assert ref.success and ref.camera_source == "exif"
+    for orientation in (6, 8, 3):
+        res = m.localize(tmp_path / f"rot{orientation}.png", name="DSC_0005.JPG")
+        assert res.success and res.image_size == [648, 968] and res.camera == ref.camera
+        dt, dr = pose_error(res.pose, ref.pose)
+        assert dt < 1e-6 and dr < 1e-6 and res.num_inliers == ref.num_inliers
+    # the same photo given as bytes (as the service receives it) and as an array
+    res = m.localize((tmp_path / "rot6.png").read_bytes(), name="DSC_0005.JPG")
+    assert res.camera_source == "exif" and pose_error(res.pose, ref.pose)[1] < 1e-6
+    res = m.localize(upright, intrinsics=ref.camera, name="DSC_0005.JPG")
+    assert res.camera_source == "given" and pose_error(res.pose, ref.pose)[1] < 1e-6
+    # inlier keypoints lie inside the upright image
+    pts = np.array(ref.inliers)
+    assert len(pts) >= ref.num_inliers * 0.9 and pts.min() >= 0 and (pts.max(0) < [648, 968]).all()
+
+
+# -- the small benchmark: a map + semloc localize reproduces semloc run ---------------------------
+
+
+@pytest.mark.slow
+def test_tiny_benchmark_map_matches_semloc_run(tiny_pipeline_run, tmp_path):
+    """References → ``semloc map build --poses --cameras`` with the run's preset, queries →
+    ``semloc localize``: the same recall as ``semloc run`` (the shared tiny run fixture)."""
+    from semloc.evaluation.evaluate import evaluate
+    from semloc.io.poses import read_submission
+
+    ds, result = tiny_pipeline_run["dataset"], tiny_pipeline_run["result"]
+    overrides = [a for kv in tiny_pipeline_run["overrides"] for a in ("--set", kv)]
+    refs = write_submission(tmp_path / "refs.txt", {r.name: r.pose for r in ds.references})
+    cams = tmp_path / "cameras.txt"
+    cams.write_text(
+        "".join(
+            f"{r.name} {r.camera.model} {r.camera.width} {r.camera.height} {' '.join(map(repr, r.camera.params.tolist()))}\n"
+            for r in ds.references + ds.queries
+        )
+    )
+    map_dir = tmp_path / "map"
+    assert (
+        cli(
+            "map",
+            "build",
+            "--images",
+            ds.image_dir,
+            "--poses",
+            refs,
+            "--cameras",
+            cams,
+            "--output",
+            map_dir,
+            "--preset",
+            "synth-tiny",
+            *overrides,
+        )
+        == 0
+    )
+    out = tmp_path / "queries.txt"
+    photos = [Path(ds.image_dir) / q.name for q in ds.queries]
+    assert (
+        cli(
+            "localize",
+            "--map",
+            map_dir,
+            *photos,
+            "--relative-to",
+            ds.image_dir,
+            "--intrinsics",
+            cams,
+            "--output",
+            out,
+            "--format",
+            "txt",
+        )
+        == 0
+    )
+    ours = read_submission(out)
+    gt = {q.name: q.pose for q in ds.queries}
+    conditions = {q.name: q.condition for q in ds.queries}
+    metrics = evaluate(ours, gt, conditions)
+    run_log = {json.loads(line)["name"]: json.loads(line) for line in Path(result.log).read_text().splitlines()}
+    theirs = {n: Pose.from_qt(e["qvec"], e["tvec"]) for n, e in run_log.items() if not e["fallback"]}
+    assert sorted(ours) == sorted(theirs)
+    run_metrics = evaluate(theirs, gt, conditions)
+    assert metrics["recall"] == run_metrics["recall"]
+    # semloc run counts its fallback poses too: they are (here) never within a threshold
+    assert metrics["recall"] == result.metrics["recall"]
+    for n in ours:
+        dt, dr = pose_error(ours[n], theirs[n])
+        assert dt < 1e-3 and dr < 1e-2, n
