@@ -691,3 +691,59 @@ def test_tiny_benchmark_map_matches_semloc_run(tiny_pipeline_run, tmp_path):
     for n in ours:
         dt, dr = pose_error(ours[n], theirs[n])
         assert dt < 1e-3 and dr < 1e-2, n
+
+
+def _similarity(src: np.ndarray, dst: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
+    """(s, R, t) minimising |s R src + t - dst| (Umeyama)."""
+    mu_s, mu_d = src.mean(0), dst.mean(0)
+    a, b = src - mu_s, dst - mu_d
+    u, sig, vt = np.linalg.svd(b.T @ a / len(src))
+    d = np.eye(3)
+    d[2, 2] = np.sign(np.linalg.det(u @ vt))
+    rot = u @ d @ vt
+    scale = float(np.trace(np.diag(sig) @ d) / (a**2).sum(1).mean())
+    return scale, rot, mu_d - scale * rot @ mu_s
+
+
+@pytest.mark.slow
+def test_sfm_map_without_poses(tmp_path, lund_cache, capsys):
+    """``--sfm`` on 11 photos without poses: a gauge-free map that localizes the twelfth; after a
+    similarity alignment to the ground truth its cameras and the new photo's centre are close."""
+    from semloc.map import Map
+
+    photos = tmp_path / "photos"
+    photos.mkdir()
+    for name in NAMES:
+        if name != "DSC_0005.JPG":
+            shutil.copy(LUND_IMAGES / name, photos / name)
+    out = tmp_path / "map"
+    assert (
+        cli(
+            "map",
+            "build",
+            "--images",
+            photos,
+            "--sfm",
+            "--cameras",
+            LUND_MODEL / "cameras.txt",
+            "--output",
+            out,
+            *SET_FAST,
+        )
+        == 0
+    )
+    assert "gauge:          free" in capsys.readouterr().out
+    m = Map.load(out)
+    assert m.manifest["gauge"] == "free" and m.manifest["mapping"]["method"] == "sfm"
+    assert m.manifest["num_registered_images"] == 11
+    gt = gt_poses()
+    cams = m.reference_cameras()
+    src = np.stack([c for _, c, _ in cams])
+    dst = np.stack([gt[n].center for n, _, _ in cams])
+    s, rot, t = _similarity(src, dst)
+    spacing = median_spacing(gt)
+    assert np.linalg.norm(s * src @ rot.T + t - dst, axis=1).max() < 0.05 * spacing
+    res = m.localize(LUND_IMAGES / "DSC_0005.JPG", intrinsics=gt_camera())
+    assert res.success
+    centre = s * rot @ np.array(res.center) + t
+    assert np.linalg.norm(centre - gt["DSC_0005.JPG"].center) < 0.05 * spacing
