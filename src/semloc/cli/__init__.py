@@ -21,6 +21,7 @@ COMMAND_MODULES = [
     "semloc.cli.report",
     "semloc.cli.training",
     "semloc.cli.synth",
+    "semloc.cli.serve",
 ]
 
 

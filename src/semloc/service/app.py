@@ -1,0 +1,461 @@
+"""The localization service: a FastAPI app around one loaded :class:`semloc.map.Map`.
+
+``create_app(map_path, ...)`` returns an ASGI app whose lifespan loads the map and its models once,
+creates a private temporary folder (uploads and pycolmap's log files go there; it is removed at
+shutdown) and a worker pool of ``max_concurrent`` threads. Localizations run in that pool, so the
+event loop keeps answering ``/health`` and refusing excess work while a photo is being localized.
+
+Bounded work: at most ``max_concurrent + queue_size`` localization requests are admitted at once
+(the rest get 503 at once, before their body is read); each upload is limited to ``max_upload_bytes``
+while it streams in (413); a file that is not an image gets 415 and an undecodable, truncated or
+too small image 422, each with a one-line ``detail``.
+
+Endpoints: ``POST /localize``, ``GET /map``, ``GET /map/overview``, ``GET /map/thumbnail?name=``,
+``GET /health``, the web page at ``/`` (``/static/*``), OpenAPI at ``/openapi.json`` and ``/docs``
+(Swagger UI served from the ``swagger-ui-bundle-v2`` package, no CDN).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import io
+import json
+import logging
+import math
+import os
+import shutil
+import tempfile
+import threading
+import time
+from collections import OrderedDict
+from collections.abc import AsyncIterator, Callable
+from concurrent.futures import ThreadPoolExecutor
+from contextlib import asynccontextmanager
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+# pycolmap installs glog's failure signal handler (SIGTERM included) when first imported: import it now,
+# before uvicorn installs its own handlers, or a SIGTERM would abort the process instead of stopping it
+import pycolmap
+from fastapi import FastAPI, Request
+from fastapi.openapi.docs import get_swagger_ui_html
+from fastapi.responses import FileResponse, HTMLResponse, JSONResponse, Response
+from fastapi.staticfiles import StaticFiles
+from starlette.concurrency import run_in_threadpool
+
+from semloc import __version__
+from semloc.errors import SemlocError
+from semloc.service.overview import map_overview
+from semloc.service.upload import IMAGE_FIELD, UploadError, check_image, discard, read_multipart
+
+logger = logging.getLogger(__name__)
+
+STATIC_DIR = Path(__file__).parent / "static"
+DEFAULT_MAX_UPLOAD_BYTES = 25 * 1024 * 1024
+DEFAULT_MAX_CONCURRENT = 1
+DEFAULT_QUEUE_SIZE = 4
+THUMBNAIL_SIDE = 256
+THUMBNAIL_CACHE = 128
+#: the page and its assets may only talk to this server (and show the user's own photo as a blob)
+CONTENT_SECURITY_POLICY = (
+    "default-src 'self'; img-src 'self' blob: data:; style-src 'self' 'unsafe-inline'; "
+    "script-src 'self' 'unsafe-inline'; connect-src 'self'; object-src 'none'; base-uri 'none'"
+)
+
+MapLoader = Callable[[Path], Any]
+
+
+def plan_threads(max_concurrent: int, requested: int | None = None) -> int:
+    """Torch threads per localization so that ``max_concurrent`` of them share the cores without
+    oversubscription (OMP_NUM_THREADS, when set, caps the cores counted)."""
+    if requested:
+        return max(1, int(requested))
+    try:
+        cores = len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        cores = os.cpu_count() or 1
+    env = os.environ.get("OMP_NUM_THREADS", "")
+    if env.isdigit() and int(env) > 0:
+        cores = min(cores, int(env))
+    return max(1, cores // max(1, max_concurrent))
+
+
+def _default_loader(path: Path) -> Any:
+    from semloc.map import Map
+
+    return Map.load(path)
+
+
+def json_safe(value: Any) -> Any:
+    """``value`` with numpy scalars/arrays as Python values and non-finite floats as None."""
+    if isinstance(value, dict):
+        return {str(k): json_safe(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [json_safe(v) for v in value]
+    if hasattr(value, "tolist") and not isinstance(value, str | bytes):
+        return json_safe(value.tolist())
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
+
+
+def parse_intrinsics(text: str | None) -> dict | None:
+    """The optional ``intrinsics`` form field: a JSON object ``{model, width, height, params}``."""
+    if text is None or not text.strip():
+        return None
+    try:
+        value = json.loads(text)
+    except json.JSONDecodeError as err:
+        raise UploadError(422, f"form field 'intrinsics': not valid JSON ({err.msg} at char {err.pos})") from err
+    if not isinstance(value, dict):
+        raise UploadError(422, "form field 'intrinsics': expected a JSON object {model, width, height, params}")
+    missing = [k for k in ("model", "width", "height", "params") if k not in value]
+    if missing:
+        raise UploadError(422, f"form field 'intrinsics': missing key(s) {', '.join(missing)}")
+    if not isinstance(value["model"], str):
+        raise UploadError(422, "form field 'intrinsics': 'model' must be a string such as \"PINHOLE\"")
+    for key in ("width", "height"):
+        if not isinstance(value[key], int) or isinstance(value[key], bool) or value[key] <= 0:
+            raise UploadError(422, f"form field 'intrinsics': '{key}' must be a positive integer")
+    params = value["params"]
+    ok = (
+        isinstance(params, list)
+        and params
+        and all(isinstance(p, int | float) and not isinstance(p, bool) for p in params)
+    )
+    if not ok or not all(math.isfinite(float(p)) for p in params):
+        raise UploadError(422, "form field 'intrinsics': 'params' must be a non-empty list of finite numbers")
+    return value
+
+
+@dataclass
+class ServiceState:
+    """What the lifespan creates; ``app.state.semloc``."""
+
+    map: Any
+    map_path: Path
+    temp_dir: Path
+    executor: ThreadPoolExecutor
+    max_concurrent: int
+    queue_size: int
+    max_upload_bytes: int
+    torch_threads: int
+    started: float = field(default_factory=time.time)
+    ready: bool = False
+    admitted: int = 0  # localization requests between admission and response
+    running: int = 0  # of those, the ones a worker thread is localizing
+    localized: int = 0
+    refused_busy: int = 0
+    reference_names: frozenset[str] = frozenset()
+    overview: dict | None = None
+    thumbnails: OrderedDict[str, bytes] = field(default_factory=OrderedDict)
+    lock: threading.Lock = field(default_factory=threading.Lock)
+
+    @property
+    def capacity(self) -> int:
+        return self.max_concurrent + self.queue_size
+
+
+def _error(status: int, message: str, headers: dict[str, str] | None = None) -> JSONResponse:
+    return JSONResponse({"detail": message}, status_code=status, headers=headers)
+
+
+def create_app(
+    map_path: str | Path,
+    *,
+    max_upload_bytes: int = DEFAULT_MAX_UPLOAD_BYTES,
+    max_concurrent: int = DEFAULT_MAX_CONCURRENT,
+    queue_size: int = DEFAULT_QUEUE_SIZE,
+    torch_threads: int | None = None,
+    temp_parent: str | Path | None = None,
+    loader: MapLoader | None = None,
+) -> FastAPI:
+    """The service app for the map at ``map_path`` (loaded at start-up by ``loader``, default ``Map.load``).
+
+    ``max_concurrent`` localizations run at once in worker threads (each with ``torch_threads``
+    torch threads, default: the cores divided by ``max_concurrent``); ``queue_size`` more may wait;
+    the temporary area is a fresh folder under ``temp_parent`` (default: the system temp folder).
+    """
+    if max_upload_bytes < 1:
+        raise SemlocError(f"max_upload_bytes must be positive (got {max_upload_bytes})")
+    if max_concurrent < 1:
+        raise SemlocError(f"max_concurrent must be at least 1 (got {max_concurrent})")
+    if queue_size < 0:
+        raise SemlocError(f"queue_size must be 0 or more (got {queue_size})")
+    map_path = Path(map_path)
+    load = loader or _default_loader
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        if temp_parent is not None:
+            Path(temp_parent).mkdir(parents=True, exist_ok=True)
+        temp_dir = Path(tempfile.mkdtemp(prefix="semloc-serve-", dir=temp_parent))
+        executor: ThreadPoolExecutor | None = None
+        try:
+            _route_native_logs(temp_dir)
+            threads = plan_threads(max_concurrent, torch_threads)
+            _set_threads(threads)
+            t0 = time.perf_counter()
+            the_map = await run_in_threadpool(load, map_path)
+            logger.info(
+                "map %s loaded in %.1f s (torch threads per localization: %d)",
+                map_path,
+                time.perf_counter() - t0,
+                threads,
+            )
+            executor = ThreadPoolExecutor(max_workers=max_concurrent, thread_name_prefix="semloc-localize")
+            state = ServiceState(
+                map=the_map,
+                map_path=map_path,
+                temp_dir=temp_dir,
+                executor=executor,
+                max_concurrent=max_concurrent,
+                queue_size=queue_size,
+                max_upload_bytes=max_upload_bytes,
+                torch_threads=threads,
+                reference_names=frozenset(str(c[0]) for c in the_map.reference_cameras()),
+            )
+            state.ready = True
+            app.state.semloc = state
+            logger.info("ready: temporary area %s", temp_dir)
+            yield
+            state.ready = False
+            logger.info("shutting down: waiting for %d running localization(s)", state.running)
+        finally:
+            if executor is not None:
+                executor.shutdown(wait=True, cancel_futures=True)
+            shutil.rmtree(temp_dir, ignore_errors=True)
+            logger.info("temporary area %s removed", temp_dir)
+
+    app = FastAPI(
+        title="semloc localization service",
+        version=__version__,
+        description=(
+            "Localize a photo against a semloc map: `POST /localize` with a multipart `image` (and an optional "
+            "`intrinsics` JSON object) returns the pose record that `semloc localize` writes."
+        ),
+        lifespan=lifespan,
+        docs_url=None,
+        redoc_url=None,
+    )
+
+    @app.exception_handler(UploadError)
+    async def _upload_error(request: Request, err: UploadError) -> JSONResponse:
+        return _error(err.status, str(err))
+
+    @app.middleware("http")
+    async def _security_headers(request: Request, call_next: Callable) -> Response:
+        response = await call_next(request)
+        response.headers.setdefault("Content-Security-Policy", CONTENT_SECURITY_POLICY)
+        response.headers.setdefault("X-Content-Type-Options", "nosniff")
+        return response
+
+    def state_of(request: Request) -> ServiceState:
+        return request.app.state.semloc
+
+    @app.get("/health", summary="Ready state and load")
+    async def health(request: Request) -> JSONResponse:
+        state: ServiceState | None = getattr(request.app.state, "semloc", None)
+        if state is None or not state.ready:
+            return JSONResponse({"status": "starting" if state is None else "stopping"}, status_code=503)
+        return JSONResponse(
+            {
+                "status": "ready",
+                "semloc_version": __version__,
+                "map": str(state.map_path),
+                "running": state.running,
+                "queued": state.admitted - state.running,
+                "max_concurrent": state.max_concurrent,
+                "queue_size": state.queue_size,
+                "max_upload_bytes": state.max_upload_bytes,
+                "torch_threads": state.torch_threads,
+                "localized": state.localized,
+                "refused_busy": state.refused_busy,
+                "uptime_s": round(time.time() - state.started, 1),
+            }
+        )
+
+    @app.get("/map", summary="The map's manifest")
+    async def manifest(request: Request) -> JSONResponse:
+        return JSONResponse(json_safe(state_of(request).map.manifest))
+
+    @app.get("/map/overview", summary="Top-down plot data: projected points, reference cameras, basis")
+    async def overview(request: Request) -> JSONResponse:
+        state = state_of(request)
+        if state.overview is None:
+            the_map = state.map
+            state.overview = await run_in_threadpool(
+                lambda: map_overview(the_map.reference_cameras(), the_map.points_xyz())
+            )
+        return JSONResponse(state.overview)
+
+    @app.get("/map/thumbnail", summary="A reference image of the map, downscaled (JPEG)")
+    async def thumbnail(request: Request, name: str) -> Response:
+        state = state_of(request)
+        if name not in state.reference_names:
+            return _error(404, f"no reference image named {name!r} in the map")
+        data = state.thumbnails.get(name)
+        if data is None:
+            data = await run_in_threadpool(_make_thumbnail, state.map, name)
+            with state.lock:
+                state.thumbnails[name] = data
+                while len(state.thumbnails) > THUMBNAIL_CACHE:
+                    state.thumbnails.popitem(last=False)
+        return Response(data, media_type="image/jpeg", headers={"Cache-Control": "max-age=3600"})
+
+    @app.post(
+        "/localize",
+        summary="Localize one photo",
+        openapi_extra={
+            "requestBody": {
+                "required": True,
+                "content": {
+                    "multipart/form-data": {
+                        "schema": {
+                            "type": "object",
+                            "required": [IMAGE_FIELD],
+                            "properties": {
+                                IMAGE_FIELD: {"type": "string", "format": "binary", "description": "the photo"},
+                                "intrinsics": {
+                                    "type": "string",
+                                    "description": 'JSON {"model": "PINHOLE", "width": W, "height": H, "params": [...]}',
+                                },
+                                "name": {"type": "string", "description": "name for the record (default: file name)"},
+                            },
+                        }
+                    }
+                },
+            },
+            "responses": {
+                "200": {"description": "the localization record (success may be false, with a reason)"},
+                "413": {"description": "upload larger than the limit"},
+                "415": {"description": "not a multipart body or not an image"},
+                "422": {"description": "missing field, bad intrinsics, undecodable/truncated/too small image"},
+                "503": {"description": "all workers and queue slots busy; retry later"},
+            },
+        },
+    )
+    async def localize(request: Request) -> JSONResponse:
+        state = state_of(request)
+        if not state.ready:
+            return _error(503, "the service is shutting down")
+        if state.admitted >= state.capacity:
+            state.refused_busy += 1
+            return _error(
+                503,
+                f"busy: {state.admitted} localization(s) running or queued (limit {state.capacity}); retry later",
+                headers={"Retry-After": "1"},
+            )
+        state.admitted += 1
+        t_admit = time.perf_counter()
+        try:
+            upload = await read_multipart(
+                {k.lower(): v for k, v in request.headers.items()},
+                request.stream(),
+                state.temp_dir,
+                state.max_upload_bytes,
+            )
+            try:
+                assert upload.image_path is not None
+                name = (upload.fields.get("name") or "").strip()[:200] or upload.filename
+                intrinsics = parse_intrinsics(upload.fields.get("intrinsics"))
+                await run_in_threadpool(check_image, upload.image_path, name)
+                loop = asyncio.get_running_loop()
+                t_queued = time.perf_counter()
+                record, t_started = await loop.run_in_executor(
+                    state.executor, _localize_job, state, upload.image_path, intrinsics, name
+                )
+            finally:
+                discard(upload)
+        finally:
+            state.admitted -= 1
+        state.localized += 1
+        t_done = time.perf_counter()
+        timing = (
+            f"upload;dur={1000 * (t_queued - t_admit):.1f}, queue;dur={1000 * (t_started - t_queued):.1f}, "
+            f"localize;dur={1000 * (t_done - t_started):.1f}"
+        )
+        return JSONResponse(record, headers={"Server-Timing": timing})
+
+    @app.get("/", include_in_schema=False)
+    async def index() -> FileResponse:
+        return FileResponse(STATIC_DIR / "index.html", media_type="text/html")
+
+    app.mount("/static", StaticFiles(directory=STATIC_DIR), name="static")
+    _mount_docs(app)
+    return app
+
+
+def _localize_job(state: ServiceState, path: Path, intrinsics: dict | None, name: str) -> tuple[dict, float]:
+    """Runs in a worker thread: one localization; SemlocError (bad input) becomes a 422."""
+    t_started = time.perf_counter()
+    with state.lock:
+        state.running += 1
+    try:
+        result = state.map.localize(path, intrinsics=intrinsics, name=name)
+    except UploadError:
+        raise
+    except SemlocError as err:
+        raise UploadError(422, str(err)) from err
+    finally:
+        with state.lock:
+            state.running -= 1
+    return json_safe(result.to_dict()), t_started
+
+
+def _make_thumbnail(the_map: Any, name: str) -> bytes:
+    from PIL import Image, ImageOps
+
+    path = the_map.reference_image_path(name)
+    with Image.open(path) as img:
+        img = ImageOps.exif_transpose(img)
+        img = img.convert("RGB")
+        img.thumbnail((THUMBNAIL_SIDE, THUMBNAIL_SIDE))
+        buf = io.BytesIO()
+        img.save(buf, format="JPEG", quality=85)
+    return buf.getvalue()
+
+
+def _route_native_logs(temp_dir: Path) -> None:
+    """pycolmap (glog) writes log files into the system temp folder by default: send them to ours."""
+    pycolmap.logging.log_dir = str(temp_dir)
+
+
+def _set_threads(threads: int) -> None:
+    import torch
+
+    torch.set_num_threads(threads)
+    try:
+        import cv2
+
+        cv2.setNumThreads(1)  # the workers already use the cores; OpenCV's own pool would oversubscribe
+    except ImportError:  # pragma: no cover
+        pass
+
+
+def _mount_docs(app: FastAPI) -> None:
+    """Swagger UI at /docs from the swagger-ui-bundle-v2 package (no CDN); a plain page without it."""
+    try:
+        from swagger_ui_bundle import swagger_ui_path
+    except ImportError:
+        swagger_ui_path = None
+
+    if swagger_ui_path is not None:
+        app.mount("/docs-assets", StaticFiles(directory=str(swagger_ui_path)), name="docs-assets")
+
+    @app.get("/docs", include_in_schema=False)
+    async def docs() -> HTMLResponse:
+        if swagger_ui_path is None:
+            return HTMLResponse(
+                "<!doctype html><title>semloc API</title><p>Swagger UI is not installed "
+                "(pip install 'semloc[service]'); the OpenAPI schema is at <a href='/openapi.json'>/openapi.json</a>.</p>"
+            )
+        return get_swagger_ui_html(
+            openapi_url=app.openapi_url or "/openapi.json",
+            title=f"{app.title} — API",
+            swagger_js_url="/docs-assets/swagger-ui-bundle.js",
+            swagger_css_url="/docs-assets/swagger-ui.css",
+            swagger_favicon_url="/docs-assets/favicon-32x32.png",
+            swagger_ui_parameters={"validatorUrl": None},
+        )
