@@ -18,7 +18,6 @@ Endpoints: ``POST /localize``, ``GET /map``, ``GET /map/overview``, ``GET /map/t
 from __future__ import annotations
 
 import asyncio
-import io
 import json
 import logging
 import math
@@ -27,7 +26,6 @@ import shutil
 import tempfile
 import threading
 import time
-from collections import OrderedDict
 from collections.abc import AsyncIterator, Callable
 from concurrent.futures import ThreadPoolExecutor
 from contextlib import asynccontextmanager
@@ -55,8 +53,6 @@ STATIC_DIR = Path(__file__).parent / "static"
 DEFAULT_MAX_UPLOAD_BYTES = 25 * 1024 * 1024
 DEFAULT_MAX_CONCURRENT = 1
 DEFAULT_QUEUE_SIZE = 4
-THUMBNAIL_SIDE = 256
-THUMBNAIL_CACHE = 128
 #: the page and its assets may only talk to this server (and show the user's own photo as a blob)
 CONTENT_SECURITY_POLICY = (
     "default-src 'self'; img-src 'self' blob: data:; style-src 'self' 'unsafe-inline'; "
@@ -101,7 +97,8 @@ def json_safe(value: Any) -> Any:
 
 
 def parse_intrinsics(text: str | None) -> dict | None:
-    """The optional ``intrinsics`` form field: a JSON object ``{model, width, height, params}``."""
+    """The optional ``intrinsics`` form field: a JSON object ``{model, width, height, params}``; the
+    map checks its fields against the photo (a one-line IntrinsicsError → 422)."""
     if text is None or not text.strip():
         return None
     try:
@@ -110,22 +107,6 @@ def parse_intrinsics(text: str | None) -> dict | None:
         raise UploadError(422, f"form field 'intrinsics': not valid JSON ({err.msg} at char {err.pos})") from err
     if not isinstance(value, dict):
         raise UploadError(422, "form field 'intrinsics': expected a JSON object {model, width, height, params}")
-    missing = [k for k in ("model", "width", "height", "params") if k not in value]
-    if missing:
-        raise UploadError(422, f"form field 'intrinsics': missing key(s) {', '.join(missing)}")
-    if not isinstance(value["model"], str):
-        raise UploadError(422, "form field 'intrinsics': 'model' must be a string such as \"PINHOLE\"")
-    for key in ("width", "height"):
-        if not isinstance(value[key], int) or isinstance(value[key], bool) or value[key] <= 0:
-            raise UploadError(422, f"form field 'intrinsics': '{key}' must be a positive integer")
-    params = value["params"]
-    ok = (
-        isinstance(params, list)
-        and params
-        and all(isinstance(p, int | float) and not isinstance(p, bool) for p in params)
-    )
-    if not ok or not all(math.isfinite(float(p)) for p in params):
-        raise UploadError(422, "form field 'intrinsics': 'params' must be a non-empty list of finite numbers")
     return value
 
 
@@ -149,7 +130,6 @@ class ServiceState:
     refused_busy: int = 0
     reference_names: frozenset[str] = frozenset()
     overview: dict | None = None
-    thumbnails: OrderedDict[str, bytes] = field(default_factory=OrderedDict)
     lock: threading.Lock = field(default_factory=threading.Lock)
 
     @property
@@ -192,8 +172,8 @@ def create_app(
             Path(temp_parent).mkdir(parents=True, exist_ok=True)
         temp_dir = Path(tempfile.mkdtemp(prefix="semloc-serve-", dir=temp_parent))
         executor: ThreadPoolExecutor | None = None
+        previous_tempdir = _route_temp_files(temp_dir)
         try:
-            _route_native_logs(temp_dir)
             threads = plan_threads(max_concurrent, torch_threads)
             _set_threads(threads)
             t0 = time.perf_counter()
@@ -225,6 +205,7 @@ def create_app(
         finally:
             if executor is not None:
                 executor.shutdown(wait=True, cancel_futures=True)
+            tempfile.tempdir = previous_tempdir
             shutil.rmtree(temp_dir, ignore_errors=True)
             logger.info("temporary area %s removed", temp_dir)
 
@@ -293,16 +274,11 @@ def create_app(
     @app.get("/map/thumbnail", summary="A reference image of the map, downscaled (JPEG)")
     async def thumbnail(request: Request, name: str) -> Response:
         state = state_of(request)
-        if name not in state.reference_names:
+        # only names of the map's reference images, looked up by the map: a name is never used as a path
+        path = state.map.thumbnail(name) if name in state.reference_names else None
+        if path is None:
             return _error(404, f"no reference image named {name!r} in the map")
-        data = state.thumbnails.get(name)
-        if data is None:
-            data = await run_in_threadpool(_make_thumbnail, state.map, name)
-            with state.lock:
-                state.thumbnails[name] = data
-                while len(state.thumbnails) > THUMBNAIL_CACHE:
-                    state.thumbnails.popitem(last=False)
-        return Response(data, media_type="image/jpeg", headers={"Cache-Control": "max-age=3600"})
+        return FileResponse(path, media_type="image/jpeg", headers={"Cache-Control": "max-age=3600"})
 
     @app.post(
         "/localize",
@@ -404,22 +380,13 @@ def _localize_job(state: ServiceState, path: Path, intrinsics: dict | None, name
     return json_safe(result.to_dict()), t_started
 
 
-def _make_thumbnail(the_map: Any, name: str) -> bytes:
-    from PIL import Image, ImageOps
-
-    path = the_map.reference_image_path(name)
-    with Image.open(path) as img:
-        img = ImageOps.exif_transpose(img)
-        img = img.convert("RGB")
-        img.thumbnail((THUMBNAIL_SIDE, THUMBNAIL_SIDE))
-        buf = io.BytesIO()
-        img.save(buf, format="JPEG", quality=85)
-    return buf.getvalue()
-
-
-def _route_native_logs(temp_dir: Path) -> None:
-    """pycolmap (glog) writes log files into the system temp folder by default: send them to ours."""
+def _route_temp_files(temp_dir: Path) -> str | None:
+    """Send this process's temporary files into the service's temp area: Python's ``tempfile`` (the
+    map's per-query feature and match files) and pycolmap's glog files. Returns the old tempdir."""
+    previous = tempfile.tempdir
+    tempfile.tempdir = str(temp_dir)
     pycolmap.logging.log_dir = str(temp_dir)
+    return previous
 
 
 def _set_threads(threads: int) -> None:

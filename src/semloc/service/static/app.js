@@ -32,10 +32,12 @@ async function loadMap() {
     $("map-name").textContent = name;
     const parts = [];
     const images = manifest.num_images ?? manifest.image_count;
-    const points = manifest.num_points ?? manifest.point_count;
+    const points = manifest.num_points3D ?? manifest.num_points;
     if (images !== undefined) parts.push(`${images} reference images`);
     if (points !== undefined) parts.push(`${points} points`);
-    if (manifest.features) parts.push(typeof manifest.features === "string" ? manifest.features : JSON.stringify(manifest.features));
+    const f = manifest.features;
+    if (f && f.model) parts.push(`${f.model}${f.variant ? " " + f.variant : ""} features`);
+    if (manifest.gauge === "free") parts.push("scale and gauge free (SfM)");
     $("map-summary").textContent = parts.join(", ") || "loaded";
     state.overview = await ovRes.json();
     drawPlot();
@@ -79,8 +81,8 @@ function drawPlot() {
   let [x1, y1] = ov.bounds.max;
   let newXY = null, newDir = null;
   const rec = state.record;
-  if (rec && rec.success && Array.isArray(rec.centre)) {
-    newXY = project(ov.basis, rec.centre);
+  if (rec && rec.success && Array.isArray(rec.center)) {
+    newXY = project(ov.basis, rec.center);
     const v = viewDirection(rec.qvec);
     const dx = v[0] * ov.basis.right[0] + v[1] * ov.basis.right[1] + v[2] * ov.basis.right[2];
     const dy = v[0] * ov.basis.forward[0] + v[1] * ov.basis.forward[1] + v[2] * ov.basis.forward[2];
@@ -147,7 +149,7 @@ function drawPhoto() {
   ctx.drawImage(bmp, 0, 0, canvas.width, canvas.height);
   const rec = state.record;
   if (!rec) return;
-  const kps = rec.inlier_keypoints || [];
+  const kps = rec.inliers || [];
   const camW = (rec.camera && rec.camera.width) || bmp.width;
   const k = canvas.width / camW;
   ctx.lineWidth = Math.max(1.5, canvas.width / 500);
@@ -156,7 +158,7 @@ function drawPhoto() {
   const r = Math.max(3, canvas.width / 200);
   for (const [x, y] of kps) {
     ctx.beginPath();
-    ctx.arc(x * k, y * k, r, 0, 2 * Math.PI);
+    ctx.arc((x + 0.5) * k, (y + 0.5) * k, r, 0, 2 * Math.PI);
     ctx.fill();
     ctx.stroke();
   }
@@ -172,7 +174,7 @@ function showRecord(rec) {
   ok.className = rec.success ? "yes" : "no";
   setField("qvec", fmtVec(rec.qvec), rec.qvec);
   setField("tvec", fmtVec(rec.tvec), rec.tvec);
-  setField("centre", fmtVec(rec.centre), rec.centre);
+  setField("center", fmtVec(rec.center), rec.center);
   setField("inliers", String(rec.num_inliers ?? "–"), rec.num_inliers);
   setField("matches", String(rec.num_matches ?? "–"), rec.num_matches);
   const cam = rec.camera || {};
@@ -201,7 +203,7 @@ function showRecord(rec) {
 }
 
 function clearRecord() {
-  for (const id of ["name", "qvec", "tvec", "centre", "inliers", "matches", "camera", "reason", "timings"]) setField(id, "–");
+  for (const id of ["name", "qvec", "tvec", "center", "inliers", "matches", "camera", "reason", "timings"]) setField(id, "–");
   $("success").textContent = "–";
   $("success").className = "";
 }
