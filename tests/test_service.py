@@ -91,7 +91,9 @@ class Server:
         except subprocess.TimeoutExpired:
             self.proc.kill()
             self.proc.wait()
-            raise AssertionError(f"the service did not stop within {timeout} s of {sig!r}:\n{self.log_text()[-3000:]}")
+            raise AssertionError(
+                f"the service did not stop within {timeout} s of {sig!r}:\n{self.log_text()[-3000:]}"
+            ) from None
 
 
 def start_server(map_dir: Path, root: Path, *args: str) -> Server:
