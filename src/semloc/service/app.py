@@ -37,6 +37,7 @@ from typing import Any
 # before uvicorn installs its own handlers, or a SIGTERM would abort the process instead of stopping it
 import pycolmap
 from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
 from fastapi.openapi.docs import get_swagger_ui_html
 from fastapi.responses import FileResponse, HTMLResponse, JSONResponse, Response
 from fastapi.staticfiles import StaticFiles
@@ -225,12 +226,15 @@ def create_app(
     async def _upload_error(request: Request, err: UploadError) -> JSONResponse:
         return _error(err.status, str(err))
 
-    @app.middleware("http")
-    async def _security_headers(request: Request, call_next: Callable) -> Response:
-        response = await call_next(request)
-        response.headers.setdefault("Content-Security-Policy", CONTENT_SECURITY_POLICY)
-        response.headers.setdefault("X-Content-Type-Options", "nosniff")
-        return response
+    @app.exception_handler(RequestValidationError)
+    async def _validation_error(request: Request, err: RequestValidationError) -> JSONResponse:
+        parts = []
+        for e in err.errors():
+            where = ".".join(str(x) for x in e.get("loc", ()) if x not in ("query", "body"))
+            parts.append(f"{where}: {e.get('msg', 'invalid')}" if where else str(e.get("msg", "invalid")))
+        return _error(422, "; ".join(parts) or "invalid request")
+
+    app.add_middleware(SecurityHeaders)
 
     def state_of(request: Request) -> ServiceState:
         return request.app.state.semloc
@@ -361,6 +365,32 @@ def create_app(
     app.mount("/static", StaticFiles(directory=STATIC_DIR), name="static")
     _mount_docs(app)
     return app
+
+
+class SecurityHeaders:
+    """ASGI middleware: every response gets the Content-Security-Policy (only this server's resources)
+    and ``X-Content-Type-Options: nosniff``. Pure ASGI, so request bodies keep streaming."""
+
+    def __init__(self, app: Any):
+        self.app = app
+
+    async def __call__(self, scope: dict, receive: Callable, send: Callable) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+
+        async def send_with_headers(message: dict) -> None:
+            if message["type"] == "http.response.start":
+                headers = list(message.get("headers", []))
+                names = {k.lower() for k, _ in headers}
+                if b"content-security-policy" not in names:
+                    headers.append((b"content-security-policy", CONTENT_SECURITY_POLICY.encode()))
+                if b"x-content-type-options" not in names:
+                    headers.append((b"x-content-type-options", b"nosniff"))
+                message = {**message, "headers": headers}
+            await send(message)
+
+        await self.app(scope, receive, send_with_headers)
 
 
 def _localize_job(state: ServiceState, path: Path, intrinsics: dict | None, name: str) -> tuple[dict, float]:

@@ -22,6 +22,7 @@ from PIL import Image, UnidentifiedImageError
 from python_multipart import MultipartParser
 from python_multipart.exceptions import MultipartParseError
 from python_multipart.multipart import parse_options_header
+from starlette.requests import ClientDisconnect
 
 from semloc.errors import SemlocError
 
@@ -217,6 +218,8 @@ async def read_multipart(
             parser.finalize()
     except MultipartParseError as err:
         collector._fail(422, f"malformed multipart body: {err}")
+    except ClientDisconnect:
+        collector._fail(400, "the client disconnected during the upload")
     finally:
         collector.close()
     upload = collector.upload
