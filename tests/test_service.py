@@ -51,13 +51,31 @@ def lund_dataset():
 
 @pytest.fixture(scope="session")
 def lund_map(tmp_path_factory, lund_dataset) -> Path:
-    """A map (default preset) built once from the 11 Lund door photos other than HOLD_OUT."""
+    """A map (default preset) built once from the 11 Lund door photos other than HOLD_OUT.
+
+    SEMLOC_SERVICE_TEST_MAP may name a map this fixture built before (to iterate on the service
+    tests without rebuilding it: the build takes minutes on 2 cores)."""
     from semloc.map import build_map
+
+    prebuilt = os.environ.get("SEMLOC_SERVICE_TEST_MAP")
+    if prebuilt:
+        manifest = json.loads((Path(prebuilt) / "manifest.json").read_text())
+        assert manifest["num_images"] == 11, "SEMLOC_SERVICE_TEST_MAP must be a map without the held-out photo"
+        return Path(prebuilt)
 
     refs = [r for r in lund_dataset.references if r.name != HOLD_OUT]
     assert len(refs) == 11
     out = tmp_path_factory.mktemp("service-map") / f"lund-without-{Path(HOLD_OUT).stem}"
     return build_map(LUND / "images", replace(lund_dataset, references=refs), out)
+
+
+@pytest.fixture(scope="session")
+def hold_out_intrinsics(lund_dataset) -> str:
+    """The held-out photo's calibrated camera (from the COLMAP model) as the `intrinsics` JSON: its
+    EXIF focal length is ~5 % off the calibration, too far for the 1 %-of-spacing check."""
+    from semloc.map import camera_dict
+
+    return json.dumps(camera_dict(lund_dataset.record(HOLD_OUT).camera))
 
 
 def _free_port() -> int:
@@ -172,8 +190,8 @@ def _median_spacing(dataset) -> float:
 
 
 @pytest.fixture(scope="module")
-def api_record(server) -> dict:
-    res = server.post("/localize", **_upload(PHOTO))
+def api_record(server, hold_out_intrinsics) -> dict:
+    res = server.post("/localize", **_upload(PHOTO, intrinsics=hold_out_intrinsics))
     assert res.status_code == 200, res.text
     return res.json()
 
@@ -189,26 +207,17 @@ def test_localize_held_out_photo_over_http(api_record, lund_dataset):
     assert dr < 0.1, f"rotation error {dr:.3f}°"
     assert dt < 0.01 * spacing, f"centre error {dt:.4f} vs 1 % of the median camera spacing {spacing:.3f}"
     assert np.allclose(rec["center"], Pose.from_qt(rec["qvec"], rec["tvec"]).center, atol=1e-6)
-    assert rec["camera_source"] == "exif" and rec["num_inliers"] >= 50 and len(rec["inliers"]) >= 50
+    assert rec["camera_source"] == "given" and rec["camera"] == json.loads(hold_out_intrinsics)
+    assert rec["num_inliers"] >= 50 and len(rec["inliers"]) >= 50
     assert HOLD_OUT not in rec["retrieved"] and rec["retrieved"]
 
 
-def test_service_record_is_the_cli_record(api_record, lund_map, tmp_path):
+def test_service_record_is_the_cli_record(api_record, lund_map, hold_out_intrinsics, tmp_path):
     """`semloc localize --map` writes the same record (same seed, same pose) as POST /localize."""
     out = tmp_path / "results.jsonl"
     env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": SRC}
-    cmd = [
-        sys.executable,
-        "-m",
-        "semloc.cli",
-        "-q",
-        "localize",
-        "--map",
-        str(lund_map),
-        str(PHOTO),
-        "--output",
-        str(out),
-    ]
+    cmd = [sys.executable, "-m", "semloc.cli", "-q", "localize", "--map", str(lund_map), str(PHOTO)]
+    cmd += ["--intrinsics", hold_out_intrinsics, "--output", str(out)]
     proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr[-3000:]
     cli = json.loads(out.read_text().splitlines()[0])
@@ -339,16 +348,17 @@ def test_bad_upload_gets_a_one_line_4xx_and_the_service_keeps_answering(server, 
 
 def test_full_queue_answers_503(server):
     """With one worker and no queue, a request whose upload is still streaming holds the only slot:
-    the next request gets 503 at once; the held one then completes normally."""
-    photo = PHOTO.read_bytes()
+    the next request gets 503 at once; the held one then completes (a 1×1 image: answered 422
+    without a localization, which keeps this test fast)."""
+    held = _one_pixel_png()
     release = threading.Event()
     result: dict = {}
 
     def held_body() -> Iterator[bytes]:
-        yield b'--bnd\r\nContent-Disposition: form-data; name="image"; filename="' + HOLD_OUT.encode() + b'"\r\n\r\n'
-        yield photo[:1000]
+        yield b'--bnd\r\nContent-Disposition: form-data; name="image"; filename="dot.png"\r\n\r\n'
+        yield held[:20]
         release.wait(120)
-        yield photo[1000:]
+        yield held[20:]
         yield b"\r\n--bnd--\r\n"
 
     def held_request() -> None:
@@ -374,8 +384,9 @@ def test_full_queue_answers_503(server):
     finally:
         release.set()
         thread.join(300)
-    assert result["res"].status_code == 200 and result["res"].json()["success"], result["res"].text
+    _assert_one_line_error(result["res"], 422, "1×1")
     assert server.get("/health").json()["refused_busy"] >= 1
+    _assert_healthy(server)
 
 
 # -- shutdown -------------------------------------------------------------------------------------
@@ -386,8 +397,8 @@ def test_signal_stops_the_service_cleanly(lund_map, tmp_path, sig):
     srv = start_server(lund_map, tmp_path)
     (area,) = list(srv.temp_parent.iterdir())
     assert area.name.startswith("semloc-serve-")
-    res = srv.post("/localize", **_upload(PHOTO))  # uses the temp area (upload, per-query files, logs)
-    assert res.status_code == 200 and res.json()["success"]
+    # an upload goes through the temp area (the module's server covers full localizations)
+    _assert_one_line_error(srv.post("/localize", **_upload(data=_one_pixel_png(), filename="dot.png")), 422)
     code = srv.stop(sig)
     log = srv.log_text()
     assert code == 0, log[-3000:]
@@ -409,7 +420,7 @@ def _page_numbers(text: str) -> list[float]:
     return [float(v) for v in text.split(",")]
 
 
-def test_web_page_shows_the_pose_of_the_api(server, api_record, tmp_path):
+def test_web_page_shows_the_pose_of_the_api(server, api_record, hold_out_intrinsics, tmp_path):
     webdriver = pytest.importorskip("selenium.webdriver")
     from selenium.webdriver.chrome.service import Service
     from selenium.webdriver.common.by import By
@@ -435,6 +446,8 @@ def test_web_page_shows_the_pose_of_the_api(server, api_record, tmp_path):
     try:
         driver.get(server.base + "/")
         WebDriverWait(driver, 60).until(lambda d: d.find_element(By.ID, "map-summary").text not in ("", "loading"))
+        driver.find_element(By.CSS_SELECTOR, "#intrinsics-box summary").click()
+        driver.find_element(By.ID, "intrinsics").send_keys(hold_out_intrinsics)
         driver.find_element(By.ID, "file-input").send_keys(str(PHOTO))
         WebDriverWait(driver, 300).until(
             lambda d: d.find_element(By.ID, "status").get_attribute("data-state") in ("done", "error")
