@@ -24,6 +24,7 @@ COMMAND_MODULES = [
     "semloc.cli.synth",
     "semloc.cli.map",
     "semloc.cli.localize",
+    "semloc.cli.serve",
 ]
 
 
