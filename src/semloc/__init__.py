@@ -11,6 +11,12 @@ from __future__ import annotations
 
 __version__ = "0.1.0"
 
+# glog (pycolmap) must not write log files into the system temp folder: its flags are read from the
+# environment when pycolmap loads, so they are set before anything imports it (semloc.io.colmap_logging)
+from semloc.io.colmap_logging import configure_environment as _configure_colmap_logging  # noqa: E402
+
+_configure_colmap_logging()
+
 _LAZY = {
     "extract": ("semloc.features.extract", "extract"),
     "read_features": ("semloc.features.extract", "read_features"),

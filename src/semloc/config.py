@@ -14,6 +14,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import math
 import types
 import typing
 from pathlib import Path
@@ -28,6 +29,42 @@ T = TypeVar("T")
 
 class ConfigError(SemlocError, ValueError):
     """A configuration key or value is invalid; the message names the offending key."""
+
+
+class FieldValueError(ConfigError):
+    """A field of a config dataclass holds a meaningless value. Raised by ``__post_init__`` checks
+    (see :func:`check_number`) with the field's own name; :func:`from_dict` prefixes the dotted path
+    of the section, so the message names the full key (``localization.ransac_max_error: ...``)."""
+
+    def __init__(self, key: str, message: str):
+        self.key = key
+        self.message = message
+        super().__init__(f"{key}: {message}")
+
+
+def check_number(
+    value: float,
+    key: str,
+    *,
+    minimum: float | None = None,
+    maximum: float | None = None,
+    exclusive_minimum: bool = False,
+    exclusive_maximum: bool = False,
+    allowed: tuple[float, ...] = (),
+) -> None:
+    """Raise :class:`FieldValueError` unless ``value`` is finite and within the bounds (or one of
+    ``allowed``, e.g. ``-1`` meaning "all"). For ``__post_init__`` checks of config dataclasses."""
+    if value in allowed:
+        return
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise FieldValueError(key, f"expected a number, got {value!r}")
+    if not math.isfinite(value):
+        raise FieldValueError(key, f"must be a finite number, got {value!r}")
+    special = f" (or {', '.join(repr(a) for a in allowed)})" if allowed else ""
+    if minimum is not None and (value < minimum or (exclusive_minimum and value == minimum)):
+        raise FieldValueError(key, f"must be {'>' if exclusive_minimum else '>='} {minimum}{special}, got {value!r}")
+    if maximum is not None and (value > maximum or (exclusive_maximum and value == maximum)):
+        raise FieldValueError(key, f"must be {'<' if exclusive_maximum else '<='} {maximum}{special}, got {value!r}")
 
 
 def _is_dataclass_type(tp: Any) -> bool:
@@ -106,14 +143,19 @@ def _coerce(value: Any, tp: Any, key: str) -> Any:
     if tp is float:
         if isinstance(value, bool):
             raise ConfigError(f"{key}: expected a number, got {value!r}")
+        number: float | None = None
         if isinstance(value, (int, float)):
-            return float(value)
-        if isinstance(value, str):
+            number = float(value)
+        elif isinstance(value, str):
             try:
-                return float(value)
+                number = float(value)
             except ValueError:
                 pass
-        raise ConfigError(f"{key}: expected a number, got {value!r}")
+        if number is None:
+            raise ConfigError(f"{key}: expected a number, got {value!r}")
+        if not math.isfinite(number):  # no config number means anything as nan or inf
+            raise ConfigError(f"{key}: expected a finite number, got {value!r}")
+        return number
     if tp is str:
         if isinstance(value, (str, int, float)) and not isinstance(value, bool):
             return str(value)
@@ -141,6 +183,10 @@ def from_dict(cls: type[T], data: dict | None, prefix: str = "") -> T:
         kwargs[name] = _coerce(value, hints[name], prefix + name)
     try:
         return cls(**kwargs)
+    except FieldValueError as err:  # a __post_init__ check: name the full dotted key
+        raise ConfigError(f"{prefix}{err.key}: {err.message}") from err
+    except ConfigError:
+        raise
     except (TypeError, ValueError) as err:
         raise ConfigError(f"{prefix.rstrip('.') or cls.__name__}: {err}") from err
 

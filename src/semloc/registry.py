@@ -61,6 +61,13 @@ class Registry(Generic[T]):
             raise RegistryError(f"unknown {self.kind} '{name}'; available: {', '.join(sorted(self._items))}")
         return self._items[name]
 
+    def known(self, name: str) -> bool:
+        """Whether ``name`` is registered or will be by its module (no import when the name is hinted)."""
+        if name in self._items or name in self._hints:
+            return True
+        self._load()
+        return name in self._items
+
     def names(self) -> list[str]:
         self._load()
         return sorted(self._items)

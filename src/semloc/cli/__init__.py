@@ -3,9 +3,12 @@
 from __future__ import annotations
 
 import argparse
+import errno
 import importlib
 import logging
+import signal
 import sys
+from types import FrameType
 
 from semloc import __version__
 
@@ -31,7 +34,8 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--version", action="version", version=f"semloc {__version__}")
     parser.add_argument("-v", "--verbose", action="count", default=0, help="more logging (-vv: debug)")
-    parser.add_argument("-q", "--quiet", action="store_true", help="only warnings and errors")
+    parser.add_argument("-q", "--quiet", action="store_true", help="only warnings and errors (and no COLMAP output)")
+    parser.add_argument("--debug", action="store_true", help="show the full traceback of an error instead of one line")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for mod in COMMAND_MODULES:
         importlib.import_module(mod).register(sub)
@@ -43,20 +47,71 @@ def setup_logging(verbose: int = 0, quiet: bool = False) -> None:
     logging.basicConfig(level=level, format="%(asctime)s %(levelname)s %(name)s: %(message)s", datefmt="%H:%M:%S")
 
 
+#: errno values of OSErrors that are about the user's files or disk, not bugs: printed as one line
+USER_OSERRORS = {
+    errno.ENOENT,
+    errno.EACCES,
+    errno.EPERM,
+    errno.EROFS,
+    errno.ENOSPC,
+    errno.EDQUOT,
+    errno.EISDIR,
+    errno.ENOTDIR,
+    errno.EEXIST,
+    errno.ENAMETOOLONG,
+    errno.ENOTEMPTY,
+}
+
+
+def _raise_interrupted(signum: int, frame: FrameType | None) -> None:
+    from semloc.errors import Interrupted
+
+    raise Interrupted(signum)
+
+
+def _one_line(err: BaseException) -> str | None:
+    """The one-line message for an expected error, None for anything else (a bug: traceback)."""
+    from semloc.errors import SemlocError
+
+    if isinstance(err, SemlocError):
+        return str(err)
+    if isinstance(err, OSError) and err.errno in USER_OSERRORS:
+        where = f": {err.filename}" if err.filename else ""
+        return f"{err.strerror or err}{where}"
+    if isinstance(err, FileNotFoundError):  # raised with a message only, e.g. "pairs file not found: ..."
+        return str(err)
+    return None
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     setup_logging(args.verbose, args.quiet)
+    from semloc.io.colmap_logging import DEFAULT, QUIET, VERBOSE, keep_sigterm_handler, set_colmap_verbosity
+
+    set_colmap_verbosity(QUIET if args.quiet else (VERBOSE if args.verbose else DEFAULT))
     if not getattr(args, "func", None):
         parser.print_help()
         return 2
-    from semloc.errors import SemlocError
+    from semloc.errors import Interrupted
 
+    log = logging.getLogger("semloc")
+    # SIGTERM stops like Ctrl-C (COLMAP's handler would print a stack dump); both end in one line
+    restore_sigterm = keep_sigterm_handler(_raise_interrupted)
     try:
         result = args.func(args)
-    except (SemlocError, FileNotFoundError) as err:
-        logging.getLogger("semloc").error("%s", err)
+    except (KeyboardInterrupt, Interrupted) as err:
+        signum = err.signum if isinstance(err, Interrupted) else signal.SIGINT
+        log.error("interrupted; rerun to resume", exc_info=args.debug)
+        return 128 + int(signum)
+    except Exception as err:
+        message = _one_line(err)
+        if message is None:
+            raise  # a bug: keep its traceback
+        log.error("%s", message, exc_info=args.debug)
         return 2
+    finally:
+        restore_sigterm()
     return int(result or 0)
 
 

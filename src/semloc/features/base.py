@@ -15,7 +15,7 @@ from typing import Any, ClassVar
 import cv2
 import numpy as np
 
-from semloc.config import field
+from semloc.config import check_number, field
 from semloc.registry import Registry
 
 EXTRACTORS: Registry = Registry(
@@ -53,7 +53,20 @@ class ExtractorConfig:
     remove_borders: int = field(4, help="drop keypoints closer than this to the border (resized px)")
     as_half: bool = field(True, help="store descriptors as float16")
     device: str = field("cpu", help="torch device")
+    max_pixels: int = field(
+        100_000_000,
+        help="images with more pixels (width x height) are refused as a per-image failure before decoding",
+    )
     options: dict[str, Any] = field({}, help="model-specific options")
+
+    def __post_init__(self) -> None:
+        # 0 is refused: it used to mean "all" silently; -1 is the documented "all"
+        check_number(self.max_keypoints, "max_keypoints", minimum=1, allowed=(-1,))
+        check_number(self.detection_threshold, "detection_threshold", minimum=0)
+        check_number(self.nms_radius, "nms_radius", minimum=0)
+        check_number(self.resize_max, "resize_max", minimum=0)
+        check_number(self.remove_borders, "remove_borders", minimum=0)
+        check_number(self.max_pixels, "max_pixels", minimum=1)
 
 
 @dataclass

@@ -58,7 +58,7 @@ def _made_with_other_conf(stored: object, info: dict) -> bool:
     if not isinstance(stored, dict):
         return False
     # the device only changes where the model runs, not what it computes
-    ignored = ("device",)
+    ignored = ("device", "max_pixels")  # max_pixels only decides which images are refused
     a = {k: v for k, v in (stored.get("conf") or {}).items() if k not in ignored}
     b = {k: v for k, v in json.loads(json.dumps(to_dict(info["conf"]), default=str)).items() if k not in ignored}
     return a != b

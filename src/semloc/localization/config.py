@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from semloc.config import field
+from semloc.config import FieldValueError, check_number, field
 
 
 @dataclass
@@ -27,9 +27,21 @@ class LocalizationConfig:
     num_threads: int = field(1, help="RANSAC threads (1 keeps seeded runs bit-identical)")
 
     def __post_init__(self) -> None:
-        if self.ransac_max_error <= 0:
-            raise ValueError(f"localization.ransac_max_error must be > 0, got {self.ransac_max_error}")
-        if not 0 < self.ransac_confidence < 1:
-            raise ValueError(f"localization.ransac_confidence must lie in (0, 1), got {self.ransac_confidence}")
+        check_number(self.ransac_max_error, "ransac_max_error", minimum=0, exclusive_minimum=True)
+        check_number(
+            self.ransac_confidence,
+            "ransac_confidence",
+            minimum=0,
+            maximum=1,
+            exclusive_minimum=True,
+            exclusive_maximum=True,
+        )
+        check_number(
+            self.ransac_min_inlier_ratio, "ransac_min_inlier_ratio", minimum=0, maximum=1, exclusive_minimum=True
+        )
+        check_number(self.ransac_min_trials, "ransac_min_trials", minimum=1)
+        check_number(self.ransac_max_trials, "ransac_max_trials", minimum=1)
+        check_number(self.min_inliers, "min_inliers", minimum=0)
+        check_number(self.num_threads, "num_threads", minimum=1, allowed=(-1,))
         if self.ransac_min_trials > self.ransac_max_trials:
-            raise ValueError("localization.ransac_min_trials must be <= ransac_max_trials")
+            raise FieldValueError("ransac_min_trials", f"must be <= ransac_max_trials ({self.ransac_max_trials})")

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from semloc.config import field
+from semloc.config import check_number, field
 
 MAPPING_METHODS = ("triangulation", "sfm")
 VERIFICATIONS = ("epipolar", "geometric", "both", "none")
@@ -37,3 +37,8 @@ class MappingConfig:
             raise ValueError(
                 f"mapping.verification must be one of {'|'.join(VERIFICATIONS)}, got {self.verification!r}"
             )
+        for name in ("epipolar_max_error", "geometric_max_error", "max_reproj_error"):
+            check_number(getattr(self, name), name, minimum=0, exclusive_minimum=True)
+        check_number(self.min_tri_angle, "min_tri_angle", minimum=0, maximum=180, exclusive_maximum=True)
+        check_number(self.min_matches, "min_matches", minimum=0)
+        check_number(self.num_threads, "num_threads", minimum=1, allowed=(-1,))

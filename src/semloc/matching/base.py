@@ -8,7 +8,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from semloc.config import field
+from semloc.config import FieldValueError, check_number, field
 from semloc.errors import SemlocError
 from semloc.features.base import Features
 from semloc.registry import Registry
@@ -56,6 +56,18 @@ class MatcherConfig:
     filter_threshold: float = field(0.1, help="lightglue/lighterglue: min match score")
     device: str = field("cpu", help="torch device")
     options: dict[str, Any] = field({}, help="matcher-specific options")
+
+    def __post_init__(self) -> None:
+        if not MATCHERS.known(self.model):  # found now, not after minutes of extraction
+            raise FieldValueError("model", f"unknown matcher {self.model!r}; available: {', '.join(MATCHERS.names())}")
+        check_number(self.ratio_threshold, "ratio_threshold", minimum=0, maximum=1)
+        check_number(self.distance_threshold, "distance_threshold", minimum=0)
+        check_number(self.sinkhorn_iterations, "sinkhorn_iterations", minimum=1)
+        check_number(self.temperature, "temperature", minimum=0)
+        check_number(self.match_threshold, "match_threshold", minimum=0, maximum=1)
+        check_number(self.filter_threshold, "filter_threshold", minimum=0, maximum=1)
+        for name in ("depth_confidence", "width_confidence"):
+            check_number(getattr(self, name), name, minimum=0, maximum=1, allowed=(-1,))
 
 
 class Matcher(abc.ABC):

@@ -4,9 +4,9 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from semloc.config import field
+from semloc.config import FieldValueError, field
 from semloc.evaluation.evaluate import EvaluationConfig
-from semloc.features.base import ExtractorConfig
+from semloc.features.base import EXTRACTORS, ExtractorConfig
 from semloc.localization.config import LocalizationConfig
 from semloc.mapping.config import MappingConfig
 from semloc.matching.base import MatcherConfig
@@ -50,3 +50,8 @@ class PipelineConfig:
     def __post_init__(self) -> None:
         if self.submission_names not in ("full", "basename", "camera"):
             raise ValueError(f"submission_names must be full|basename|camera, got {self.submission_names!r}")
+        if not EXTRACTORS.known(self.features.model):  # found now, not after the first stages ran
+            raise FieldValueError(
+                "features.model",
+                f"unknown extractor {self.features.model!r}; available: {', '.join(EXTRACTORS.names())}",
+            )
