@@ -141,7 +141,7 @@ def test_magicpoint_training_resumes_and_exports(tmp_path):
     weights = train_magicpoint(conf)
     conf.steps = 3
     train_magicpoint(conf)
-    state = torch.load(tmp_path / "mp" / "checkpoint.pt", weights_only=False)
+    state = torch.load(tmp_path / "mp" / "checkpoint.pt", weights_only=True)
     assert state["step"] == 3
     assert list(torch.load(weights, weights_only=True)) == list(SuperPointNet(descriptor=False).state_dict())
     conf.lr = 0.5

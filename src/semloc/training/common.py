@@ -11,6 +11,7 @@ from typing import Any
 import torch
 
 from semloc.config import to_dict
+from semloc.errors import SemlocError
 from semloc.io.atomic import atomic_path, atomic_write_text
 
 logger = logging.getLogger(__name__)
@@ -30,21 +31,50 @@ def autocast(precision: str):
     return torch.autocast("cpu", dtype=torch.bfloat16, enabled=precision == "bf16")
 
 
+class CheckpointError(SemlocError, RuntimeError):
+    """A training checkpoint cannot be used; the message names the file."""
+
+
+#: key under which the run's config is stored, as a JSON string (no Python objects to unpickle)
+_CONFIG_JSON = "config_json"
+
+
 def save_training_state(path: Path, state: dict[str, Any]) -> None:
-    """Atomically write a training checkpoint (model, optimizer, step, metrics, config)."""
+    """Atomically write a training checkpoint (model, optimizer, step, metrics, config).
+
+    Only tensors, numbers, strings and containers of them are stored (the config as JSON text), so
+    :func:`load_training_state` reads it with ``weights_only=True``: loading a checkpoint never runs code.
+    """
     path.parent.mkdir(parents=True, exist_ok=True)
+    state = dict(state)
+    if "config" in state:
+        state[_CONFIG_JSON] = json.dumps(state.pop("config"), sort_keys=True, default=str)
     with atomic_path(path) as tmp:
         torch.save(state, tmp)
 
 
 def load_training_state(path: Path) -> dict[str, Any] | None:
-    """The checkpoint at ``path`` or None if there is none yet."""
+    """The checkpoint at ``path`` or None if there is none yet.
+
+    Read with ``weights_only=True``: a file holding any other Python object (a crafted pickle, or a
+    checkpoint pickled with objects by another program) is refused with one line, and nothing in it runs.
+    """
     if not path.is_file():
         return None
     try:
-        return torch.load(path, map_location="cpu", weights_only=False)
+        state = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as err:
-        raise RuntimeError(f"cannot read training checkpoint {path}: {err}; delete it to restart") from err
+        reason = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+        if "weights_only" in str(err) or "Unsupported global" in str(err) or "Unpickl" in type(err).__name__:
+            reason = "it holds Python objects other than tensors and numbers, which are not loaded"
+        raise CheckpointError(
+            f"cannot read training checkpoint {path}: {reason}; delete it (or use another output) to restart"
+        ) from None
+    if not isinstance(state, dict) or "model" not in state:
+        raise CheckpointError(f"{path} is not a semloc training checkpoint (no model state); delete it to restart")
+    if _CONFIG_JSON in state:
+        state["config"] = json.loads(state.pop(_CONFIG_JSON))
+    return state
 
 
 def check_same_config(saved: dict[str, Any] | None, conf: Any, path: Path, ignore: tuple[str, ...] = ()) -> None:
@@ -55,7 +85,7 @@ def check_same_config(saved: dict[str, Any] | None, conf: Any, path: Path, ignor
     new = {k: v for k, v in to_dict(conf).items() if k not in ignore}
     if json.dumps(old, sort_keys=True, default=str) != json.dumps(new, sort_keys=True, default=str):
         diff = sorted(k for k in set(old) | set(new) if old.get(k) != new.get(k))
-        raise RuntimeError(
+        raise CheckpointError(
             f"{path} was written with a different config (keys: {', '.join(diff)}); "
             "use another output folder or delete the checkpoint"
         )

@@ -28,6 +28,7 @@ from tqdm import tqdm
 from semloc.config import field, to_dict
 from semloc.features.superpoint import CELL, SuperPointNet, fold_batchnorm, save_state_dict
 from semloc.training.common import (
+    CheckpointError,
     RunLog,
     autocast,
     check_same_config,
@@ -132,16 +133,17 @@ def descriptor_loss(
     return ((pos + neg) * weight).sum() / (weight.sum() * hc * wc).clamp(min=1.0)
 
 
-def init_from_magicpoint(net: SuperPointNet, path: str | Path) -> None:
-    """Copy encoder + detector (and their batch norms) from a MagicPoint training checkpoint."""
-    state = load_training_state(Path(path))
+def init_from_magicpoint(net: SuperPointNet, path: str | Path, state: dict | None = None) -> None:
+    """Copy encoder + detector (and their batch norms) from a MagicPoint training checkpoint
+    (``state``: the checkpoint already read from ``path``)."""
+    state = state if state is not None else load_training_state(Path(path))
     if state is None:
         raise FileNotFoundError(f"MagicPoint checkpoint not found: {path}")
     own = net.state_dict()
     copied = {k: v for k, v in state["model"].items() if k in own and own[k].shape == v.shape}
     missing = [k for k in own if k not in copied and not k.startswith(("convD", "bn.convD"))]
     if missing:
-        raise RuntimeError(f"{path}: MagicPoint checkpoint lacks {', '.join(missing)}")
+        raise CheckpointError(f"{path}: MagicPoint checkpoint lacks {', '.join(missing)}")
     net.load_state_dict({**own, **copied})
 
 
@@ -151,6 +153,13 @@ def train_superpoint(conf: SuperPointTrainConfig) -> Path:
     out = Path(conf.output)
     ckpt_path = out / "checkpoint.pt"
     log = RunLog(out / "log.jsonl")
+    # checkpoints first: a file that cannot be used stops the run before any data is read
+    state = load_training_state(ckpt_path)
+    init_state = None
+    if state is None and conf.init:
+        init_state = load_training_state(Path(conf.init))
+        if init_state is None:
+            raise FileNotFoundError(f"MagicPoint checkpoint not found: {conf.init}")
     labels = read_pseudo_labels(conf.pseudo_labels)
     items = [t for t in training_images(conf.sources) if t.key in labels]
     if not items:
@@ -159,7 +168,6 @@ def train_superpoint(conf: SuperPointTrainConfig) -> Path:
     torch.manual_seed(conf.seed)
     net = SuperPointNet(descriptor=True, batchnorm=True)
     opt = torch.optim.Adam(net.parameters(), lr=conf.lr)
-    state = load_training_state(ckpt_path)
     step = 0
     if state is not None:
         check_same_config(
@@ -173,7 +181,7 @@ def train_superpoint(conf: SuperPointTrainConfig) -> Path:
         step = state["step"]
         logger.info("resuming SuperPoint from step %d", step)
     elif conf.init:
-        init_from_magicpoint(net, conf.init)
+        init_from_magicpoint(net, conf.init, init_state)
     start = time.time()
     bar = tqdm(total=conf.steps, initial=step, desc="superpoint", unit="step")
     hist: list[tuple[float, float]] = []
