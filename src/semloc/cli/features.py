@@ -37,8 +37,6 @@ def register(sub: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     from semloc.features.extract import ExtractionFailed, extract
     from semloc.features.presets import EXPERIMENTAL_PRESETS, EXTRACTOR_PRESETS, NATURAL_MATCHER, extractor_preset
-    from semloc.io.h5 import StoreError
-    from semloc.io.images import ImageReadError
 
     if args.list:
         for name, conf in EXTRACTOR_PRESETS.items():
@@ -51,7 +49,9 @@ def run(args: argparse.Namespace) -> int:
     conf = build_config(ExtractorConfig, extractor_preset(args.preset), args)
     names = None
     if args.names:
-        names = [line.strip() for line in args.names.read_text().splitlines() if line.strip()]
+        from semloc.io.names import read_name_list
+
+        names = read_name_list(args.names)
     try:
         out = extract(
             args.images,
@@ -62,7 +62,7 @@ def run(args: argparse.Namespace) -> int:
             strict=args.strict,
             commit_every=args.commit_every,
         )
-    except (ExtractionFailed, ImageReadError, StoreError) as err:
+    except ExtractionFailed as err:  # the other images were processed: exit 1 (docs/reliability.md)
         logger.error("%s", err)
         return 1
     logger.info("features written to %s", out)

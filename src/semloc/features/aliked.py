@@ -43,6 +43,8 @@ class ALIKED(Extractor):
     name = "aliked"
     family = "aliked"
     descriptor_dim = 128
+    #: a 1-px side fails inside ALIKED (IndexError in its keypoint decoding); 2 px gives no keypoints
+    min_side = 2
 
     def __init__(self, conf: ExtractorConfig):
         super().__init__(conf)

@@ -117,6 +117,8 @@ class Extractor(abc.ABC):
     descriptor_dim: ClassVar[int] = 0
     #: descriptor family a matcher must be built for (e.g. "aliked", "disk", "sift", "superpoint")
     family: ClassVar[str] = ""
+    #: smallest side (pixels, after resizing) the model can run on; smaller images get no keypoints
+    min_side: ClassVar[int] = 1
 
     def __init__(self, conf: ExtractorConfig):
         self.conf = conf
@@ -131,6 +133,14 @@ class Extractor(abc.ABC):
             "conf": dataclasses.asdict(self.conf),
         }
 
+    def too_small(self, width: int, height: int) -> str | None:
+        """Why an image of this size gets no keypoints (too small for the model), or None."""
+        scale = resize_scale(width, height, self.conf.resize_max, self.conf.resize_force)
+        new_w, new_h = max(1, round(width * scale)), max(1, round(height * scale))
+        if min(new_w, new_h) >= self.min_side:
+            return None
+        return f"{width}x{height} px ({new_w}x{new_h} as extracted) is smaller than the {self.min_side} px {self.name} needs"
+
     def __call__(self, image: np.ndarray) -> Features:
         h, w = image.shape[:2]
         if self.conf.grayscale and image.ndim == 3:
@@ -142,6 +152,9 @@ class Extractor(abc.ABC):
             resized = cv2.resize(image, (new_w, new_h), interpolation=interp)
         else:
             new_w, new_h, resized = w, h, image
+        if self.too_small(w, h):
+            empty = np.zeros((0, 2), np.float32)
+            return Features(empty, np.zeros(0, np.float32), np.zeros((0, self.descriptor_dim), np.float32), (w, h))
         kpts, scores, desc = self._extract(np.ascontiguousarray(resized, dtype=np.float32))
         kpts = np.asarray(kpts, np.float32).reshape(-1, 2)
         scores = np.asarray(scores, np.float32).reshape(-1)

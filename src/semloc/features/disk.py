@@ -31,6 +31,8 @@ class DISK(Extractor):
     name = "disk"
     family = "disk"
     descriptor_dim = 128
+    #: under 17 px the U-Net bottleneck has one element and instance norm fails (ValueError)
+    min_side = 17
 
     def __init__(self, conf: ExtractorConfig):
         super().__init__(conf)

@@ -17,6 +17,7 @@ from semloc.errors import SemlocError
 from semloc.features.base import Extractor, ExtractorConfig, Features, build_extractor
 from semloc.io.h5 import H5Store, StoreError, read_attrs, read_staged_attrs
 from semloc.io.images import ImageReadError, list_images, read_image
+from semloc.io.names import check_names, join_inside
 
 logger = logging.getLogger(__name__)
 
@@ -24,10 +25,11 @@ logger = logging.getLogger(__name__)
 class ExtractionFailed(SemlocError, RuntimeError):
     """Some images could not be processed; ``failures`` maps image name to the reason."""
 
-    def __init__(self, failures: dict[str, str]):
+    def __init__(self, failures: dict[str, str], total: int | None = None):
         self.failures = failures
-        lines = "\n".join(f"  {k}: {v}" for k, v in sorted(failures.items()))
-        super().__init__(f"{len(failures)} image(s) failed:\n{lines}")
+        listed = "; ".join(f"{k} ({v})" for k, v in sorted(failures.items()))
+        of = f" of {total}" if total is not None else ""
+        super().__init__(f"{len(failures)}{of} image(s) failed, the others were extracted: {listed}")
 
 
 def features_to_arrays(feats: Features, as_half: bool) -> dict[str, np.ndarray]:
@@ -90,7 +92,7 @@ def extract(
     images and at the end (see :class:`~semloc.io.h5.H5Store`). Returns ``output``.
     """
     images, output = Path(images), Path(output)
-    names = sorted(names) if names is not None else list_images(images)
+    names = sorted(check_names(names, f"image names for {images}")) if names is not None else list_images(images)
     extractor = extractor or build_extractor(conf)
     info = extractor.info()
     staged_differ = _made_with_other_conf((read_staged_attrs(output) or {}).get("semloc_features"), info)
@@ -117,7 +119,7 @@ def extract(
             logger.info("%s: %d of %d images already done", output.name, len(names) - len(todo), len(names))
         for name in tqdm(todo, desc=f"extract {conf.model}", unit="img", disable=None):
             try:
-                image = read_image(images / name, grayscale=False)
+                image = read_image(join_inside(images, name), grayscale=False, max_pixels=conf.max_pixels)
             except ImageReadError as err:
                 if strict:
                     raise
@@ -126,6 +128,9 @@ def extract(
                 continue
             if image_transform is not None:
                 image = image_transform(name, image)
+            small = extractor.too_small(image.shape[1], image.shape[0])
+            if small:
+                logger.warning("%s: %s: stored with no keypoints", name, small)
             t0 = time.perf_counter()
             feats = extractor(image)
             timings.append(time.perf_counter() - t0)
@@ -133,5 +138,6 @@ def extract(
     if timings:
         logger.info("extracted %d images, %.3f s/image", len(timings), float(np.mean(timings)))
     if failures:
-        raise ExtractionFailed(failures)
+        logger.warning("%s: %d of %d images failed (listed above); the others are done", output.name, len(failures), len(todo))
+        raise ExtractionFailed(failures, len(todo))
     return output

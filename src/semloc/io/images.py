@@ -6,6 +6,7 @@ All loaders return float32 arrays in [0, 1]: H×W×3 (RGB) or H×W (grayscale).
 from __future__ import annotations
 
 import logging
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -82,17 +83,40 @@ def _orient(arr: np.ndarray, orientation: int) -> np.ndarray:
     return np.ascontiguousarray(op(arr)) if op else arr
 
 
-def read_image(path: str | Path, grayscale: bool = False) -> np.ndarray:
+#: default pixel limit (width x height) of :func:`read_image`: larger files are refused before decoding
+DEFAULT_MAX_PIXELS = 100_000_000
+
+
+def _allow_pixels(max_pixels: int) -> None:
+    """Let PIL open files up to ``max_pixels`` (its own bomb check refuses above 2x its limit); our
+    check in :func:`read_image` applies the real limit with a clear reason."""
+    limit = Image.MAX_IMAGE_PIXELS
+    if limit is not None and max_pixels > limit:
+        Image.MAX_IMAGE_PIXELS = max_pixels
+
+
+def read_image(path: str | Path, grayscale: bool = False, max_pixels: int = DEFAULT_MAX_PIXELS) -> np.ndarray:
     """Read an image as float32 in [0, 1] with its EXIF orientation applied.
 
     16-bit images keep their precision; RGBA is composited over black; palette images are
-    expanded. Raises :class:`ImageReadError` naming the file on any failure.
+    expanded. Images with more than ``max_pixels`` pixels are refused from their header, before
+    any decoding (a 14000x14000 PNG would need 0.6 GB as uint8 RGB, 2.4 GB as float32). Raises
+    :class:`ImageReadError` naming the file on any failure.
     """
     path = Path(path)
     if not path.exists():
         raise ImageReadError(path, "file does not exist")
+    _allow_pixels(max_pixels)
     try:
-        with Image.open(path) as img:
+        with warnings.catch_warnings():  # the size is checked right below, with the file's name
+            warnings.simplefilter("ignore", Image.DecompressionBombWarning)
+            img = Image.open(path)
+        with img:
+            w, h = img.size
+            if w * h > max_pixels:
+                raise ImageReadError(
+                    path, f"{w}x{h} = {w * h} pixels is more than the limit of {max_pixels} (features.max_pixels)"
+                )
             if _is_16bit_colour(img):
                 # PIL reduces 16-bit colour to 8 bits; decode with OpenCV to keep the precision
                 arr = _orient(_read_unchanged(path), img.getexif().get(_ORIENTATION_TAG, 1))
@@ -103,7 +127,9 @@ def read_image(path: str | Path, grayscale: bool = False) -> np.ndarray:
                 if mode in ("P", "PA", "LA", "CMYK", "YCbCr", "HSV"):
                     img = img.convert("RGBA" if "A" in mode or "transparency" in img.info else "RGB")
                 arr = np.asarray(img)
-    except (UnidentifiedImageError, OSError, SyntaxError, ValueError) as err:
+    except ImageReadError:
+        raise
+    except (UnidentifiedImageError, OSError, SyntaxError, ValueError, Image.DecompressionBombError) as err:
         raise ImageReadError(path, f"{type(err).__name__}: {err}") from err
     if arr.size == 0:
         raise ImageReadError(path, "image is empty")
