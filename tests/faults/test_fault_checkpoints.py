@@ -87,7 +87,15 @@ def test_a_real_checkpoint_still_resumes(tmp_path):
     opt = torch.optim.Adam(net.parameters(), lr=0.1)
     net(torch.ones(1, 3)).sum().backward()
     opt.step()
-    save_training_state(tmp_path / "c.pt", {"model": net.state_dict(), "optimizer": opt.state_dict(), "step": 7, "config": {"lr": 0.1, "shapes": {"h": 48}}})
+    save_training_state(
+        tmp_path / "c.pt",
+        {
+            "model": net.state_dict(),
+            "optimizer": opt.state_dict(),
+            "step": 7,
+            "config": {"lr": 0.1, "shapes": {"h": 48}},
+        },
+    )
     state = load_training_state(tmp_path / "c.pt")
     assert state["step"] == 7 and state["config"] == {"lr": 0.1, "shapes": {"h": 48}}
     again = torch.optim.Adam(net.parameters(), lr=0.1)

@@ -38,9 +38,9 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def _names(path: Path) -> list[str]:
-    if not path.exists():
-        raise FileNotFoundError(f"image list not found: {path}")
-    return [line.strip() for line in path.read_text().splitlines() if line.strip() and not line.startswith("#")]
+    from semloc.io.names import read_name_list
+
+    return read_name_list(path)
 
 
 def run(args: argparse.Namespace) -> int:

@@ -26,8 +26,15 @@ from pathlib import Path, PurePosixPath
 import numpy as np
 
 from semloc.datasets.base import ImageRecord, LocalizationDataset
-from semloc.datasets.common import DatasetFormatError, first_existing, read_intrinsics_list
+from semloc.datasets.common import (
+    DatasetFormatError,
+    finite_values,
+    first_existing,
+    read_intrinsics_list,
+    unit_quaternion,
+)
 from semloc.geometry import Camera, Pose, qvec_to_rotmat
+from semloc.io.names import check_name
 
 logger = logging.getLogger(__name__)
 
@@ -98,7 +105,7 @@ def read_nvm(path: str | Path, read_points: bool = False) -> NvmModel:
         n = int(values[6]) if len(values) >= 7 else -1
         if n < 0 or len(values) != 7 + 4 * n:
             raise DatasetFormatError(f"{path}:{lineno}: point line needs 'x y z r g b n' + 4 values per measurement")
-        xyz[i], rgb[i] = values[:3], values[3:6]
+        xyz[i], rgb[i] = finite_values(values[:3], f"{path}:{lineno}", "point xyz"), values[3:6]
         m = np.array(values[7:], np.float64).reshape(n, 4)
         if n and (m[:, 0].max() >= num_cameras or m[:, 0].min() < 0):
             raise DatasetFormatError(f"{path}:{lineno}: measurement refers to a camera index out of range")
@@ -120,11 +127,12 @@ def _nvm_camera(fields: list[str], path: Path, lineno: int) -> NvmCamera:
         f, *rest = (float(v) for v in fields[1:10])
     except ValueError as err:
         raise DatasetFormatError(f"{path}:{lineno}: cannot parse camera ({err})") from None
-    q, c, radial = np.array(rest[:4]), np.array(rest[4:7]), rest[7]
-    if np.linalg.norm(q) < 1e-8:
-        raise DatasetFormatError(f"{path}:{lineno}: zero quaternion")
+    where = f"{path}:{lineno}"
+    name = check_name(fields[0], where)
+    finite_values([f, *rest[:8]], where, f"camera {name}: f qw qx qy qz cx cy cz radial")
+    q, c, radial = unit_quaternion(rest[:4], where, f"camera {name}: quaternion"), np.array(rest[4:7]), rest[7]
     R = qvec_to_rotmat(q)
-    return NvmCamera(fields[0], f, Pose.from_center(R, c), radial)
+    return NvmCamera(name, f, Pose.from_center(R, c), radial)
 
 
 def detect_version(root: Path) -> str:
@@ -164,6 +172,9 @@ def _references_v11(root: Path) -> list[ImageRecord]:
         cam = rec.cameras[img.camera_id]
         camera = Camera(cam.model.name, cam.width, cam.height, np.asarray(cam.params))
         pose = Pose.from_pycolmap(img.cam_from_world()) if img.has_pose else None
+        if pose is not None:
+            finite_values([*pose.R.ravel(), *pose.t], f"{path} (image {img.name})", "pose")
+        finite_values(camera.params, f"{path} (camera {img.camera_id})", "camera parameters")
         refs.append(ImageRecord(img.name, camera, pose, _sequence(img.name), "reference"))
     return refs
 

@@ -11,6 +11,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from semloc.geometry import Camera, Pose
+from semloc.io.names import check_name
 
 
 @dataclass
@@ -32,6 +33,11 @@ class LocalizationDataset:
     queries: list[ImageRecord]
     label_dir: Path | None = None  # Cityscapes labelIds PNGs named like the images (``.png``)
     meta: dict = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        # every reader returns one of these: no image name may leave image_dir (docs/reliability.md, case 8)
+        for rec in self.references + self.queries:
+            check_name(rec.name, f"dataset {self.name} ({self.root})")
 
     def record(self, name: str) -> ImageRecord:
         for rec in self.references + self.queries:

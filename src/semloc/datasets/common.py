@@ -2,10 +2,14 @@
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from pathlib import Path
+
+import numpy as np
 
 from semloc.errors import SemlocError
 from semloc.geometry import Camera
+from semloc.io.names import check_name
 
 #: number of parameters of each COLMAP camera model
 CAMERA_MODEL_PARAMS = {
@@ -27,6 +31,25 @@ class DatasetFormatError(SemlocError, ValueError):
     """A dataset file is missing or malformed; the message names the file (and line)."""
 
 
+def finite_values(values: Iterable[float], where: str, what: str) -> np.ndarray:
+    """``values`` as float64 if all finite, else :class:`DatasetFormatError` naming ``where`` (file:line) and ``what``."""
+    arr = np.asarray(list(values), np.float64)
+    if not np.all(np.isfinite(arr)):
+        raise DatasetFormatError(f"{where}: {what}: non-finite value in {arr.tolist()}")
+    return arr
+
+
+def unit_quaternion(q: Iterable[float], where: str, what: str = "quaternion") -> np.ndarray:
+    """A finite quaternion of (about) unit length, normalised; zero or far-from-unit ones are errors."""
+    arr = finite_values(q, where, what)
+    norm = float(np.linalg.norm(arr))
+    if norm < 1e-8:
+        raise DatasetFormatError(f"{where}: {what}: zero quaternion")
+    if abs(norm - 1.0) > 1e-2:
+        raise DatasetFormatError(f"{where}: {what}: {arr.tolist()} is not unit length (norm {norm:.6f})")
+    return arr / norm
+
+
 def parse_camera_fields(fields: list[str], where: str) -> Camera:
     """``MODEL width height params...`` (COLMAP order) → :class:`Camera`; ``where`` is ``file:line`` for errors."""
     if len(fields) < 4:
@@ -43,7 +66,9 @@ def parse_camera_fields(fields: list[str], where: str) -> Camera:
         raise DatasetFormatError(f"{where}: cannot parse camera numbers ({err})") from None
     if len(params) != CAMERA_MODEL_PARAMS[model]:
         raise DatasetFormatError(f"{where}: {model} takes {CAMERA_MODEL_PARAMS[model]} parameters, got {len(params)}")
-    return Camera(model, width, height, params)
+    if width <= 0 or height <= 0:
+        raise DatasetFormatError(f"{where}: camera size {width}x{height} must be positive")
+    return Camera(model, width, height, finite_values(params, where, "camera parameters"))
 
 
 def read_intrinsics_list(path: Path) -> dict[str, Camera]:
@@ -56,7 +81,8 @@ def read_intrinsics_list(path: Path) -> dict[str, Camera]:
         if not line or line.startswith("#"):
             continue
         fields = line.split()
-        cameras[fields[0]] = parse_camera_fields(fields[1:], f"{path}:{lineno}")
+        name = check_name(fields[0], f"{path}:{lineno}")
+        cameras[name] = parse_camera_fields(fields[1:], f"{path}:{lineno}")
     return cameras
 
 

@@ -32,7 +32,7 @@ from pathlib import Path
 import numpy as np
 
 from semloc.datasets.base import ImageRecord, LocalizationDataset
-from semloc.datasets.common import DatasetFormatError, first_existing
+from semloc.datasets.common import DatasetFormatError, finite_values, first_existing
 from semloc.geometry import Camera, Pose
 from semloc.io.poses import (
     RelocalizationEntry,
@@ -74,6 +74,9 @@ def read_calibration(path: str | Path) -> Camera:
         width, height = int(lines[1][0]), int(lines[1][1])
     except ValueError as err:
         raise DatasetFormatError(f"{path}: cannot parse calibration numbers ({err})") from None
+    finite_values([fx, fy, cx, cy], f"{path}:1", "fx fy cx cy")
+    if width <= 0 or height <= 0:
+        raise DatasetFormatError(f"{path}:2: image size {width}x{height} must be positive")
     return Camera.pinhole(fx, fy, cx, cy, width, height)
 
 
@@ -130,6 +133,7 @@ def read_stereo_extrinsics(path: str | Path) -> Pose:
         T = np.loadtxt(path, dtype=np.float64)
     except ValueError as err:
         raise DatasetFormatError(f"{path}: cannot parse the 4x4 stereo transform ({err})") from None
+    finite_values(np.ravel(T), str(path), "stereo transform")
     if T.shape != (4, 4) or not np.allclose(T[3], [0, 0, 0, 1], atol=1e-6):
         raise DatasetFormatError(f"{path}: expected a 4x4 rigid transform, got shape {T.shape}")
     return Pose.from_matrix(T)

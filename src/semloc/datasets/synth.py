@@ -18,8 +18,9 @@ import cv2
 import numpy as np
 
 from semloc.datasets.base import ImageRecord, LocalizationDataset
-from semloc.datasets.common import DatasetFormatError
+from semloc.datasets.common import DatasetFormatError, finite_values, unit_quaternion
 from semloc.geometry import Camera, Pose
+from semloc.io.names import check_name
 
 REQUIRED = ("poses.txt", "cameras.txt", "sequences.txt", "dataset.json")
 
@@ -46,7 +47,9 @@ def _read_poses(path: Path) -> dict[str, Pose]:
             vals = [float(v) for v in f[1:]]
         except ValueError as err:
             raise SynthDatasetError(f"{path}:{k}: {err}") from err
-        poses[f[0]] = Pose.from_qt(vals[:4], vals[4:])
+        where = f"{path}:{k}"
+        q = unit_quaternion(vals[:4], where, f"pose of {f[0]}: qw qx qy qz")
+        poses[check_name(f[0], where)] = Pose.from_qt(q, finite_values(vals[4:], where, f"pose of {f[0]}: tx ty tz"))
     return poses
 
 
@@ -56,7 +59,8 @@ def _read_cameras(path: Path) -> dict[str, Camera]:
         if len(f) < 5:
             raise SynthDatasetError(f"{path}:{k}: expected 'name MODEL width height params...'")
         try:
-            cams[f[0]] = Camera(f[1], int(f[2]), int(f[3]), np.array([float(v) for v in f[4:]]))
+            params = finite_values([float(v) for v in f[4:]], f"{path}:{k}", f"camera of {f[0]}: params")
+            cams[f[0]] = Camera(f[1], int(f[2]), int(f[3]), params)
         except ValueError as err:
             raise SynthDatasetError(f"{path}:{k}: {err}") from err
     return cams
@@ -82,6 +86,7 @@ def load_synth_dataset(root: str | Path, sequences: list[str] | None = None) -> 
         if len(f) != 4:
             raise SynthDatasetError(f"{root / 'sequences.txt'}:{k}: expected 'name sequence condition role'")
         name, seq, cond, role = f
+        check_name(name, f"{root / 'sequences.txt'}:{k}")
         if sequences is not None and seq not in sequences:
             continue
         if name not in poses or name not in cams:

@@ -109,9 +109,10 @@ def submission_name(name: str, style: NameStyle = "basename") -> str:
 
 
 def format_pose_line(name: str, pose: Pose) -> str:
-    """``name qw qx qy qz tx ty tz`` (world → camera)."""
-    if any(c.isspace() for c in name):
-        raise ValueError(f"image name {name!r} contains whitespace; it cannot be written to a pose file")
+    """``name qw qx qy qz tx ty tz`` (world → camera). The name may contain spaces: a reader takes
+    everything before the last seven numbers as the name (tabs, line breaks and outer whitespace are refused)."""
+    if name != name.strip() or any(c in name for c in "\t\r\n"):
+        raise ValueError(f"image name {name!r} cannot be written to a pose file (tab, line break or outer whitespace)")
     return f"{name} {_fmt(pose.qvec)} {_fmt(pose.t)}"
 
 
@@ -134,14 +135,21 @@ def read_submission(path: str | Path) -> dict[str, Pose]:
     """Read ``name qw qx qy qz tx ty tz`` lines → {name: world → camera pose}."""
     path = Path(path)
     poses: dict[str, Pose] = {}
-    for lineno, fields in _lines(path):
-        if len(fields) != 8:
+    if not path.exists():
+        raise FileNotFoundError(f"pose file not found: {path}")
+    for lineno, raw in enumerate(path.read_text(encoding="utf-8").splitlines(), 1):
+        line = raw.strip()
+        if not line or line.startswith("#"):
+            continue
+        fields = line.rsplit(None, 7)  # the name is everything before the last seven numbers: it may hold spaces
+        if len(fields) < 8:
             raise PoseFileError(f"{path}:{lineno}: expected 'name qw qx qy qz tx ty tz' (8 fields), got {len(fields)}")
-        values = _floats(path, lineno, fields[1:], "pose")
-        if fields[0] in poses:
-            raise PoseFileError(f"{path}:{lineno}: duplicate entry for {fields[0]!r}")
+        name, numbers = fields[0], fields[1:]
+        values = _floats(path, lineno, numbers, "pose")
+        if name in poses:
+            raise PoseFileError(f"{path}:{lineno}: duplicate entry for {name!r}")
         q = _quaternion(path, lineno, values[:4])
-        poses[fields[0]] = Pose(qvec_to_rotmat(q), values[4:])
+        poses[name] = Pose(qvec_to_rotmat(q), values[4:])
     return poses
 
 
