@@ -13,7 +13,7 @@ import numpy as np
 from tqdm import tqdm
 
 from semloc.config import to_dict
-from semloc.errors import SemlocError
+from semloc.errors import MissingEntryError, SemlocError
 from semloc.features.base import Extractor, ExtractorConfig, Features, build_extractor
 from semloc.io.h5 import H5Store, StoreError, read_attrs, read_staged_attrs
 from semloc.io.images import ImageReadError, list_images, read_image
@@ -46,7 +46,7 @@ def read_features(path: str | Path, name: str) -> Features:
     """Load one image's features from a features file (descriptors returned N×D float32)."""
     with h5py.File(path, "r") as fh:
         if name not in fh:
-            raise KeyError(f"image {name!r} not found in features file {path}")
+            raise MissingEntryError(f"image {name!r} not found in features file {path}")
         grp = fh[name]
         kpts = grp["keypoints"][()]
         desc = grp["descriptors"][()].astype(np.float32).T
@@ -138,6 +138,8 @@ def extract(
     if timings:
         logger.info("extracted %d images, %.3f s/image", len(timings), float(np.mean(timings)))
     if failures:
-        logger.warning("%s: %d of %d images failed (listed above); the others are done", output.name, len(failures), len(todo))
+        logger.warning(
+            "%s: %d of %d images failed (listed above); the others are done", output.name, len(failures), len(todo)
+        )
         raise ExtractionFailed(failures, len(todo))
     return output

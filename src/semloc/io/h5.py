@@ -34,7 +34,7 @@ from typing import Any
 import h5py
 import numpy as np
 
-from semloc.errors import SemlocError
+from semloc.errors import MissingEntryError, SemlocError
 from semloc.io.atomic import _fsync_dir, atomic_path, atomic_write_text
 
 logger = logging.getLogger(__name__)
@@ -257,7 +257,7 @@ class H5Store:
 def read_entry(path: str | Path, key: str) -> dict[str, np.ndarray]:
     with h5py.File(path, "r") as fh:
         if key not in fh:
-            raise KeyError(f"{key!r} not found in {path}")
+            raise MissingEntryError(f"{key!r} not found in {path}")
         grp = fh[key]
         return {name: grp[name][()] for name in grp.keys() if isinstance(grp[name], h5py.Dataset)}
 
@@ -304,7 +304,7 @@ def read_matches(path: str | Path, name0: str, name1: str) -> tuple[np.ndarray, 
         elif rev in fh:
             grp, reverse = fh[rev], True
         else:
-            raise KeyError(f"pair ({name0}, {name1}) not found in {path}")
+            raise MissingEntryError(f"pair ({name0}, {name1}) not found in {path}")
         m0 = grp["matches0"][()].astype(np.int64)
         s0 = grp["matching_scores0"][()].astype(np.float32)
     idx0 = np.flatnonzero(m0 >= 0)

@@ -32,6 +32,7 @@ import numpy as np
 from tqdm import tqdm
 
 from semloc.config import to_dict
+from semloc.errors import MissingEntryError
 from semloc.io.h5 import H5Store, StoreError, list_entries, read_attrs
 from semloc.semantics.config import FilterConfig
 from semloc.semantics.masks import MaskReader
@@ -95,7 +96,7 @@ def dynamic_labels(
         todo = list(names) if names is not None else list_entries(features_path)
         for name in tqdm(todo, desc="label keypoints", unit="img", disable=None):
             if name not in fh:
-                raise KeyError(f"image {name!r} not found in features file {features_path}")
+                raise MissingEntryError(f"image {name!r} not found in features file {features_path}")
             kpts = fh[name]["keypoints"][()]
             size = tuple(int(v) for v in fh[name]["image_size"][()])
             out[name] = label_keypoints(kpts, masks.union(name, groups), margin, size)  # type: ignore[arg-type]
@@ -144,7 +145,7 @@ def _rewrite(
     selected = set(keys) if names is None else set(names)
     missing = sorted(selected - set(keys))
     if missing:
-        raise KeyError(f"{len(missing)} image(s) not in features file {features_path}, e.g. {missing[0]!r}")
+        raise MissingEntryError(f"{len(missing)} image(s) not in features file {features_path}, e.g. {missing[0]!r}")
     with H5Store(output, overwrite=overwrite, attrs=attrs) as store, h5py.File(features_path, "r") as fh:
         todo = [k for k in keys if k not in store and (k in selected or not only_selected)]
         for key in tqdm(todo, desc=desc, unit="img", disable=None):
@@ -323,7 +324,7 @@ def keypoint_statistics(
         todo = list(names) if names is not None else list_entries(features_path)
         for name in tqdm(todo, desc="keypoint statistics", unit="img", disable=None):
             if name not in fh:
-                raise KeyError(f"image {name!r} not found in features file {features_path}")
+                raise MissingEntryError(f"image {name!r} not found in features file {features_path}")
             kpts = fh[name]["keypoints"][()]
             size = tuple(int(v) for v in fh[name]["image_size"][()])
             per = {g: label_keypoints(kpts, masks.mask(name, g), margin, size) for g in groups}  # type: ignore[arg-type]
