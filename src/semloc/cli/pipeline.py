@@ -35,6 +35,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--dataset", type=Path, required=True, help="dataset folder (benchmark, Aachen or 4Seasons)")
     p.add_argument("--kind", default="auto", help="dataset kind: auto | synth | aachen | fourseasons")
     p.add_argument("--output", type=Path, required=True, help="output folder (shared by runs: stages are cached)")
+    _add_corrupt_arg(p)
     add_config_args(p)
     p.set_defaults(func=run_command)
 
@@ -61,8 +62,25 @@ def register(sub: argparse._SubParsersAction) -> None:
         "with and without it; optional comma-separated variants (none, <query|reference|both>-<drop|weight>), "
         "default none,query-drop,reference-drop,both-drop,query-weight. Written to OUTPUT/compare-filtering",
     )
+    _add_corrupt_arg(d)
     add_config_args(d)
     d.set_defaults(func=demo_command)
+
+
+def _add_corrupt_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--on-corrupt",
+        choices=["recompute", "stop"],
+        default="recompute",
+        help="a corrupt cached output file: move it to FILE.corrupt-<UTC time> and recompute its stage "
+        "(default), or stop with an error naming it",
+    )
+
+
+def _apply_corrupt_policy(args: argparse.Namespace) -> None:
+    from semloc.pipeline.stages import set_corrupt_policy
+
+    set_corrupt_policy(getattr(args, "on_corrupt", "recompute"))
 
 
 def _report(result) -> None:
@@ -84,6 +102,7 @@ def run_command(args: argparse.Namespace) -> int:
     from semloc.pipeline.run import run_pipeline
 
     conf = build_pipeline_config(args.config, args.overrides)
+    _apply_corrupt_policy(args)
     dataset = load_dataset(args.dataset, args.kind)
     result = run_pipeline(dataset, conf, args.output)
     _report(result)
@@ -94,6 +113,7 @@ def demo_command(args: argparse.Namespace) -> int:
     from semloc.pipeline.run import run_pipeline
 
     variants = _filtering_variants(args.compare_filtering) if args.compare_filtering else []
+    _apply_corrupt_policy(args)
     dataset = demo_dataset(args.preset, args.output / f"benchmark-{args.preset}")
     conf = build_pipeline_config(
         args.config, args.overrides, base=f"synth-{'small' if args.preset == 'full' else args.preset}"

@@ -313,3 +313,36 @@ def read_matches(path: str | Path, name0: str, name1: str) -> tuple[np.ndarray, 
     if reverse:
         matches = matches[:, ::-1]
     return matches, scores
+
+
+# -- integrity check (docs/reliability.md, case 6) ------------------------------------------------
+
+
+def check_store(path: str | Path) -> None:
+    """Raise :class:`StoreError` naming ``path`` unless it is a complete, readable HDF5 store.
+
+    Opens the file, walks every group and reads every dataset in full (so a truncated file, a
+    damaged superblock or a compressed chunk that no longer decompresses are all found). Cost: one
+    read of the file. Random bytes inside an uncompressed dataset carry no checksum in HDF5 and are
+    not found here; the stage runner compares the file's recorded digest for that.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise StoreError(f"{path}: store file is missing")
+    try:
+        with h5py.File(path, "r") as fh:
+
+            def visit(name: str, obj: Any) -> None:
+                if isinstance(obj, h5py.Dataset):
+                    obj[()]
+                for value in obj.attrs.values():
+                    del value
+
+            fh.visititems(visit)
+            for value in fh.attrs.values():
+                del value
+    except StoreError:
+        raise
+    except Exception as err:  # h5py reports damage as OSError, KeyError, RuntimeError or ValueError
+        reason = str(err).splitlines()[0] if str(err) else type(err).__name__
+        raise StoreError(f"{path} is corrupt ({type(err).__name__}: {reason})") from err

@@ -13,6 +13,7 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
+import os
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -22,6 +23,8 @@ from typing import Any
 from semloc.config import config_hash, to_dict
 from semloc.datasets.base import LocalizationDataset
 from semloc.io.atomic import atomic_write_text
+from semloc.io.h5 import StoreError, check_store
+from semloc.io.locks import folder_lock
 from semloc.pipeline.config import PipelineConfig
 
 logger = logging.getLogger(__name__)
@@ -161,18 +164,24 @@ def plan_stages(conf: PipelineConfig, dataset: LocalizationDataset, output_dir: 
 
 
 def run_stage(stage: Stage, fn: Callable[[Path], dict[str, Path]]) -> dict[str, Path]:
-    """Run ``fn(stage_dir) -> {output name: path}`` unless the stage finished before; record it."""
+    """Run ``fn(stage_dir) -> {output name: path}`` unless the stage finished before; record it.
+
+    A finished stage's output files are checked before they are reused (:func:`_reusable`): a
+    corrupt one is moved aside and the stage recomputes, or, with ``set_corrupt_policy("stop")``,
+    the run stops with one line. The stage holds its folder's lock while it runs."""
     marker = stage.dir / MARKER
     if marker.exists():
         info = json.loads(marker.read_text())
-        stage.outputs = {k: stage.dir / v for k, v in info["outputs"].items()}
-        stage.seconds, stage.skipped = float(info.get("seconds", 0.0)), True
-        logger.info("stage %-17s %s: finished before, skipped", stage.name, stage.hash)
-        return stage.outputs
+        if _reusable(stage, info):
+            stage.outputs = {k: stage.dir / v for k, v in info["outputs"].items()}
+            stage.seconds, stage.skipped = float(info.get("seconds", 0.0)), True
+            logger.info("stage %-17s %s: finished before, skipped", stage.name, stage.hash)
+            return stage.outputs
     logger.info("stage %-17s %s: running", stage.name, stage.hash)
     stage.dir.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    outputs = fn(stage.dir)
+    with folder_lock(stage.dir, f"stage {stage.name}"):
+        outputs = fn(stage.dir)
     stage.seconds = time.perf_counter() - t0
     stage.outputs = {k: Path(v) for k, v in outputs.items()}
     info = {
@@ -180,9 +189,89 @@ def run_stage(stage: Stage, fn: Callable[[Path], dict[str, Path]]) -> dict[str, 
         "hash": stage.hash,
         "key": stage.key,
         "outputs": {k: str(Path(v).relative_to(stage.dir)) for k, v in stage.outputs.items()},
+        "files": _fingerprints(stage.outputs),
         "seconds": round(stage.seconds, 3),
         "finished": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
     }
     atomic_write_text(marker, json.dumps(info, indent=2, default=str) + "\n")
     logger.info("stage %-17s %s: done in %.1f s", stage.name, stage.hash, stage.seconds)
     return stage.outputs
+
+
+# -- corrupt cached outputs (docs/reliability.md, case 6) ---------------------------------------------
+# A minimal hook in today's runner; the lead's declarative stage table takes it over.
+
+#: what a corrupt output of a finished stage does: "recompute" (moved aside) or "stop" (one-line error)
+_CORRUPT_POLICY = {"policy": "recompute"}
+
+
+def set_corrupt_policy(policy: str) -> None:
+    """``recompute`` (default): a corrupt cached output is moved to ``<file>.corrupt-<UTC time>`` and
+    its stage runs again; ``stop``: the run stops with a one-line :class:`StoreError` naming the file."""
+    if policy not in ("recompute", "stop"):
+        raise ValueError(f"corrupt-file policy must be recompute or stop, got {policy!r}")
+    _CORRUPT_POLICY["policy"] = policy
+
+
+def _sha1(path: Path) -> str:
+    digest = hashlib.sha1()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def _fingerprints(outputs: dict[str, Path]) -> dict[str, dict[str, Any]]:
+    """Size, mtime and SHA-1 of every output *file* (folders such as a model are not fingerprinted)."""
+    out = {}
+    for path in outputs.values():
+        path = Path(path)
+        if path.is_file():
+            st = path.stat()
+            out[path.name] = {"size": st.st_size, "mtime_ns": st.st_mtime_ns, "sha1": _sha1(path)}
+    return out
+
+
+def _problem(path: Path, recorded: dict[str, Any] | None) -> str | None:
+    """Why a finished stage's output file cannot be reused, or None. Cheap when unchanged: a file whose
+    size and mtime match the marker is trusted; otherwise its digest (and for .h5 files the store
+    check) decides, so a copied output folder (new mtimes) is still reused."""
+    if not path.exists():
+        return f"{path} is missing"
+    if recorded is not None:
+        st = path.stat()
+        if st.st_size == recorded.get("size") and st.st_mtime_ns == recorded.get("mtime_ns"):
+            return None
+    if path.suffix == ".h5":
+        try:
+            check_store(path)
+        except StoreError as err:
+            return str(err)
+    if recorded is not None and _sha1(path) != recorded.get("sha1"):
+        return f"{path} is corrupt (its content changed after the stage finished)"
+    return None
+
+
+def _reusable(stage: Stage, info: dict[str, Any]) -> bool:
+    """Whether every output file of a finished stage is intact; a corrupt one is moved aside (the
+    stage then recomputes) or, with the ``stop`` policy, raises."""
+    recorded = info.get("files", {})
+    for rel in info.get("outputs", {}).values():
+        path = stage.dir / rel
+        if path.is_dir() or (not path.exists() and rel not in recorded and path.suffix != ".h5"):
+            continue  # folders (a model) and optional outputs are not checked here
+        problem = _problem(path, recorded.get(path.name))
+        if problem is None:
+            continue
+        if _CORRUPT_POLICY["policy"] == "stop":
+            raise StoreError(f"{problem}; move it away to recompute stage {stage.name}")
+        aside = None
+        if path.exists():
+            aside = path.with_name(f"{path.name}.corrupt-{time.strftime('%Y%m%dT%H%M%SZ', time.gmtime())}")
+            os.replace(path, aside)
+        logger.warning(
+            "%s; %s, recomputing stage %s", problem, f"moved to {aside.name}" if aside else "missing", stage.name
+        )
+        (stage.dir / MARKER).unlink()
+        return False
+    return True
