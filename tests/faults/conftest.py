@@ -119,3 +119,12 @@ def read_only(folder: Path) -> Iterator[Path]:
         yield folder
     finally:
         subprocess.run(["umount", str(folder)], check=False)
+
+
+@pytest.fixture(scope="session")
+def mini_run(mini_benchmark, tmp_path_factory) -> dict:
+    """The uninterrupted fast run on the mini benchmark (in-process): its folder and ``poses.txt`` text.
+    Tests that break files in ``out`` must leave it recomputable; ``poses`` is read once here."""
+    out = tmp_path_factory.mktemp("mini-run") / "out"
+    assert main(run_args(mini_benchmark, out)) == 0
+    return {"bench": mini_benchmark, "out": out, "poses": (out / "poses.txt").read_text()}

@@ -16,7 +16,7 @@ from conftest import run_args
 from semloc.cli import main
 from semloc.io.h5 import iter_entries
 
-pytestmark = pytest.mark.faults
+pytestmark = [pytest.mark.faults, pytest.mark.slow]  # each reruns part of a pipeline (> 10 s)
 
 
 def _run(caplog, bench: Path, out: Path, *extra: str) -> tuple[int, list[logging.LogRecord]]:
