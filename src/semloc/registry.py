@@ -114,6 +114,10 @@ class Registry(Generic[T]):
         self.get(name)
         return dict(self._meta.get(name, {}))
 
+    def known(self, name: str) -> bool:
+        """Whether ``name`` is registered or can be found by the registry (imports its module)."""
+        return name in self
+
     def names(self) -> list[str]:
         self._load()
         return sorted(self._items)

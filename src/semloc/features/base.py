@@ -15,7 +15,7 @@ from typing import Any, ClassVar
 import cv2
 import numpy as np
 
-from semloc.config import ConfigView, field
+from semloc.config import ConfigView, check_number, field
 from semloc.io.features import Features
 from semloc.registry import Registry
 
@@ -59,7 +59,20 @@ class ExtractorConfig:
     remove_borders: int = field(4, help="drop keypoints closer than this to the border (resized px)")
     as_half: bool = field(True, help="store descriptors as float16")
     device: str = field("cpu", help="torch device")
+    max_pixels: int = field(
+        100_000_000,
+        help="images with more pixels (width x height) are refused as a per-image failure before decoding",
+    )
     options: dict[str, Any] = field({}, help="model-specific options")
+
+    def __post_init__(self) -> None:
+        # 0 is refused: it used to mean "all" silently; -1 is the documented "all"
+        check_number(self.max_keypoints, "max_keypoints", minimum=1, allowed=(-1,))
+        check_number(self.detection_threshold, "detection_threshold", minimum=0)
+        check_number(self.nms_radius, "nms_radius", minimum=0)
+        check_number(self.resize_max, "resize_max", minimum=0)
+        check_number(self.remove_borders, "remove_borders", minimum=0)
+        check_number(self.max_pixels, "max_pixels", minimum=1)
 
 
 def resize_scale(width: int, height: int, resize_max: int, resize_force: bool) -> float:
@@ -86,6 +99,8 @@ class Extractor(abc.ABC):
     descriptor_dim: ClassVar[int] = 0
     #: descriptor family a matcher must be built for (e.g. "aliked", "disk", "sift", "superpoint")
     family: ClassVar[str] = ""
+    #: smallest side (pixels, after resizing) the model can run on; smaller images get no keypoints
+    min_side: ClassVar[int] = 1
 
     def __init__(self, conf: ExtractorConfig):
         self.conf: ExtractorConfig = ConfigView(conf, SHARED_FIELDS + RUNTIME_FIELDS + ("variant",) + self.uses)  # type: ignore[assignment]
@@ -100,6 +115,14 @@ class Extractor(abc.ABC):
             "conf": dataclasses.asdict(self.conf.unwrap()),  # type: ignore[attr-defined]
         }
 
+    def too_small(self, width: int, height: int) -> str | None:
+        """Why an image of this size gets no keypoints (too small for the model), or None."""
+        scale = resize_scale(width, height, self.conf.resize_max, self.conf.resize_force)
+        new_w, new_h = max(1, round(width * scale)), max(1, round(height * scale))
+        if min(new_w, new_h) >= self.min_side:
+            return None
+        return f"{width}x{height} px ({new_w}x{new_h} as extracted) is smaller than the {self.min_side} px {self.name} needs"
+
     def __call__(self, image: np.ndarray) -> Features:
         h, w = image.shape[:2]
         if self.conf.grayscale and image.ndim == 3:
@@ -111,6 +134,9 @@ class Extractor(abc.ABC):
             resized = cv2.resize(image, (new_w, new_h), interpolation=interp)
         else:
             new_w, new_h, resized = w, h, image
+        if self.too_small(w, h):
+            empty = np.zeros((0, 2), np.float32)
+            return Features(empty, np.zeros(0, np.float32), np.zeros((0, self.descriptor_dim), np.float32), (w, h))
         kpts, scores, desc = self._extract(np.ascontiguousarray(resized, dtype=np.float32))
         kpts = np.asarray(kpts, np.float32).reshape(-1, 2)
         scores = np.asarray(scores, np.float32).reshape(-1)

@@ -15,6 +15,7 @@ from typing import Any
 import h5py
 import numpy as np
 
+from semloc.errors import MissingEntryError
 from semloc.io.h5 import read_attrs
 
 
@@ -63,7 +64,7 @@ def read_features(path: str | Path, name: str) -> Features:
 
 def _read_group(fh: h5py.File, name: str, path: Path) -> Features:
     if name not in fh:
-        raise KeyError(f"image {name!r} not found in features file {path}")
+        raise MissingEntryError(f"image {name!r} not found in features file {path}")
     grp = fh[name]
     kpts = grp["keypoints"][()]
     desc = grp["descriptors"][()].astype(np.float32).T
@@ -75,7 +76,8 @@ def _read_group(fh: h5py.File, name: str, path: Path) -> Features:
 def features_producer(info: dict) -> dict:
     """The identity a features file is made with: the extractor description without the device
     (which only changes where the model runs, not what it computes)."""
-    conf = {k: v for k, v in dict(info.get("conf") or {}).items() if k != "device"}
+    # the device only changes where the model runs; max_pixels only which images are refused
+    conf = {k: v for k, v in dict(info.get("conf") or {}).items() if k not in ("device", "max_pixels")}
     return {"stage": "features", **{k: v for k, v in info.items() if k != "conf"}, "conf": conf}
 
 

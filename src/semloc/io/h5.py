@@ -45,7 +45,7 @@ from typing import Any
 import h5py
 import numpy as np
 
-from semloc.errors import SemlocError
+from semloc.errors import MissingEntryError, SemlocError
 from semloc.io.atomic import _fsync_dir, atomic_path, atomic_write_text
 
 logger = logging.getLogger(__name__)
@@ -453,7 +453,7 @@ def _copy_group(src: h5py.File, dst: h5py.File, key: str) -> None:
 def read_entry(path: str | Path, key: str) -> dict[str, np.ndarray]:
     with h5py.File(path, "r") as fh:
         if key not in fh:
-            raise KeyError(f"{key!r} not found in {path}")
+            raise MissingEntryError(f"{key!r} not found in {path}")
         grp = fh[key]
         return {name: grp[name][()] for name in grp.keys() if isinstance(grp[name], h5py.Dataset)}
 
@@ -500,7 +500,7 @@ def read_matches(path: str | Path, name0: str, name1: str) -> tuple[np.ndarray, 
         elif rev in fh:
             grp, reverse = fh[rev], True
         else:
-            raise KeyError(f"pair ({name0}, {name1}) not found in {path}")
+            raise MissingEntryError(f"pair ({name0}, {name1}) not found in {path}")
         m0 = grp["matches0"][()].astype(np.int64)
         s0 = grp["matching_scores0"][()].astype(np.float32)
     idx0 = np.flatnonzero(m0 >= 0)
@@ -509,3 +509,36 @@ def read_matches(path: str | Path, name0: str, name1: str) -> tuple[np.ndarray, 
     if reverse:
         matches = matches[:, ::-1]
     return matches, scores
+
+
+# -- integrity check (docs/reliability.md, case 6) ------------------------------------------------
+
+
+def check_store(path: str | Path) -> None:
+    """Raise :class:`StoreError` naming ``path`` unless it is a complete, readable HDF5 store.
+
+    Opens the file, walks every group and reads every dataset in full (so a truncated file, a
+    damaged superblock or a compressed chunk that no longer decompresses are all found). Cost: one
+    read of the file. Random bytes inside an uncompressed dataset carry no checksum in HDF5 and are
+    not found here; the stage runner compares the file's recorded digest for that.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise StoreError(f"{path}: store file is missing")
+    try:
+        with h5py.File(path, "r") as fh:
+
+            def visit(name: str, obj: Any) -> None:
+                if isinstance(obj, h5py.Dataset):
+                    obj[()]
+                for value in obj.attrs.values():
+                    del value
+
+            fh.visititems(visit)
+            for value in fh.attrs.values():
+                del value
+    except StoreError:
+        raise
+    except Exception as err:  # h5py reports damage as OSError, KeyError, RuntimeError or ValueError
+        reason = str(err).splitlines()[0] if str(err) else type(err).__name__
+        raise StoreError(f"{path} is corrupt ({type(err).__name__}: {reason})") from err
