@@ -192,3 +192,32 @@ def test_an_extractor_from_one_file_registers_and_runs(photos, tiny_benchmark, t
     ds = load_dataset(tiny_benchmark)
     ka, kb, kc = (plan_stages(x, ds, tmp_path)["features"].hash for x in (a, b, c))
     assert ka != kb and ka == kc
+
+
+# -- the dataset registry ----------------------------------------------------------------------
+
+
+def test_dataset_registry_detects_every_kind_from_its_files(tmp_path):
+    from semloc.datasets import DATASETS, detect_kind, reader_for
+
+    assert {"synth", "aachen", "fourseasons", "colmap", "images"} <= set(DATASETS.names())
+    lund = Path(__file__).parent / "data" / "lund_door"
+    root = tmp_path / "door"
+    root.mkdir()
+    (root / "images").symlink_to(lund / "images")
+    shutil.copytree(lund / "colmap", root / "sparse")
+    assert detect_kind(root) == "colmap"
+    ds = load_dataset(root)
+    assert len(ds.references) == 12 and not ds.queries
+    assert type(reader_for(ds)).__name__ == "ColmapReader"
+    # the same photos with a poses file instead of the model: the images kind
+    other = tmp_path / "door-poses"
+    other.mkdir()
+    (other / "images").symlink_to(lund / "images")
+    from semloc.io.poses import write_submission
+
+    write_submission(other / "poses.txt", {r.name: r.pose for r in ds.references if r.pose is not None})
+    assert detect_kind(other) == "images"
+    assert {r.name for r in load_dataset(other).references} == {r.name for r in ds.references}
+    with pytest.raises(Exception, match="cannot tell the dataset kind"):
+        detect_kind(tmp_path)

@@ -12,10 +12,11 @@ from __future__ import annotations
 import logging
 import math
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
-from semloc.datasets.base import ImageRecord, LocalizationDataset
+from semloc.datasets.base import DATASETS, DatasetReader, ImageRecord, LocalizationDataset
 from semloc.datasets.common import DatasetFormatError
 from semloc.geometry import Camera, Pose
 from semloc.io.images import ImageReadError, image_size
@@ -151,3 +152,33 @@ def load_colmap(images: str | Path, model: str | Path, name: str = "") -> Locali
             "camera_sources": {r.name: "colmap" for r in records},
         },
     )
+
+
+#: where a dataset folder keeps its COLMAP model, in the order they are looked for
+MODEL_FOLDERS = ("sparse/0", "sparse", "model")
+
+
+def _model_in(root: Path) -> Path | None:
+    for sub in MODEL_FOLDERS:
+        if any((root / sub / f"cameras.{ext}").is_file() for ext in ("bin", "txt")):
+            return root / sub
+    return None
+
+
+@DATASETS.register("colmap")
+class ColmapReader(DatasetReader):
+    """images/ and a COLMAP model in sparse/0/, sparse/ or model/ (every registered image a reference)"""
+
+    kind = "colmap"
+    default_preset = "default"
+    detect_order = 40
+
+    @classmethod
+    def detect(cls, root: Path) -> bool:
+        return (root / "images").is_dir() and _model_in(root) is not None
+
+    def load(self, root: Path, **options: Any) -> LocalizationDataset:
+        model = options.pop("model", None) or _model_in(root)
+        if model is None:
+            raise DatasetFormatError(f"{root}: no COLMAP model in {', '.join(MODEL_FOLDERS)}")
+        return load_colmap(options.pop("images", root / "images"), model, **options)

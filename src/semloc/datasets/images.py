@@ -20,8 +20,9 @@ from __future__ import annotations
 
 import logging
 from pathlib import Path
+from typing import Any
 
-from semloc.datasets.base import ImageRecord, LocalizationDataset
+from semloc.datasets.base import DATASETS, DatasetReader, ImageRecord, LocalizationDataset
 from semloc.datasets.common import DatasetFormatError, parse_camera_fields, read_intrinsics_list
 from semloc.geometry import Camera, Pose
 from semloc.io.exif import default_camera, exif_camera, read_exif
@@ -181,3 +182,23 @@ def load_images(
             "camera_sources": sources,
         },
     )
+
+
+@DATASETS.register("images")
+class ImagesReader(DatasetReader):
+    """images/ and poses.txt or poses.csv (optional cameras.txt): a folder of photos with poses"""
+
+    kind = "images"
+    default_preset = "default"
+    detect_order = 50
+
+    @classmethod
+    def detect(cls, root: Path) -> bool:
+        return (root / "images").is_dir() and any((root / f).is_file() for f in ("poses.txt", "poses.csv"))
+
+    def load(self, root: Path, **options: Any) -> LocalizationDataset:
+        poses = options.pop("poses", None) or next(
+            (root / f for f in ("poses.txt", "poses.csv") if (root / f).is_file()), None
+        )
+        cameras = options.pop("cameras", None) or ((root / "cameras.txt") if (root / "cameras.txt").is_file() else None)
+        return load_images(options.pop("images", root / "images"), poses, cameras, **options)

@@ -25,6 +25,7 @@ from semloc.config import config_hash, save_yaml, to_dict
 from semloc.datasets.base import ImageRecord, LocalizationDataset
 from semloc.datasets.colmap import load_colmap
 from semloc.datasets.images import load_images
+from semloc.features.base import extractor_key
 from semloc.features.extract import extract
 from semloc.geometry import Pose
 from semloc.io.atomic import atomic_write_text
@@ -47,10 +48,12 @@ from semloc.map.store import (
     thumbnail_name,
 )
 from semloc.mapping import build_model
+from semloc.matching.base import matcher_key
 from semloc.matching.match import match
 from semloc.pairs import make_pairs, pairs_exhaustive
 from semloc.pipeline.config import PipelineConfig
 from semloc.pipeline.presets import build_pipeline_config
+from semloc.pipeline.stages import DatasetFingerprint
 from semloc.retrieval import RetrievalConfig, retrieve
 
 logger = logging.getLogger(__name__)
@@ -195,12 +198,18 @@ def build_map(
     work = Path(cache_dir) if cache_dir is not None else staging / ".work"
     work.mkdir(parents=True, exist_ok=True)
     try:
-        images_key = str(image_dir.resolve())
-        feats_key = _key(images_key, to_dict(conf.features))
+        # the pipeline's cache identity (semloc.pipeline.stages): the stage's resolved plug-in config,
+        # the semloc version and the fingerprint of what it reads (image sizes + mtimes, poses)
+        fingerprint = DatasetFingerprint(dataset)
+        feats_key = _key(__version__, fingerprint.part("images"), extractor_key(conf.features))
         feats_all = extract(image_dir, conf.features, work / f"features-{feats_key}.h5", names=names, strict=True)
         map_features = _copy_features(feats_all, names, staging / FEATURES)
-        pairs = _reference_pairs(refs, conf, map_features, work / f"pairs-{_key(names, to_dict(conf))}")
-        matches = match(pairs, feats_all, conf.matching, work / f"matches-{_key(feats_key, to_dict(conf.matching))}.h5")
+        pairs_key = _key(
+            __version__, fingerprint.part("references"), to_dict(conf.reference_pairs), conf.mapping.method
+        )
+        pairs = _reference_pairs(refs, conf, map_features, work / f"pairs-{pairs_key}")
+        matches_key = _key(feats_key, pairs_key, matcher_key(conf.matching))
+        matches = match(pairs, feats_all, conf.matching, work / f"matches-{matches_key}.h5")
         mapping_dir = staging / ".mapping"
         model_dir = build_model(
             refs, image_dir, map_features, matches, pairs, conf.mapping, mapping_dir, seed=conf.mapping.seed
