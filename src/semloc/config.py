@@ -18,11 +18,14 @@ import math
 import types
 import typing
 from pathlib import Path
-from typing import Any, TypeVar, Union, get_args, get_origin, get_type_hints
+from typing import TYPE_CHECKING, Any, TypeVar, Union, cast, get_args, get_origin, get_type_hints
 
 import yaml
 
 from semloc.errors import SemlocError
+
+if TYPE_CHECKING:
+    from _typeshed import DataclassInstance
 
 T = TypeVar("T")
 
@@ -189,7 +192,8 @@ def from_dict(cls: type[T], data: dict | None, prefix: str = "") -> T:
             raise ConfigError(f"{prefix}preset: unknown preset {name!r}; available: {', '.join(sorted(table))}")
         data = deep_merge(table[name], data)
     hints = get_type_hints(cls)
-    fields = {f.name: f for f in dataclasses.fields(cls) if f.init}
+    # ``cls`` is a dataclass by contract; ``dataclasses.fields`` rejects anything else at run time
+    fields = {f.name: f for f in dataclasses.fields(cast("type[DataclassInstance]", cls)) if f.init}
     unknown = sorted(set(data) - set(fields))
     if unknown:
         raise ConfigError(
@@ -335,8 +339,8 @@ def describe(cls: type, prefix: str = "") -> list[tuple[str, str, str, str]]:
             continue
         if f.default is not dataclasses.MISSING:
             default = f.default
-        elif f.default_factory is not dataclasses.MISSING:  # type: ignore[misc]
-            default = f.default_factory()  # type: ignore[misc]
+        elif f.default_factory is not dataclasses.MISSING:
+            default = f.default_factory()
         else:
             default = "(required)"
         tname = getattr(tp, "__name__", None) or str(tp).replace("typing.", "")
@@ -352,7 +356,7 @@ def field(default: Any = dataclasses.MISSING, *, help: str = "", **kwargs: Any) 
             default_factory=lambda: (
                 json.loads(json.dumps(to_dict(value)))
                 if not dataclasses.is_dataclass(value)
-                else dataclasses.replace(value)
+                else dataclasses.replace(cast("DataclassInstance", value))
             ),
             metadata={"help": help},
             **kwargs,
