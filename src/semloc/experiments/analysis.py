@@ -134,6 +134,8 @@ def config_stats(
                     cond,
                 )
         ci = bootstrap_ci(success.mean(axis=1), level=level, n_resamples=n_resamples, seed=seed)
+        if not isinstance(ci, list):  # a (queries, thresholds) array gives one interval per threshold
+            raise TypeError(f"expected one bootstrap interval per threshold, got {ci!r}")
         per_cond[cond] = ConditionStats(names, [r.seed for r in records], success, list(ci))
     timings = {}
     for key in sorted({k for r in records for k in r.timings}):

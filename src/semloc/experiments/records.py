@@ -54,6 +54,8 @@ def normalize_thresholds(raw: Sequence[Sequence[float | None]]) -> list[tuple[fl
     out = []
     for entry in raw:
         t, r = entry[0], entry[1] if len(entry) > 1 else None
+        if t is None:
+            raise ValueError(f"threshold {list(entry)!r}: the translation threshold (metres) is required")
         out.append((float(t), None if r is None or float(r) <= 0 else float(r)))
     return out
 

@@ -437,14 +437,14 @@ def _max_min_share_flow(masks: np.ndarray, w: np.ndarray, m: int, tol: float) ->
             k0 = int(np.argmax(np.where(sup[:, path[0]] & spare, resid, -1.0)))
             amount = min(amount, resid[k0])
             hops = []
-            for i, j in itertools.pairwise(path):
-                k = int(np.argmax(np.where(sup[:, j], flow[:, i], -1.0)))
-                hops.append((k, i, j))
-                amount = min(amount, flow[k, i])
+            for src, dst in itertools.pairwise(path):
+                k = int(np.argmax(np.where(sup[:, dst], flow[:, src], -1.0)))
+                hops.append((k, src, dst))
+                amount = min(amount, flow[k, src])
             flow[k0, path[0]] += amount
-            for k, i, j in hops:
-                flow[k, i] -= amount
-                flow[k, j] += amount
+            for k, src, dst in hops:
+                flow[k, src] -= amount
+                flow[k, dst] += amount
             inflow = flow.sum(axis=0)
         if inflow.sum() >= m * lam - 10 * m * tolf:
             return lam
@@ -596,7 +596,7 @@ def _link_graph(strengths: np.ndarray, links: str) -> np.ndarray:
 
 
 def _unbeaten(p: np.ndarray, tol: float) -> np.ndarray:
-    beaten = (p.T > p + tol).any(axis=1)  # i is beaten when some j has p[j, i] > p[i, j]
+    beaten = np.asarray((p.T > p + tol).any(axis=1))  # i is beaten when some j has p[j, i] > p[i, j]
     return ~beaten
 
 

@@ -227,11 +227,11 @@ def wilcoxon_greater(a: Sequence[float], b: Sequence[float]) -> TestResult:
     Zero differences are dropped (Wilcoxon's convention); if every pair is equal the test has no
     evidence and returns p = 1.
     """
-    a = np.asarray(a, dtype=float)
-    b = np.asarray(b, dtype=float)
-    if a.shape != b.shape or a.ndim != 1:
-        raise ValueError(f"paired samples must be 1-D and equally long, got {a.shape} and {b.shape}")
-    diff = a - b
+    xa = np.asarray(a, dtype=float)
+    xb = np.asarray(b, dtype=float)
+    if xa.shape != xb.shape or xa.ndim != 1:
+        raise ValueError(f"paired samples must be 1-D and equally long, got {xa.shape} and {xb.shape}")
+    diff = xa - xb
     # percentages carry rounding noise (e.g. 93.8 - 91.8); differences below 1e-9 are ties
     diff = np.where(np.abs(diff) < 1e-9, 0.0, diff)
     n = int(np.count_nonzero(diff))
@@ -276,7 +276,7 @@ def _binom_cdf_half(k: int, n: int) -> float:
     return min(1.0, sum(math.comb(n, i) for i in range(0, min(k, n) + 1)) / 2**n)
 
 
-def mcnemar_exact(success_a: Sequence[bool], success_b: Sequence[bool]) -> TestResult:
+def mcnemar_exact(success_a: Sequence[bool] | np.ndarray, success_b: Sequence[bool] | np.ndarray) -> TestResult:
     """Exact McNemar test (binomial on the discordant queries) for paired per-query successes.
 
     ``b`` = queries localized by A but not B, ``c`` = by B but not A. Under H0 each discordant query
