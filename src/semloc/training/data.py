@@ -11,6 +11,7 @@ import logging
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import overload
 
 import cv2
 import numpy as np
@@ -143,6 +144,12 @@ def training_images(conf: ImageSourceConfig) -> list[TrainingImage]:
     return out
 
 
+@overload
+def dynamic_mask(labels: np.ndarray, ids: tuple[int, ...] = ...) -> np.ndarray: ...
+@overload
+def dynamic_mask(labels: None, ids: tuple[int, ...] = ...) -> None: ...
+@overload
+def dynamic_mask(labels: np.ndarray | None, ids: tuple[int, ...] = ...) -> np.ndarray | None: ...
 def dynamic_mask(labels: np.ndarray | None, ids: tuple[int, ...] = DYNAMIC_LABEL_IDS) -> np.ndarray | None:
     """Boolean mask of the dynamic classes in a labelIds image (None without labels)."""
     if labels is None:

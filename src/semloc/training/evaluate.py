@@ -80,13 +80,13 @@ def harris(img: np.ndarray) -> np.ndarray:
 
 def shi_tomasi(img: np.ndarray) -> np.ndarray:
     """Shi-Tomasi minimum eigenvalue (block 3, Sobel 3), max-normalised."""
-    return _normalise(cv2.cornerMinEigenVal(img.astype(np.float32), 3, 3))
+    return _normalise(cv2.cornerMinEigenVal(img.astype(np.float32), 3, ksize=3))
 
 
 def fast(img: np.ndarray, threshold: int = 10) -> np.ndarray:
     """FAST-9 scores (OpenCV computes scores only with its own NMS) as a max-normalised heatmap."""
     gray8 = np.clip(img * 255 + 0.5, 0, 255).astype(np.uint8)
-    det = cv2.FastFeatureDetector_create(threshold=threshold, nonmaxSuppression=True)
+    det = cv2.FastFeatureDetector.create(threshold=threshold, nonmaxSuppression=True)
     heat = np.zeros(img.shape, np.float32)
     for kp in det.detect(gray8, None):
         x, y = int(round(kp.pt[0])), int(round(kp.pt[1]))

@@ -83,13 +83,13 @@ def background(rng: np.random.Generator, h: int, w: int, noisy: bool) -> np.ndar
     img = np.full((h, w), base, np.float32)
     if not noisy:
         return img
-    noise = rng.uniform(-1, 1, (h, w)).astype(np.float32)
+    noise: np.ndarray = rng.uniform(-1, 1, (h, w)).astype(np.float32)
     sigma = rng.uniform(3, 10)
-    noise = cv2.GaussianBlur(noise, (0, 0), sigma)
+    noise = np.asarray(cv2.GaussianBlur(noise, (0, 0), sigma), np.float32)  # float32 in, float32 out
     noise /= max(float(np.abs(noise).max()), 1e-6)
     img += noise * rng.uniform(0.03, 0.15)
     for _ in range(rng.integers(0, 6)):  # soft blobs: no corners
-        blob = np.zeros((h, w), np.float32)
+        blob: np.ndarray = np.zeros((h, w), np.float32)
         c = (int(rng.integers(0, w)), int(rng.integers(0, h)))
         cv2.circle(blob, c, int(rng.integers(5, max(6, min(h, w) // 3))), 1.0, -1)
         blob = cv2.GaussianBlur(blob, (0, 0), rng.uniform(4, 10))
@@ -220,7 +220,7 @@ def draw_multiple_polygons(img: np.ndarray, rng: np.random.Generator) -> np.ndar
     h, w = img.shape
     occupied = np.zeros((h, w), np.uint8)
     ref = _ref_level(img)
-    points = []
+    points: list[np.ndarray] = []
     for _ in range(int(rng.integers(2, 6)) * 4):
         if len(points) >= 5:
             break
@@ -230,9 +230,9 @@ def draw_multiple_polygons(img: np.ndarray, rng: np.random.Generator) -> np.ndar
         pts = _polygon_vertices(rng, n, centre, radius)
         if pts is None:
             continue
-        mask = np.zeros((h, w), np.uint8)
+        mask: np.ndarray = np.zeros((h, w), np.uint8)
         cv2.fillPoly(mask, [_fix(pts)], 1, shift=_SHIFT)
-        mask = cv2.dilate(mask, np.ones((7, 7), np.uint8))
+        mask = np.asarray(cv2.dilate(mask, np.ones((7, 7), np.uint8)), np.uint8)  # uint8 in, uint8 out
         if (mask & occupied).any():
             continue
         occupied |= mask
@@ -311,7 +311,7 @@ def draw_cube(img: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     if not inside(proj, w, h, 2).all():
         return np.zeros((0, 2))
     ref = _ref_level(img)
-    visible = set()
+    visible: set[int] = set()
     colours: list[float] = []
     for face in _CUBE_FACES:
         p = rv[list(face)]
@@ -360,7 +360,7 @@ DRAWERS = {
 
 def photometric_augment(img: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     """Random subset of: brightness, contrast, Gaussian noise, speckle, additive shade, motion blur."""
-    out = img.astype(np.float32)
+    out: np.ndarray = img.astype(np.float32)
     h, w = out.shape
     if rng.random() < 0.5:
         out = out + rng.uniform(-0.2, 0.2)
@@ -373,7 +373,7 @@ def photometric_augment(img: np.ndarray, rng: np.random.Generator) -> np.ndarray
         p = rng.uniform(0, 0.01)
         out = np.where(speckle < p, 0.0, np.where(speckle > 1 - p, 1.0, out))
     if rng.random() < 0.3:
-        shade = np.zeros((h, w), np.float32)
+        shade: np.ndarray = np.zeros((h, w), np.float32)
         c = (int(rng.integers(0, w)), int(rng.integers(0, h)))
         axes = (int(rng.integers(10, w)), int(rng.integers(10, h)))
         cv2.ellipse(shade, c, axes, float(rng.uniform(0, 180)), 0, 360, 1.0, -1)
