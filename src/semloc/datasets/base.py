@@ -11,11 +11,11 @@ import abc
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, ClassVar
+from typing import Any, ClassVar, TypeGuard, get_args
 
 from semloc.geometry import Camera, Pose
 from semloc.io.names import check_name
-from semloc.io.poses import write_submission
+from semloc.io.poses import NameStyle, write_submission
 from semloc.registry import Registry
 
 
@@ -52,6 +52,11 @@ class LocalizationDataset:
 
     def conditions(self) -> list[str]:
         return sorted({q.condition for q in self.queries})
+
+
+def _is_name_style(value: str) -> TypeGuard[NameStyle]:
+    """Whether ``value`` is one of the submission name styles of :func:`semloc.io.poses.write_submission`."""
+    return value in get_args(NameStyle)
 
 
 #: dataset readers: one module per kind in ``semloc.datasets`` (found by the registry, see
@@ -93,6 +98,8 @@ class DatasetReader(abc.ABC):
         self, dataset: LocalizationDataset, estimates: Mapping[str, Pose], output_dir: Path, name_style: str = "full"
     ) -> list[Path]:
         """The benchmark's submission files; by default visuallocalization.net's ``submission.txt``."""
+        if not _is_name_style(name_style):
+            raise ValueError(f"unknown submission name style {name_style!r}; use full, basename or camera")
         return [write_submission(output_dir / "submission.txt", dict(estimates), name_style=name_style)]
 
 

@@ -148,8 +148,10 @@ def _cam1_references(ref_dir: Path, root: Path, refs: list[ImageRecord]) -> list
     T_1_0 = read_stereo_extrinsics(calib0.with_name("undistorted_calib_stereo.txt"))
     out = []
     for r in refs:
+        if r.pose is None:
+            raise DatasetFormatError(f"{ref_dir / 'poses.txt'}: reference frame {r.timestamp} has no pose")
         name = r.name.replace(f"{IMAGE_SUBDIR}/", "undistorted_images/cam1/")
-        out.append(ImageRecord(name, cam1, T_1_0 * r.pose, r.sequence, "reference", r.timestamp))  # type: ignore[operator]
+        out.append(ImageRecord(name, cam1, T_1_0 * r.pose, r.sequence, "reference", r.timestamp))
     return out
 
 
@@ -203,7 +205,8 @@ def load_fourseasons(root: str | Path, sequences: list[str] | None = None, stere
             if name in rank and r < rank[name]:
                 continue  # keep the easier split's reference frame, as hloc does
             ref = ref_by_ts[e.ref_ts]
-            pose = absolute_from_relative(ref.pose, e.relative) if e.relative is not None else q_poses.get(e.query_ts)
+            ref_pose = ref_poses[e.ref_ts]  # the pose of ``ref`` (the cam0 references come from poses.txt)
+            pose = absolute_from_relative(ref_pose, e.relative) if e.relative is not None else q_poses.get(e.query_ts)
             if pose is None and name in queries:
                 pose = queries[name].pose
             queries[name] = ImageRecord(name, q_cam, pose, seq, split or seq, e.query_ts)
@@ -246,7 +249,10 @@ def relative_submission(dataset: LocalizationDataset, estimates: dict[str, Pose]
             if name is None or name not in estimates:
                 missing += 1
                 continue
-            entries.append(RelocalizationEntry(ref_ts, q_ts, relative_pose(ref_by_ts[ref_ts].pose, estimates[name])))
+            ref_pose = ref_by_ts[ref_ts].pose
+            if ref_pose is None:
+                raise DatasetFormatError(f"{rel_path}: reference frame {ref_ts} has no known pose")
+            entries.append(RelocalizationEntry(ref_ts, q_ts, relative_pose(ref_pose, estimates[name])))
         if missing:
             logger.warning("%s: %d of %d queries have no estimate", rel_path, missing, len(info["pairs"]))
         written.append(write_relocalization(output_dir / Path(rel_path).name, entries))

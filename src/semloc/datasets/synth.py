@@ -122,6 +122,8 @@ def _read_png(path: Path) -> np.ndarray:
 
 def read_labels(ds: LocalizationDataset, name: str) -> np.ndarray:
     """uint8 H×W Cityscapes labelIds of image ``name``."""
+    if ds.label_dir is None:
+        raise DatasetFormatError(f"{ds.root}: dataset {ds.name!r} has no label directory")
     return _read_png(ds.label_dir / Path(name).with_suffix(".png"))
 
 

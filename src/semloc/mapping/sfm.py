@@ -13,6 +13,8 @@ import time
 from collections.abc import Sequence
 from pathlib import Path
 
+import numpy as np
+
 from semloc.datasets.base import ImageRecord
 from semloc.geometry import Camera
 from semloc.io.images import image_size
@@ -36,7 +38,7 @@ def guess_camera(path: str | Path, focal_factor: float = 1.2) -> Camera:
     """A SIMPLE_RADIAL camera for an image of unknown intrinsics: focal = factor × longest side
     (COLMAP's prior), principal point at the centre, no distortion."""
     w, h = image_size(path)
-    return Camera("SIMPLE_RADIAL", w, h, [focal_factor * max(w, h), w / 2.0, h / 2.0, 0.0])
+    return Camera("SIMPLE_RADIAL", w, h, np.array([focal_factor * max(w, h), w / 2.0, h / 2.0, 0.0]))
 
 
 def reconstruct(

@@ -137,8 +137,8 @@ def _verify(
                     k1[candidates[:, 1]],
                     cams[index.camera_ids[n0]],
                     cams[index.camera_ids[n1]],
-                    records[n0].pose,
-                    records[n1].pose,
+                    _known_pose(records[n0]),
+                    _known_pose(records[n1]),
                 )
                 inliers = candidates[err <= conf.epipolar_max_error]
             if len(inliers) < conf.min_matches:
@@ -162,6 +162,13 @@ def _verify(
     }
 
 
+def _known_pose(record: ImageRecord) -> Pose:
+    """The pose of a reference image (:func:`triangulate` checks up front that every one has one)."""
+    if record.pose is None:
+        raise ValueError(f"triangulation needs reference poses; {record.name} has none")
+    return record.pose
+
+
 def _empty_reconstruction(records: Sequence[ImageRecord], index: DatabaseIndex):
     import pycolmap
 
@@ -170,7 +177,7 @@ def _empty_reconstruction(records: Sequence[ImageRecord], index: DatabaseIndex):
         rec.add_camera_with_trivial_rig(cam.to_pycolmap(camera_id=cid))
     for r in sorted(records, key=lambda r: r.name):
         image = pycolmap.Image(name=r.name, camera_id=index.camera_ids[r.name], image_id=index.image_ids[r.name])
-        rec.add_image_with_trivial_frame(image, r.pose.to_pycolmap())
+        rec.add_image_with_trivial_frame(image, _known_pose(r).to_pycolmap())
     return rec
 
 

@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from semloc.datasets.base import ImageRecord
+from semloc.geometry import Pose
 from semloc.io.pairs import write_pairs
 from semloc.pairs.config import PairsConfig
 
@@ -28,10 +29,16 @@ def _posed(records: Sequence[ImageRecord], side: str) -> list[ImageRecord]:
     return sorted(records, key=lambda r: r.name)
 
 
+def _pose(record: ImageRecord) -> Pose:
+    if record.pose is None:
+        raise ValueError(f"pairs from poses need a pose for image {record.name}")
+    return record.pose
+
+
 def _centres_and_axes(records: Sequence[ImageRecord]) -> tuple[np.ndarray, np.ndarray]:
     """Camera centres (N×3) and unit viewing directions (N×3, the camera z axis) in world frame."""
-    centres = np.stack([r.pose.center for r in records]) if records else np.zeros((0, 3))
-    axes = np.stack([r.pose.R[2] for r in records]) if records else np.zeros((0, 3))
+    centres = np.stack([_pose(r).center for r in records]) if records else np.zeros((0, 3))
+    axes = np.stack([_pose(r).R[2] for r in records]) if records else np.zeros((0, 3))
     return centres, axes
 
 
