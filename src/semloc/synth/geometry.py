@@ -85,7 +85,7 @@ def quad(origin, u_vec, v_vec, texture: str, uv_scale=(1.0, 1.0), uv_offset=(0.0
     o, u, v = (np.asarray(a, np.float64) for a in (origin, u_vec, v_vec))
     pos = np.stack([o, o + u, o + u + v, o + v])
     n = np.cross(u, v)
-    n = n / max(np.linalg.norm(n), 1e-12)
+    n = n / max(float(np.linalg.norm(n)), 1e-12)
     if uv_rect is not None:
         u0, v0, u1, v1 = uv_rect
     else:
@@ -203,8 +203,8 @@ def cylinder(
             cp = c + np.array([0, 0, z])
             rim = cp + ring[:-1] * r
             p = np.concatenate([cp[None], rim])
-            f = [[0, 1 + i, 1 + (i + 1) % segments] for i in range(segments)]
-            f = np.array(f if up > 0 else [[a, c_, b] for a, b, c_ in f], np.uint32)
+            tri = [[0, 1 + i, 1 + (i + 1) % segments] for i in range(segments)]
+            f = np.array(tri if up > 0 else [[a, c_, b] for a, b, c_ in tri], np.uint32)
             uv = (p[:, :2] - cp[:2]) / uv_scale[0] + 0.5
             parts.append(
                 Part(

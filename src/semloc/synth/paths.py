@@ -68,7 +68,7 @@ def sequence_poses(world: World, seq: SequenceConfig, rng: np.random.Generator) 
         leg = world.legs[k]
         a = float(np.clip(a, 2.0, leg.length - 2.0))
         heading = np.arctan2(leg.direction[1], leg.direction[0])
-        height = rng.uniform(*seq.height)
+        height = rng.uniform(seq.height[0], seq.height[1])
         if seq.path == "car":
             p = leg.start + leg.direction * a + leg.left * seq.lateral_offset
             yaw = heading + np.radians(rng.normal(0, seq.yaw_jitter))

@@ -37,7 +37,7 @@ def _tile(img: np.ndarray, labels: np.ndarray, width: int) -> np.ndarray:
 def contact_sheet(root: str | Path, output: str | Path | None = None, per_condition: int = 3, width: int = 320) -> Path:
     """Write ``preview.png`` (or ``output``): one row per condition (reference day first), ``per_condition``
     evenly spaced images of that condition, each with its label image."""
-    from semloc.datasets.synth import load_synth_dataset
+    from semloc.datasets.synth import load_synth_dataset, read_labels
 
     root = Path(root)
     ds = load_synth_dataset(root)
@@ -53,9 +53,10 @@ def contact_sheet(root: str | Path, output: str | Path | None = None, per_condit
         pick = [recs[int(i)] for i in np.linspace(0, len(recs) - 1, min(per_condition, len(recs)))]
         tiles = []
         for rec in pick:
-            img = cv2.imread(str(ds.image_dir / rec.name), cv2.IMREAD_COLOR)[..., ::-1]
-            lab = cv2.imread(str(ds.label_dir / Path(rec.name).with_suffix(".png")), cv2.IMREAD_UNCHANGED)
-            tiles.append(_tile(img, lab, width))
+            bgr = cv2.imread(str(ds.image_dir / rec.name), cv2.IMREAD_COLOR)
+            if bgr is None:
+                raise FileNotFoundError(f"cannot read {ds.image_dir / rec.name}")
+            tiles.append(_tile(bgr[..., ::-1], read_labels(ds, rec.name), width))
         while len(tiles) < per_condition:
             tiles.append(np.zeros_like(tiles[0]))
         row = np.concatenate(tiles, axis=1)

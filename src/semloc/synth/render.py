@@ -16,6 +16,7 @@ from __future__ import annotations
 import logging
 import os
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -92,7 +93,7 @@ def lit_window_texture(win_ids: np.ndarray, share: float, seed: int, key: str) -
     return tx.to_uint8(out)
 
 
-def _deterministic_scene_class(pyrender):
+def _deterministic_scene_class(pyrender: Any) -> type:
     """A ``pyrender.Scene`` whose node collections iterate in name order.
 
     pyrender keeps nodes in sets (ordered by memory address), so draw order and light order would change
@@ -105,11 +106,11 @@ def _deterministic_scene_class(pyrender):
         culled: frozenset = frozenset()
 
         @property
-        def mesh_nodes(self):
+        def mesh_nodes(self) -> list:
             return sorted((n for n in self._mesh_nodes if n not in self.culled), key=lambda n: n.name)
 
         @property
-        def light_nodes(self):
+        def light_nodes(self) -> list:
             nodes = self._point_light_nodes | self._spot_light_nodes | self._directional_light_nodes
             return sorted(nodes, key=lambda n: n.name)
 
@@ -124,7 +125,7 @@ class SceneRenderer:
         self.width, self.height = width, height
         self.znear, self.zfar = znear, zfar
         self.renderer = make_renderer(width, height)
-        self.scene = None
+        self.scene: Any | None = None  # a pyrender Scene (untyped package) once built
         self.seg_map: dict = {}
         self.light_nodes: list = []
         self.lamps = np.zeros((0, 3))
@@ -279,6 +280,8 @@ class SceneRenderer:
     def _place_lights(self, center: np.ndarray, forward: np.ndarray) -> None:
         if not self.light_nodes:
             return
+        if self.scene is None:
+            raise RuntimeError("SceneRenderer lights placed before build()")
         rel = self.lamps - center
         dist = np.linalg.norm(rel, axis=1)
         behind = (rel @ forward) < -8.0
@@ -305,6 +308,8 @@ class SceneRenderer:
             & (np.abs(Xc[:, 0]) < Xc[:, 2] * tx_ + slack_x)
             & (np.abs(Xc[:, 1]) < Xc[:, 2] * ty_ + slack_y)
         )
+        if self.scene is None:
+            raise RuntimeError("SceneRenderer culling before build()")
         self.scene.culled = frozenset(b[0] for b, keep in zip(self.bounds, inside) if not keep)
 
     def render(self, camera: Camera, pose: Pose) -> Frame:
@@ -336,8 +341,8 @@ def postprocess(frame: Frame, cond: ConditionConfig, rng: np.random.Generator) -
         d = np.where(frame.depth > 0, frame.depth, 1e4)
         f = np.exp(-d / cond.fog_distance)[..., None]
         img = img * f + (np.asarray(cond.fog_color, np.float32) / 255.0) * (1.0 - f)
-    exposure = rng.uniform(*cond.exposure)
-    gamma = rng.uniform(*cond.gamma)
+    exposure = rng.uniform(cond.exposure[0], cond.exposure[1])
+    gamma = rng.uniform(cond.gamma[0], cond.gamma[1])
     img = np.clip(img * exposure, 0.0, 1.0) ** (1.0 / gamma)
     if cond.blur > 0:
         length = rng.uniform(0.0, cond.blur)

@@ -104,7 +104,7 @@ def to_uint8(img: np.ndarray) -> np.ndarray:
 
 
 def grain(rng: np.random.Generator, h: int, w: int, amount: float, blur: float = 0.7) -> np.ndarray:
-    g = rng.standard_normal((h, w)).astype(np.float32)
+    g: np.ndarray = rng.standard_normal((h, w)).astype(np.float32)
     if blur > 0:
         g = cv2.GaussianBlur(g, (0, 0), blur)
     return g * amount / max(float(g.std()), 1e-6)

@@ -245,7 +245,7 @@ class _Builder:
             for j in range(len(self.ys) - 1):
                 x0, y0 = self.xs[i] + self.S / 2, self.ys[j] + self.S / 2
                 x1, y1 = x0 + bx, y0 + by
-                depth = rng.uniform(*conf.building_depth)
+                depth = rng.uniform(conf.building_depth[0], conf.building_depth[1])
                 depth = min(depth, by / 2 - 2, bx / 2 - 2)
                 # facade frame per side: (origin of the run, run direction, outward normal, run length)
                 self._row((x0, y0), (1, 0), (0, -1), bx, depth, f"b{i}_{j}s")
@@ -258,7 +258,7 @@ class _Builder:
         o, r, n = np.array(origin, float), np.array(run, float), np.array(normal, float)
         pos, k = 0.0, 0
         while length - pos > 2.0:
-            w = rng.uniform(*conf.building_width)
+            w = rng.uniform(conf.building_width[0], conf.building_width[1])
             if length - pos - w < conf.building_width[0]:
                 w = length - pos
             if rng.random() < conf.gap_prob and 0 < pos and length - pos - w > 0:
