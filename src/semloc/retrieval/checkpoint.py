@@ -92,7 +92,7 @@ def load_global_model(path: str | Path, input: str = "descriptors", device: str 
         raise FileNotFoundError(f"global descriptor checkpoint not found: {path}")
     if path.suffix == ".pt2":
         try:
-            module = torch.export.load(str(path)).module()
+            module: torch.nn.Module = torch.export.load(str(path)).module()
         except Exception as err:
             raise CheckpointError(f"{path}: not a readable torch.export archive ({err})") from err
         return GlobalDescriptorModel(module, input, path, device)

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass
+from typing import TypedDict
 
 import numpy as np
 
@@ -162,6 +163,15 @@ def _top_components(xc: np.ndarray, dim: int) -> tuple[np.ndarray, np.ndarray]:
     return vt, w / max(n - 1, 1)
 
 
+class PCAArrays(TypedDict):
+    """The arrays of a :class:`PCAWhitening` as stored in its ``.npz`` file."""
+
+    mean: np.ndarray
+    components: np.ndarray
+    variances: np.ndarray
+    whiten: np.ndarray
+
+
 @dataclass
 class PCAWhitening:
     """PCA projection (optionally whitened) learned on reference descriptors; output L2-normalised."""
@@ -196,7 +206,7 @@ class PCAWhitening:
             y = y / np.sqrt(np.maximum(self.variances, floor))
         return y / np.maximum(np.linalg.norm(y, axis=-1, keepdims=True), _EPS)
 
-    def to_arrays(self) -> dict[str, np.ndarray]:
+    def to_arrays(self) -> PCAArrays:
         return {
             "mean": self.mean,
             "components": self.components,
