@@ -96,7 +96,7 @@ def draw_view(entry: GalleryEntry, view: RetrievedView, max_side: int = 480) -> 
     canvas[: r.shape[0], q.shape[1] :] = r
     dx = q.shape[1]
     known = view.inlier is not None
-    inl = view.inlier if known else np.zeros(len(view.kp_query), bool)
+    inl = view.inlier if view.inlier is not None else np.zeros(len(view.kp_query), bool)
     for i in _thin(np.flatnonzero(~inl), MAX_OUTLIER_LINES):
         color = OUTLIER if known else UNKNOWN
         cv2.line(canvas, _pt(view.kp_query[i], sq), _pt(view.kp_ref[i], sr, dx), color, 1, cv2.LINE_AA)

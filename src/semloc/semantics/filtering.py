@@ -20,7 +20,7 @@ Files written here are copies of a features file (same layout, same root attribu
 from __future__ import annotations
 
 import logging
-from collections.abc import Callable, Iterable, Mapping
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from dataclasses import field as dc_field
 from pathlib import Path
@@ -55,7 +55,7 @@ def dilate_mask(mask: np.ndarray, margin: int) -> np.ndarray:
 
 
 def keypoint_pixels(
-    keypoints: np.ndarray, mask_shape: tuple[int, int], image_size: tuple[int, int] | None = None
+    keypoints: np.ndarray, mask_shape: tuple[int, int], image_size: Sequence[int] | None = None
 ) -> tuple[np.ndarray, np.ndarray]:
     """(rows, cols) of the mask pixels under ``keypoints`` (N×2 x, y in image pixels).
 
@@ -74,7 +74,7 @@ def keypoint_pixels(
 
 
 def label_keypoints(
-    keypoints: np.ndarray, mask: np.ndarray, margin: int = 0, image_size: tuple[int, int] | None = None
+    keypoints: np.ndarray, mask: np.ndarray, margin: int = 0, image_size: Sequence[int] | None = None
 ) -> np.ndarray:
     """Eq. 10.1: True where a keypoint is dynamic (``mask`` = union of the dynamic groups' masks)."""
     mask = dilate_mask(np.asarray(mask) > 0, margin)
@@ -99,7 +99,7 @@ def dynamic_labels(
                 raise MissingEntryError(f"image {name!r} not found in features file {features_path}")
             kpts = fh[name]["keypoints"][()]
             size = tuple(int(v) for v in fh[name]["image_size"][()])
-            out[name] = label_keypoints(kpts, masks.union(name, groups), margin, size)  # type: ignore[arg-type]
+            out[name] = label_keypoints(kpts, masks.union(name, groups), margin, size)
     return out
 
 
@@ -176,7 +176,7 @@ def filter_features(
 
     def select(name: str, arrays: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         size = tuple(int(v) for v in arrays["image_size"])
-        dyn = label_keypoints(arrays["keypoints"], reader.union(name, groups), filter_conf.margin, size)  # type: ignore[arg-type]
+        dyn = label_keypoints(arrays["keypoints"], reader.union(name, groups), filter_conf.margin, size)
         counts["keypoints"] += len(dyn)
         counts["dynamic"] += int(dyn.sum())
         if filter_conf.mode == "weight":
@@ -327,7 +327,7 @@ def keypoint_statistics(
                 raise MissingEntryError(f"image {name!r} not found in features file {features_path}")
             kpts = fh[name]["keypoints"][()]
             size = tuple(int(v) for v in fh[name]["image_size"][()])
-            per = {g: label_keypoints(kpts, masks.mask(name, g), margin, size) for g in groups}  # type: ignore[arg-type]
+            per = {g: label_keypoints(kpts, masks.mask(name, g), margin, size) for g in groups}
             dyn = np.zeros(len(kpts), bool)
             for g, flags in per.items():
                 dyn |= flags

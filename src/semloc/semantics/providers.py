@@ -57,7 +57,8 @@ class Segmenter(abc.ABC):
 
     def __init__(self, conf: SegmentationConfig, label_dir: str | Path | None = None):
         self.conf = conf
-        self.label_dir = Path(conf.labels_dir or label_dir) if (conf.labels_dir or label_dir) else None
+        source = conf.labels_dir or label_dir
+        self.label_dir = Path(source) if source else None
 
     def __call__(self, name: str, image: np.ndarray) -> np.ndarray:
         label_map = validate_label_map(self._segment(name, image), f"{self.name} segmentation of {name}")
@@ -111,9 +112,7 @@ def read_label_file(path: str | Path) -> np.ndarray:
     try:
         with Image.open(path) as img:
             img.load()
-            if img.mode == "P":
-                img = img.convert("RGB")
-            arr = np.asarray(img)
+            arr = np.asarray(img.convert("RGB") if img.mode == "P" else img)
     except OSError as err:
         raise SegmentationError(f"cannot read label image {path}: {err}") from err
     if arr.ndim == 3:
@@ -152,9 +151,10 @@ class LabelFiles(Segmenter):
             )
         if not self.label_dir.is_dir():
             raise SegmentationError(f"labels provider: label folder not found: {self.label_dir}")
+        self.label_root: Path = self.label_dir  # ``label_dir``, known to be set
 
     def _segment(self, name: str, image: np.ndarray) -> np.ndarray:
-        return read_label_file(find_label_file(self.label_dir, name))  # type: ignore[arg-type]
+        return read_label_file(find_label_file(self.label_root, name))
 
 
 # -- noisy ground truth ----------------------------------------------------------------------------
@@ -176,7 +176,7 @@ def _components(
     """(labelId, boolean mask) of every instance of the given classes: one per instance id when an
     instance map is given (pixels with id 0 fall back to 8-connected components), else one per
     8-connected component."""
-    out = []
+    out: list[tuple[int, np.ndarray]] = []
     for cid in class_ids:
         mask = label_map == cid
         if not mask.any():
@@ -243,7 +243,7 @@ class NoisyLabels(LabelFiles):
             self.class_ids = sorted({label_by_name(n).id for n in names if label_by_name(n).id >= 0})
         except KeyError as err:
             raise SegmentationError(f"semantics.segmentation.noise_classes: {err}") from err
-        default = self.label_dir.parent / "instances"  # type: ignore[union-attr]
+        default = self.label_root.parent / "instances"
         self.instance_dir = Path(conf.instances_dir) if conf.instances_dir else (default if default.is_dir() else None)
         if self.instance_dir is not None and not self.instance_dir.is_dir():
             raise SegmentationError(f"noisy provider: instance folder not found: {self.instance_dir}")
@@ -264,7 +264,7 @@ class NoisyLabels(LabelFiles):
         return None
 
     def _segment(self, name: str, image: np.ndarray) -> np.ndarray:
-        label_file = find_label_file(self.label_dir, name)  # type: ignore[arg-type]
+        label_file = find_label_file(self.label_root, name)
         clean = read_label_file(label_file)
         c = self.conf
         return degrade_labels(
@@ -385,7 +385,10 @@ class SegFormer(Segmenter):
             raise SegmentationError(f"cannot load SegFormer checkpoint {path}: {err}") from err
         self.model = self.model.eval().to(conf.device)
         self.torch = torch
-        n = int(self.model.config.num_labels)
+        num_labels = self.model.config.num_labels
+        if num_labels is None:
+            raise SegmentationError(f"SegFormer checkpoint {path} does not say its number of labels")
+        n = int(num_labels)
         self.mapping = self._mapping(n, dict(self.model.config.id2label or {}))
 
     def _mapping(self, n: int, id2label: dict) -> np.ndarray:
