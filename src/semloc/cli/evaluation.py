@@ -4,10 +4,16 @@ from __future__ import annotations
 
 import argparse
 import logging
+from collections.abc import Mapping
 from pathlib import Path
+from typing import TYPE_CHECKING, TypeGuard, get_args
 
 from semloc.cli.common import add_config_args, build_config, config_help
 from semloc.evaluation.evaluate import EVALUATION_PRESETS, EvaluationConfig
+from semloc.io.poses import PoseFormat
+
+if TYPE_CHECKING:
+    from semloc.geometry import Pose
 
 logger = logging.getLogger(__name__)
 
@@ -57,10 +63,12 @@ def _run(args: argparse.Namespace) -> int:
     if _is_relocalization_dir(args.results):
         return _run_relocalization(args)
     results_fmt = detect_pose_format(args.results)
+    if not _is_pose_format(results_fmt):
+        raise ValueError(f"{args.results}: unknown pose file format {results_fmt!r}")
     relative = results_fmt == "relocalization"
     estimates = read_poses(args.results, results_fmt)
     conditions: dict[str, str] = {}
-    gt = None
+    gt: Mapping[str, Pose | None] | None = None
     preset = args.preset
     if args.dataset is not None:
         from semloc.datasets import load_dataset
@@ -77,14 +85,22 @@ def _run(args: argparse.Namespace) -> int:
         gt = read_poses(args.gt)
     preset = preset or ("4seasons" if relative else "aachen")
     base = (
-        EVALUATION_PRESETS[preset](relative=True) if preset == "4seasons" and relative else EVALUATION_PRESETS[preset]()
+        EvaluationConfig.fourseasons(relative=True)
+        if preset == "4seasons" and relative
+        else EVALUATION_PRESETS[preset]()
     )
     conf = build_config(EvaluationConfig, base, args)
     output = args.output or args.results.with_name(args.results.stem + "-eval")
-    metrics = evaluate(estimates, gt, conditions, conf, output)  # type: ignore[arg-type]
+    if gt is None:  # not reached: --gt or --dataset is required above
+        raise FileNotFoundError("give --gt or --dataset (for its query poses)")
+    metrics = evaluate(estimates, gt, conditions, conf, output)
     print(format_recall_table(metrics, title=f"{args.results.name} ({preset})"))
     logger.info("per-query errors: %s; metrics: %s", metrics["files"]["errors_csv"], metrics["files"]["metrics_json"])
     return 0
+
+
+def _is_pose_format(value: str) -> TypeGuard[PoseFormat]:
+    return value in get_args(PoseFormat)
 
 
 def _is_relocalization_dir(path: Path) -> bool:

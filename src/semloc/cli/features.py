@@ -39,10 +39,10 @@ def run(args: argparse.Namespace) -> int:
     from semloc.features.presets import EXPERIMENTAL_PRESETS, EXTRACTOR_PRESETS, NATURAL_MATCHER, extractor_preset
 
     if args.list:
-        for name, conf in EXTRACTOR_PRESETS.items():
-            extras = ", ".join(f"{k}={v}" for k, v in conf.items() if k != "model")
+        for name, values in EXTRACTOR_PRESETS.items():
+            extras = ", ".join(f"{k}={v}" for k, v in values.items() if k != "model")
             flag = " (experimental)" if name in EXPERIMENTAL_PRESETS else ""
-            print(f"{name:<34} {conf['model']:<11} matcher={NATURAL_MATCHER.get(name, 'nn'):<17} {extras}{flag}")
+            print(f"{name:<34} {values['model']:<11} matcher={NATURAL_MATCHER.get(name, 'nn'):<17} {extras}{flag}")
         return 0
     if not args.images or not args.output:
         raise FileNotFoundError("--images and --output are required")

@@ -36,9 +36,9 @@ def run(args: argparse.Namespace) -> int:
     from semloc.matching.presets import MATCHER_PRESETS, matcher_preset
 
     if args.list:
-        for name, conf in MATCHER_PRESETS.items():
-            extras = ", ".join(f"{k}={v}" for k, v in conf.items() if k != "model")
-            print(f"{name:<18} {conf['model']:<12} {extras}")
+        for name, values in MATCHER_PRESETS.items():
+            extras = ", ".join(f"{k}={v}" for k, v in values.items() if k != "model")
+            print(f"{name:<18} {values['model']:<12} {extras}")
         return 0
     if not (args.pairs and args.features and args.output):
         raise FileNotFoundError("--pairs, --features and --output are required")

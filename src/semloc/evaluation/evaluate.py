@@ -13,6 +13,7 @@ import io
 import json
 import logging
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path, PurePosixPath
 from typing import Any
@@ -81,7 +82,7 @@ def query_errors(estimate: Pose, truth: Pose, translation_error: str = "center")
     return dt, dr
 
 
-def align_names(estimates: dict[str, Any], gt_names: list[str], match_basenames: bool = True) -> dict[str, str]:
+def align_names(estimates: Mapping[str, Any], gt_names: list[str], match_basenames: bool = True) -> dict[str, str]:
     """{gt name: estimate name}: exact names first, then (if unique on both sides) basenames."""
     mapping = {n: n for n in gt_names if n in estimates}
     if not match_basenames or len(mapping) == len(gt_names):
@@ -100,8 +101,9 @@ def align_names(estimates: dict[str, Any], gt_names: list[str], match_basenames:
         if n in mapping:
             continue
         b = PurePosixPath(n).name
-        if gt_base.get(b) == n and est_base.get(b) is not None:
-            mapping[n] = est_base[b]  # type: ignore[assignment]
+        est_name = est_base.get(b)
+        if gt_base.get(b) == n and est_name is not None:
+            mapping[n] = est_name
     return mapping
 
 
@@ -121,8 +123,8 @@ def _median(x: np.ndarray) -> float | None:
 
 
 def evaluate(
-    estimates: dict[str, Pose],
-    gt: dict[str, Pose | None],
+    estimates: Mapping[str, Pose | None],
+    gt: Mapping[str, Pose | None],
     conditions: dict[str, str] | None = None,
     conf: EvaluationConfig | None = None,
     output_dir: Path | None = None,
@@ -143,12 +145,13 @@ def evaluate(
     """
     conf = conf or EvaluationConfig()
     conditions = conditions or {}
-    estimates = {k: v for k, v in estimates.items() if v is not None}  # None = not localized
-    names = sorted(n for n, p in gt.items() if p is not None)
+    found = {k: v for k, v in estimates.items() if v is not None}  # None = not localized
+    known = {n: p for n, p in gt.items() if p is not None}
+    names = sorted(known)
     if not names:
         raise ValueError("no ground-truth poses to evaluate against")
-    mapping = align_names(estimates, names, conf.match_basenames)
-    unused = len(estimates) - len(set(mapping.values()))
+    mapping = align_names(found, names, conf.match_basenames)
+    unused = len(found) - len(set(mapping.values()))
     if unused:
         logger.warning("%d estimated poses have no ground truth and are ignored", unused)
     rows = []
@@ -157,7 +160,7 @@ def evaluate(
         if est is None:
             dt, dr = math.inf, math.inf
         else:
-            dt, dr = query_errors(estimates[est], gt[n], conf.translation_error)  # type: ignore[arg-type]
+            dt, dr = query_errors(found[est], known[n], conf.translation_error)
         extra = {f"x_{k}" if k in _ROW_KEYS else k: v for k, v in (details or {}).get(n, {}).items()}
         rows.append(
             {
@@ -297,7 +300,7 @@ def read_conditions(path: str | Path) -> dict[str, str]:
 
 def read_relocalization_dirs(
     results: str | Path, gt: str | Path
-) -> tuple[dict[str, Pose], dict[str, Pose], dict[str, str]]:
+) -> tuple[dict[str, Pose], dict[str, Pose | None], dict[str, str]]:
     """4Seasons: (estimates, GT, conditions) from a folder of relative-pose submissions and the
     relocalization ground-truth files (a folder searched recursively, or one file).
 
@@ -312,7 +315,7 @@ def read_relocalization_dirs(
     results, gt = Path(results), Path(gt)
     gt_files = (sorted(gt.rglob("relocalizationFile_*.txt")) or sorted(gt.glob("*.txt"))) if gt.is_dir() else [gt]
     est_poses: dict[str, Pose] = {}
-    gt_poses: dict[str, Pose] = {}
+    gt_poses: dict[str, Pose | None] = {}
     conditions: dict[str, str] = {}
     for gt_file in gt_files:
         entries = read_relocalization(gt_file)
@@ -322,7 +325,7 @@ def read_relocalization_dirs(
         cond = m.group(1) if m else gt_file.stem
         for e in entries:
             key = f"{gt_file.name}:{e.ref_ts}/{e.query_ts}"
-            gt_poses[key], conditions[key] = e.relative, cond  # type: ignore[assignment]
+            gt_poses[key], conditions[key] = e.relative, cond
         sub = results / gt_file.name if results.is_dir() else results
         if sub.exists():
             for e in read_relocalization(sub):
