@@ -221,3 +221,17 @@ def test_dataset_registry_detects_every_kind_from_its_files(tmp_path):
     assert {r.name for r in load_dataset(other).references} == {r.name for r in ds.references}
     with pytest.raises(Exception, match="cannot tell the dataset kind"):
         detect_kind(tmp_path)
+
+
+def test_every_command_builds_its_help(capsys):
+    """Each `semloc COMMAND --help` (and the semantic studies under `semloc semantics`) imports and
+    prints: the CLI modules are wired to what the library layers export."""
+    from semloc.cli import build_parser, main
+
+    parser = build_parser()
+    commands = next(a for a in parser._actions if a.dest == "command").choices
+    for name in [*commands, "semantics compare", "semantics masking", "semantics sweep"]:
+        with pytest.raises(SystemExit) as done:
+            main([*name.split(), "--help"])
+        assert done.value.code == 0, name
+        assert "usage: semloc" in capsys.readouterr().out
