@@ -11,6 +11,7 @@ import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 from semloc.config import config_hash, save_yaml, to_dict
 from semloc.datasets.base import LocalizationDataset, reader_for
@@ -42,6 +43,36 @@ class PipelineResult:
     def stage_seconds(self) -> dict[str, float]:
         """Compute time of every stage (from its marker when it was skipped)."""
         return {name: st.seconds for name, st in self.stages.items()}
+
+    def output(self, stage: str, name: str) -> Path:
+        """The path of output ``name`` of ``stage`` (one line naming what exists when it is not there)."""
+        if stage not in self.stages:
+            raise StageTableError(f"no stage {stage!r} ran; stages: {', '.join(self.stages)}")
+        outputs = self.stages[stage].outputs
+        if name not in outputs:
+            raise StageTableError(f"stage {stage} has no output {name!r}; outputs: {', '.join(outputs)}")
+        return outputs[name]
+
+    @property
+    def features(self) -> Path:
+        """The features file of every reference and query image."""
+        return self.output("features", "features")
+
+    @property
+    def model(self) -> Path:
+        """The reference model (COLMAP folder)."""
+        return self.output("mapping", "model")
+
+    @property
+    def summary(self) -> dict[str, Any]:
+        """The localization summary (counts, fallbacks, seed, timing)."""
+        return dict(json.loads(self.output("localization", "summary").read_text()))
+
+    @property
+    def inliers(self) -> Path | None:
+        """The localization's inlier correspondences (query keypoint, 3D point id), when it wrote them."""
+        path = self.stages["localization"].outputs.get("inliers") if "localization" in self.stages else None
+        return path if path is not None and path.exists() else None
 
 
 # -- the pipeline ------------------------------------------------------------------------------------
