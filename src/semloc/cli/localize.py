@@ -5,6 +5,10 @@ from __future__ import annotations
 import argparse
 import json
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from semloc.geometry import Camera
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -43,7 +47,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=localize_command)
 
 
-def _intrinsics(value: str | None, names: list[str]) -> dict[str, object]:
+def _intrinsics(value: str | None, names: list[str]) -> dict[str, dict[str, Any] | Camera]:
     """{photo name: intrinsics dict or Camera} from --intrinsics."""
     from semloc.datasets.common import read_intrinsics_list
     from semloc.errors import SemlocError
@@ -99,7 +103,7 @@ def localize_command(args: argparse.Namespace) -> int:
     m = Map.load(args.map, device=args.device)
     records, lines = [], []
     for photo, name in zip(args.photos, names, strict=True):
-        res = m.localize(photo, intrinsics=intrinsics.get(name), name=name)  # type: ignore[arg-type]
+        res = m.localize(photo, intrinsics=intrinsics.get(name), name=name)
         records.append(res.to_json())
         if res.success and res.pose is not None:
             lines.append(format_pose_line(res.name, res.pose))

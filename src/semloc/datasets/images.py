@@ -163,8 +163,8 @@ def load_images(
             size = image_size(path)
         except ImageReadError as err:
             raise DatasetFormatError(str(err)) from None
-        if cams is not None:
-            cam, source = _pick_camera(cams, img_name, size, Path(cameras)), "given"  # type: ignore[arg-type]
+        if cams is not None and cameras is not None:  # ``cams`` is read from ``cameras``
+            cam, source = _pick_camera(cams, img_name, size, Path(cameras)), "given"
         else:
             cam, source = photo_camera(path, size)
         records.append(ImageRecord(img_name, cam, pose_map.get(img_name)))
