@@ -76,11 +76,13 @@ def test_downstream_change_shares_upstream_stages(tiny_pipeline_run):
     base = plan_stages(conf, dataset, "out")
     loc = plan_stages(replace(conf, ["localization.ransac_max_error=8", "seed=3"]), dataset, "out")
     assert [n for n in base if base[n].hash != loc[n].hash] == ["localization"]
-    matcher = plan_stages(replace(conf, ["matching.filter_threshold=0.2"]), dataset, "out")
+    matcher = plan_stages(replace(conf, ["matching.ratio_threshold=0.9"]), dataset, "out")  # the run's nn matcher
     changed = [n for n in base if base[n].hash != matcher[n].hash]
     assert changed == ["reference_matches", "mapping", "query_matches", "localization"]
-    # a knob of another matcher (the nn ratio test) is not part of LightGlue's key: nothing changes
-    unused = plan_stages(replace(conf, ["matching.ratio_threshold=0.7", "matching.mutual=false"]), dataset, "out")
+    # knobs of another matcher (LightGlue's) are not part of the nn matcher's key: nothing changes
+    unused = plan_stages(
+        replace(conf, ["matching.filter_threshold=0.5", "matching.depth_confidence=0.5"]), dataset, "out"
+    )
     assert all(base[n].hash == unused[n].hash for n in base)
     filt = plan_stages(
         replace(conf, ["semantics.filter.side=query", "semantics.segmentation.provider=labels"]), dataset, "out"
