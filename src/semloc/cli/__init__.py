@@ -32,10 +32,27 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"semloc {__version__}")
     parser.add_argument("-v", "--verbose", action="count", default=0, help="more logging (-vv: debug)")
     parser.add_argument("-q", "--quiet", action="store_true", help="only warnings and errors")
+    parser.add_argument(
+        "--threads",
+        type=_thread_count,
+        default=None,
+        metavar="N",
+        help="threads for torch, OpenMP/BLAS, OpenCV and pycolmap (default: the cores this process may use)",
+    )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for mod in COMMAND_MODULES:
         importlib.import_module(mod).register(sub)
     return parser
+
+
+def _thread_count(value: str) -> int:
+    try:
+        n = int(value)
+    except ValueError:
+        n = 0
+    if n < 1:
+        raise argparse.ArgumentTypeError(f"--threads must be a positive integer, got {value!r}")
+    return n
 
 
 def setup_logging(verbose: int = 0, quiet: bool = False) -> None:
@@ -47,6 +64,10 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     setup_logging(args.verbose, args.quiet)
+    from semloc.threads import apply_thread_policy
+
+    # before any command imports torch, so its OpenMP pool starts with the policy's size and waits passively
+    apply_thread_policy(args.threads, import_libraries=False)
     if not getattr(args, "func", None):
         parser.print_help()
         return 2

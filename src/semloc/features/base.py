@@ -16,6 +16,7 @@ import cv2
 import numpy as np
 
 from semloc.config import field
+from semloc.precision import check_precision, resolve_precision
 from semloc.registry import Registry
 
 EXTRACTORS: Registry = Registry(
@@ -53,7 +54,13 @@ class ExtractorConfig:
     remove_borders: int = field(4, help="drop keypoints closer than this to the border (resized px)")
     as_half: bool = field(True, help="store descriptors as float16")
     device: str = field("cpu", help="torch device")
+    precision: str = field(
+        "auto", help="learned models: auto (bf16 on AMX/AVX512-BF16 CPUs and CUDA, else float32) | float32 | bfloat16"
+    )
     options: dict[str, Any] = field({}, help="model-specific options")
+
+    def __post_init__(self) -> None:
+        check_precision(self.precision, "features.precision")
 
 
 @dataclass
@@ -105,8 +112,13 @@ class Extractor(abc.ABC):
     #: descriptor family a matcher must be built for (e.g. "aliked", "disk", "sift", "superpoint")
     family: ClassVar[str] = ""
 
+    #: whether the model runs under autocast when ``precision`` resolves to bf16/fp16 (learned models)
+    uses_precision: ClassVar[bool] = False
+
     def __init__(self, conf: ExtractorConfig):
         self.conf = conf
+        #: the precision the model runs in (``float32`` for extractors without a learned network)
+        self.precision = resolve_precision(conf.precision, conf.device) if self.uses_precision else "float32"
 
     def info(self) -> dict[str, Any]:
         """What a matcher needs to know about these features (stored in the features file)."""
@@ -115,6 +127,7 @@ class Extractor(abc.ABC):
             "family": self.family,
             "variant": self.conf.variant,
             "descriptor_dim": self.descriptor_dim,
+            "precision": self.precision,
             "conf": dataclasses.asdict(self.conf),
         }
 

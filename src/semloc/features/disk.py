@@ -14,7 +14,7 @@ import torch
 
 from semloc.config import ConfigError
 from semloc.features.base import EXTRACTORS, Extractor, ExtractorConfig
-from semloc.features.torchutils import cached_model, empty_features, image_tensor, to_numpy
+from semloc.features.torchutils import autocast, cached_model, empty_features, image_tensor, to_numpy
 
 #: the only DISK weights shipped in the package
 DISK_WEIGHTS = ("depth",)
@@ -31,6 +31,7 @@ class DISK(Extractor):
     name = "disk"
     family = "disk"
     descriptor_dim = 128
+    uses_precision = True
 
     def __init__(self, conf: ExtractorConfig):
         super().__init__(conf)
@@ -53,7 +54,7 @@ class DISK(Extractor):
         if x.shape[1] == 1:
             x = x.expand(-1, 3, -1, -1)
         conf = self.conf
-        with torch.inference_mode():
+        with torch.inference_mode(), autocast(self.precision, self.device):
             feats = self.model(
                 x,
                 n=conf.max_keypoints if conf.max_keypoints > 0 else None,

@@ -61,7 +61,10 @@ def _made_with_other_conf(stored: object, info: dict) -> bool:
     ignored = ("device",)
     a = {k: v for k, v in (stored.get("conf") or {}).items() if k not in ignored}
     b = {k: v for k, v in json.loads(json.dumps(to_dict(info["conf"]), default=str)).items() if k not in ignored}
-    return a != b
+    # "auto" precision resolves per machine: the precision the model ran in is what must agree
+    a.pop("precision", None)
+    b.pop("precision", None)
+    return a != b or stored.get("precision", "float32") != info.get("precision", "float32")
 
 
 def features_info(path: str | Path) -> dict:

@@ -31,6 +31,7 @@ from torch import nn
 
 from semloc.config import ConfigError
 from semloc.features.base import EXTRACTORS, Extractor, ExtractorConfig
+from semloc.features.torchutils import autocast
 
 logger = logging.getLogger(__name__)
 
@@ -312,6 +313,7 @@ class SuperPoint(Extractor):
     name = "superpoint"
     family = "superpoint"
     descriptor_dim = DESCRIPTOR_DIM
+    uses_precision = True
 
     def __init__(self, conf: ExtractorConfig):
         super().__init__(conf)
@@ -333,7 +335,9 @@ class SuperPoint(Extractor):
         tensor = torch.from_numpy(np.ascontiguousarray(gray, np.float32))[None, None].to(self.conf.device)
         with torch.inference_mode():
             padded, (h, w) = pad_to_cells(tensor)
-            out = self.net(padded)
+            with autocast(self.precision, self.conf.device):
+                out = self.net(padded)
+            out = {k: v.float() for k, v in out.items()}  # keypoints and descriptor sampling in float32
             heatmap = out["heatmap"][0, :h, :w]
             # threshold 0 keeps every local maximum with a non-zero score (fixed top-k)
             xy, scores = heatmap_keypoints(

@@ -10,11 +10,12 @@ Torch's thread count is left as the user set it (``torch.set_num_threads`` or ``
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import threading
 import time
 from collections.abc import Callable
-from typing import TypeVar
+from typing import Any, TypeVar
 
 import numpy as np
 import torch
@@ -49,6 +50,39 @@ def clear_model_cache() -> None:
     """Forget all cached networks (frees their memory)."""
     with _LOCK:
         _MODELS.clear()
+
+
+_AUTOCAST_DTYPES = {"bfloat16": torch.bfloat16, "float16": torch.float16}
+
+
+def autocast(precision: str, device: str | torch.device) -> contextlib.AbstractContextManager[Any]:
+    """``torch.autocast`` for a resolved precision (``bfloat16``/``float16``); float32: a no-op."""
+    dtype = _AUTOCAST_DTYPES.get(precision)
+    if dtype is None:
+        return contextlib.nullcontext()
+    return torch.autocast(device_type=torch.device(device).type, dtype=dtype)
+
+
+def _float32_forward(forward: Callable[..., Any], device_type: str) -> Callable[..., Any]:
+    def run(*args: Any, **kwargs: Any) -> Any:
+        args = tuple(a.float() if isinstance(a, torch.Tensor) and a.is_floating_point() else a for a in args)
+        with torch.autocast(device_type=device_type, enabled=False):
+            return forward(*args, **kwargs)
+
+    return run
+
+
+def keep_float32(model: torch.nn.Module, class_names: tuple[str, ...], device_type: str = "cpu") -> int:
+    """Run every submodule whose class is named in ``class_names`` in float32 even under autocast
+    (for ops without a bf16 kernel, e.g. torchvision's CPU ``deform_conv2d``). Wraps those
+    instances' ``forward`` once (idempotent; a no-op outside autocast); returns how many."""
+    count = 0
+    for module in model.modules():
+        if type(module).__name__ in class_names and not getattr(module, "_semloc_float32", False):
+            module.forward = _float32_forward(module.forward, device_type)  # type: ignore[method-assign]
+            module._semloc_float32 = True
+            count += 1
+    return count
 
 
 def image_tensor(image: np.ndarray, device: str | torch.device) -> torch.Tensor:

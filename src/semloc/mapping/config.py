@@ -27,7 +27,9 @@ class MappingConfig:
     min_tri_angle: float = field(1.5, help="min triangulation angle (degrees)")
     max_reproj_error: float = field(4.0, help="max reprojection error of a triangulated observation (px)")
     refine_intrinsics: bool = field(False, help="triangulation: refine camera intrinsics in bundle adjustment")
-    num_threads: int = field(-1, help="pycolmap threads (-1 = all cores)")
+    num_threads: int = field(
+        -1, help="pycolmap threads (-1 = the thread policy: --threads or the cores this process may use)"
+    )
     seed: int = field(0, help="seed of pycolmap's RANSAC in triangulation / incremental mapping")
 
     def __post_init__(self) -> None:

@@ -26,6 +26,7 @@ from semloc.io.pairs import read_pairs, write_pairs
 from semloc.mapping.config import MappingConfig
 from semloc.mapping.database import DatabaseIndex, write_database
 from semloc.mapping.stats import model_stats, read_stats, write_stats
+from semloc.threads import pycolmap_threads
 
 logger = logging.getLogger(__name__)
 
@@ -178,7 +179,7 @@ def _pipeline_options(conf: MappingConfig, seed: int):
     import pycolmap
 
     opts = pycolmap.IncrementalPipelineOptions()
-    opts.num_threads = conf.num_threads
+    opts.num_threads = pycolmap_threads(conf.num_threads)  # -1: the thread policy's count, not every core
     opts.random_seed = int(seed)
     opts.triangulation.min_angle = conf.min_tri_angle
     opts.mapper.filter_min_tri_angle = conf.min_tri_angle

@@ -11,6 +11,7 @@ import numpy as np
 from semloc.config import field
 from semloc.errors import SemlocError
 from semloc.features.base import Features
+from semloc.precision import check_precision, resolve_precision
 from semloc.registry import Registry
 
 MATCHERS: Registry = Registry(
@@ -55,7 +56,13 @@ class MatcherConfig:
     width_confidence: float = field(0.99, help="lightglue: point-pruning confidence (-1 = off)")
     filter_threshold: float = field(0.1, help="lightglue/lighterglue: min match score")
     device: str = field("cpu", help="torch device")
+    precision: str = field(
+        "auto", help="learned matchers: auto (bf16 on AMX/AVX512-BF16 CPUs and CUDA, else float32) | float32 | bfloat16"
+    )
     options: dict[str, Any] = field({}, help="matcher-specific options")
+
+    def __post_init__(self) -> None:
+        check_precision(self.precision, "matching.precision")
 
 
 class Matcher(abc.ABC):
@@ -63,8 +70,17 @@ class Matcher(abc.ABC):
     #: feature families this matcher accepts; empty = any descriptor
     accepts: ClassVar[tuple[str, ...]] = ()
 
+    #: whether the model runs under autocast when ``precision`` resolves to bf16/fp16 (learned matchers)
+    uses_precision: ClassVar[bool] = False
+
     def __init__(self, conf: MatcherConfig):
         self.conf = conf
+        #: the precision the model runs in (``float32`` for matchers without a learned network)
+        self.precision = resolve_precision(conf.precision, conf.device) if self.uses_precision else "float32"
+
+    def info(self) -> dict[str, Any]:
+        """What is recorded in a matches file about the matcher that wrote it."""
+        return {"matcher": self.name, "precision": self.precision}
 
     def check(self, info: dict[str, Any]) -> None:
         """Raise :class:`IncompatibleFeaturesError` if features described by ``info`` don't fit."""

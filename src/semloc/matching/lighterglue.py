@@ -17,8 +17,9 @@ import numpy as np
 import torch
 
 from semloc.features.base import Features
+from semloc.features.torchutils import autocast
 from semloc.matching.base import MATCHERS, IncompatibleFeaturesError, Matcher, MatcherConfig
-from semloc.matching.lightglue import features_payload, outputs_to_numpy
+from semloc.matching.lightglue import features_payload, float32_assignment, outputs_to_numpy
 
 logger = logging.getLogger(__name__)
 
@@ -53,6 +54,7 @@ def build_lighterglue(conf: MatcherConfig) -> torch.nn.Module:
             filter_threshold=conf.filter_threshold,
         )
     model.net.to(conf.device)
+    float32_assignment(model.net)  # mixed precision: pruning bookkeeping in float32 (see semloc.matching.lightglue)
     model.dev = torch.device(conf.device)
     return model.eval()
 
@@ -63,6 +65,7 @@ class LighterGlue(Matcher):
 
     name = "lighterglue"
     accepts = ("xfeat",)
+    uses_precision = True
 
     def __init__(self, conf: MatcherConfig):
         super().__init__(conf)
@@ -77,6 +80,6 @@ class LighterGlue(Matcher):
                 )
         p0, p1 = features_payload(f0, self.conf.device), features_payload(f1, self.conf.device)
         data = {f"{key}{i}": p[key] for i, p in enumerate((p0, p1)) for key in p}
-        with torch.inference_mode():
+        with torch.inference_mode(), autocast(self.precision, self.conf.device):
             out = self.model(data, min_conf=self.conf.filter_threshold)
         return outputs_to_numpy(out)

@@ -12,11 +12,17 @@ from tqdm import tqdm
 
 from semloc.features.base import Features
 from semloc.features.extract import features_info, read_features
-from semloc.io.h5 import H5Store, names_to_pair
+from semloc.io.h5 import H5Store, names_to_pair, read_attrs
 from semloc.io.pairs import read_pairs
 from semloc.matching.base import Matcher, MatcherConfig, build_matcher
 
 logger = logging.getLogger(__name__)
+
+
+def matches_info(path: str | Path) -> dict:
+    """The matcher description stored in a matches file (``matcher``, ``precision``); {} if none."""
+    info = read_attrs(path).get("semloc_matches") if Path(path).exists() else None
+    return info if isinstance(info, dict) else {}
 
 
 def match(
@@ -59,7 +65,7 @@ def match(
         return cache[key]
 
     timings: list[float] = []
-    with H5Store(output, overwrite=overwrite) as store:
+    with H5Store(output, overwrite=overwrite, attrs={"semloc_matches": matcher.info()}) as store:
         seen: set[frozenset] = set()
         todo = []
         for n0, n1 in pair_list:

@@ -23,6 +23,7 @@ from semloc.config import config_hash, to_dict
 from semloc.datasets.base import LocalizationDataset
 from semloc.io.atomic import atomic_write_text
 from semloc.pipeline.config import PipelineConfig
+from semloc.precision import resolved_config
 
 logger = logging.getLogger(__name__)
 
@@ -117,7 +118,7 @@ def plan_stages(conf: PipelineConfig, dataset: LocalizationDataset, output_dir: 
         if (sem.mask_groups and seg)
         else None
     )
-    feats = add("features", {"dataset": ds, "features": to_dict(conf.features), "masking": masking})
+    feats = add("features", {"dataset": ds, "features": resolved_config(conf.features), "masking": masking})
     # the features each side is matched with (filtered_sides); a filtered file holds every image
     # but only filters its side, so an unfiltered side keeps the upstream key
     ref_feats = query_feats = loc_feats = feats
@@ -128,7 +129,8 @@ def plan_stages(conf: PipelineConfig, dataset: LocalizationDataset, output_dir: 
         query_feats = filt if query_filtered else feats
     ref_pairs = add("reference_pairs", {"dataset": ds, "reference_pairs": to_dict(conf.reference_pairs)})
     ref_matches = add(
-        "reference_matches", {"features": ref_feats.hash, "pairs": ref_pairs.hash, "matching": to_dict(conf.matching)}
+        "reference_matches",
+        {"features": ref_feats.hash, "pairs": ref_pairs.hash, "matching": resolved_config(conf.matching)},
     )
     mapping = add("mapping", {"matches": ref_matches.hash, "mapping": to_dict(conf.mapping)})
     if conf.query_pairs.method == "retrieval":
@@ -144,7 +146,7 @@ def plan_stages(conf: PipelineConfig, dataset: LocalizationDataset, output_dir: 
             "features": query_feats.hash,
             "features_ref": ref_feats.hash,
             "pairs": query_pairs.hash,
-            "matching": to_dict(conf.matching),
+            "matching": resolved_config(conf.matching),
         },
     )
     add(
