@@ -57,12 +57,12 @@ def main(argv: list[str] | None = None) -> int:
     sec = result.stage_seconds()
     n_q, n_r = len(dataset.queries), len(dataset.references)
     extract = sec.get("features", 0.0)
-    query_side = extract * n_q / (n_q + n_r) + sec["query_pairs"] + sec["query_matches"] + sec["localization"]
+    query_side = extract * n_q / (n_q + n_r) + sec["query_pairs"] + sec.get("query_matches", 0.0) + sec["localization"]
     rows = [
         ("extract", extract),
         ("retrieval", sec["query_pairs"]),
         ("match (reference pairs)", sec["reference_matches"]),
-        ("match (query pairs)", sec["query_matches"]),
+        ("match (query pairs)", sec.get("query_matches", 0.0)),
         ("triangulate", sec["mapping"]),
         ("localize", sec["localization"]),
     ]

@@ -25,6 +25,18 @@ class LocalizationConfig:
         False, help="use per-keypoint 'weights' of the query features file: weighted-sampling RANSAC"
     )
     num_threads: int = field(1, help="RANSAC threads (1 keeps seeded runs bit-identical)")
+    progressive: bool = field(
+        False,
+        help="match retrieved images in rank order during localization; stop once a pose passes the "
+        "early-stop rule (the full top-n is the fallback)",
+    )
+    progressive_min_correspondences: int = field(
+        24, help="progressive: run PnP once this many 2D-3D correspondences exist"
+    )
+    early_stop_inliers: int = field(64, help="progressive: stop when a pose has at least this many inliers ...")
+    early_stop_inlier_ratio: float = field(
+        0.4, help="progressive: ... and this share of the correspondences are inliers"
+    )
 
     def __post_init__(self) -> None:
         if self.ransac_max_error <= 0:
@@ -33,3 +45,9 @@ class LocalizationConfig:
             raise ValueError(f"localization.ransac_confidence must lie in (0, 1), got {self.ransac_confidence}")
         if self.ransac_min_trials > self.ransac_max_trials:
             raise ValueError("localization.ransac_min_trials must be <= ransac_max_trials")
+        if not 0 <= self.early_stop_inlier_ratio <= 1:
+            raise ValueError(
+                f"localization.early_stop_inlier_ratio must lie in [0, 1], got {self.early_stop_inlier_ratio}"
+            )
+        if self.progressive_min_correspondences < 4:
+            raise ValueError("localization.progressive_min_correspondences must be >= 4 (a PnP sample)")

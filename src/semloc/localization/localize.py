@@ -4,8 +4,17 @@ keypoints' 3D points, then seeded PnP-RANSAC; a failure falls back to the top re
 Output folder layout::
 
     <output>/log.jsonl      one JSON object per query (appended as queries finish; resumable)
+    <output>/inliers.jsonl  the accepted pose's inlier correspondences per query (semloc.io.inliers)
     <output>/poses.txt      visuallocalization.net submission (``name qw qx qy qz tx ty tz``, world→camera)
     <output>/summary.json   counts, fallbacks, seed, timing
+
+Matches come from a matches file or from a *match function* ``match_fn(query, reference) -> (K, 2)``
+(query keypoint, reference keypoint) that matches on demand. With ``progressive`` on, the retrieved
+references are matched in rank order, PnP runs as soon as enough correspondences exist, and matching
+stops when a pose passes the early-stop rule (``early_stop_inliers`` and ``early_stop_inlier_ratio``);
+otherwise every retrieved image is matched (the fallback). The log records which references were
+matched (``matched``) and why matching stopped (``stop``: ``early`` | ``fallback``; empty when not
+progressive).
 
 Every RANSAC is seeded with :func:`query_seed` (from the stage seed and the query name, so a query's
 pose does not depend on which other queries are localized); the seed is in the log.
@@ -18,7 +27,7 @@ import logging
 import time
 import zlib
 from collections import defaultdict
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -28,7 +37,8 @@ from tqdm import tqdm
 from semloc.datasets.base import ImageRecord
 from semloc.geometry import Pose
 from semloc.io.atomic import atomic_write_text
-from semloc.io.h5 import read_entry, read_matches
+from semloc.io.h5 import read_attrs, read_entry, read_matches
+from semloc.io.inliers import INLIERS_FILE, QueryInliers, write_inliers
 from semloc.io.pairs import read_pairs
 from semloc.io.poses import write_submission
 from semloc.localization.config import LocalizationConfig
@@ -41,6 +51,9 @@ logger = logging.getLogger(__name__)
 LOG_FILE = "log.jsonl"
 POSES_FILE = "poses.txt"
 SUMMARY_FILE = "summary.json"
+
+#: ``match_fn(query, reference) -> (K, 2)`` int matches (query keypoint index, reference keypoint index)
+MatchFn = Callable[[str, str], np.ndarray]
 
 
 @dataclass
@@ -61,6 +74,11 @@ class QueryResult:
     seed: int = 0
     method: str = ""
     time_s: float = 0.0
+    precision: str = ""  # precision of the matcher whose matches were used
+    matched: list[str] = field(default_factory=list)  # references whose matches were used, in rank order
+    stop: str = ""  # progressive: early (the early-stop rule passed) | fallback (full top-n); "" = not progressive
+    stop_reason: str = ""
+    num_pnp: int = 0  # PnP-RANSAC runs
 
     @property
     def pose(self) -> Pose:
@@ -90,18 +108,31 @@ def is_finished(output: str | Path) -> bool:
     return (output / POSES_FILE).exists() and (output / SUMMARY_FILE).exists()
 
 
-def gather_correspondences(
-    query: str, references: Sequence[str], model: ReferenceModel, matches: str | Path
+def matches_file_reader(matches: str | Path) -> MatchFn:
+    """A :data:`MatchFn` reading a matches file; a pair that is not in it has no matches."""
+
+    def read(query: str, reference: str) -> np.ndarray:
+        try:
+            m, _ = read_matches(matches, query, reference)
+        except KeyError:
+            return np.zeros((0, 2), np.int64)
+        return m
+
+    return read
+
+
+def _to_match_fn(matches: str | Path | MatchFn) -> MatchFn:
+    return matches if callable(matches) else matches_file_reader(matches)
+
+
+def correspondences_from_matches(
+    query: str, matches_by_ref: Sequence[tuple[str, np.ndarray]], model: ReferenceModel
 ) -> Correspondences:
-    """Query keypoint → 3D point pairs through the matches to each reference image (a pair seen
-    through several references is kept once)."""
+    """2D–3D correspondences from (reference, matches) lists; ``reference`` indexes that list and
+    a (keypoint, 3D point) pair seen through several references is kept once (first reference)."""
     kps, pts, refs = [], [], []
     num_matches = 0
-    for r_idx, ref in enumerate(references):
-        try:
-            m, _ = read_matches(matches, query, ref)
-        except KeyError:
-            continue
+    for r_idx, (ref, m) in enumerate(matches_by_ref):
         num_matches += len(m)
         if not len(m):
             continue
@@ -123,6 +154,15 @@ def gather_correspondences(
     _, first = np.unique(np.stack([kp, pt], 1), axis=0, return_index=True)
     first = np.sort(first)
     return Correspondences(kp[first], pt[first], rf[first], num_matches)
+
+
+def gather_correspondences(
+    query: str, references: Sequence[str], model: ReferenceModel, matches: str | Path | MatchFn
+) -> Correspondences:
+    """Query keypoint → 3D point pairs through the matches to each reference image (a pair seen
+    through several references is kept once). ``matches``: a matches file or a :data:`MatchFn`."""
+    match_fn = _to_match_fn(matches)
+    return correspondences_from_matches(query, [(ref, match_fn(query, ref)) for ref in references], model)
 
 
 def covisibility_clusters(references: Sequence[str], model: ReferenceModel) -> list[list[str]]:
@@ -178,38 +218,181 @@ def _solve(
     return estimate_pose(p2d, p3d, camera, conf, seed)
 
 
-def localize_query(
-    query: ImageRecord,
+def _inliers(query: str, references: Sequence[str], corr: Correspondences, mask: np.ndarray) -> QueryInliers:
+    used = sorted(set(corr.reference[mask].tolist()))
+    remap = {old: new for new, old in enumerate(used)}
+    return QueryInliers(
+        query,
+        [references[i] for i in used],
+        corr.keypoint[mask],
+        corr.point3D[mask],
+        np.array([remap[int(i)] for i in corr.reference[mask]], np.int64),
+    )
+
+
+def _finish(
+    result: QueryResult,
+    best: tuple[PoseEstimate, int, Correspondences, list[str]] | None,
+    refs: list[str],
     retrieved: Sequence[str],
     model: ReferenceModel,
-    features: str | Path,
-    matches: str | Path,
     conf: LocalizationConfig,
-    seed: int,
-    point_weights: dict[int, float] | None = None,
-) -> QueryResult:
-    """Localize one query against its retrieved reference images; never raises for a query
-    without matches or with a degenerate (e.g. planar) configuration — that is a fallback."""
-    t0 = time.perf_counter()
-    qseed = query_seed(seed, query.name)
-    refs = [r for r in retrieved if r in model]
+    t0: float,
+) -> tuple[QueryResult, QueryInliers]:
+    """Accept the best estimate or fall back to the top retrieved image's pose; the inliers."""
+    inliers = QueryInliers(result.name)
+    if best is not None and best[0].num_inliers >= conf.min_inliers:
+        est, c_idx, corr, names = best
+        result.num_inliers, result.cluster = est.num_inliers, c_idx
+        pose = est.pose
+        inliers = _inliers(result.name, names, corr, est.inlier_mask)
+    else:
+        result.fallback = True
+        result.num_inliers = best[0].num_inliers if best is not None else 0
+        if not retrieved:
+            result.reason = "no retrieved reference images"
+        elif not refs:
+            result.reason = "no retrieved image is in the reference model"
+        elif result.num_correspondences == 0:
+            result.reason = "no 2D-3D correspondences"
+        elif best is None:
+            result.reason = "RANSAC found no pose"
+        else:
+            result.reason = f"{result.num_inliers} inliers < min_inliers={conf.min_inliers}"
+        pose = model.pose(refs[0]) if refs else Pose.identity()
+    result.qvec, result.tvec = [float(v) for v in pose.qvec], [float(v) for v in pose.t]
+    result.time_s = round(time.perf_counter() - t0, 4)
+    return result, inliers
+
+
+def _prepare(
+    query: ImageRecord,
+    model: ReferenceModel,
+    features: str | Path,
+    conf: LocalizationConfig,
+    point_weights: dict[int, float] | None,
+) -> tuple[np.ndarray, np.ndarray | None]:
     keypoints, weights = _query_inputs(Path(features), query.name, conf.weighted)
     if conf.weighted and weights is None:
         if not point_weights:
             logger.warning("%s: no 'weights' in the features file; weighted RANSAC uses uniform weights", query.name)
         weights = np.ones(len(keypoints))
+    return keypoints, weights
+
+
+def passes_early_stop(est: PoseEstimate | None, num_correspondences: int, conf: LocalizationConfig) -> bool:
+    """The progressive confidence rule: enough inliers and a high enough inlier ratio."""
+    if est is None or num_correspondences == 0:
+        return False
+    return (
+        est.num_inliers >= max(conf.early_stop_inliers, conf.min_inliers)
+        and est.num_inliers / num_correspondences >= conf.early_stop_inlier_ratio
+    )
+
+
+def localize_query_progressive(
+    query: ImageRecord,
+    retrieved: Sequence[str],
+    model: ReferenceModel,
+    keypoints: np.ndarray,
+    match_fn: MatchFn,
+    conf: LocalizationConfig,
+    seed: int,
+    weights: np.ndarray | None = None,
+    point_weights: dict[int, float] | None = None,
+) -> tuple[QueryResult, QueryInliers]:
+    """Localize one query matching its retrieved references one at a time, in rank order.
+
+    ``match_fn(query, reference)`` is called only for the references that are needed (the caller
+    keeps the query's features loaded across calls). After each reference, once at least
+    ``progressive_min_correspondences`` 2D–3D correspondences exist, PnP-RANSAC runs on all of
+    them; matching stops as soon as the estimate passes :func:`passes_early_stop` (``stop`` =
+    ``early``). Otherwise every retrieved reference is matched (``stop`` = ``fallback``) and the
+    last estimate — on all correspondences — is the answer. Never raises for a hard query."""
+    t0 = time.perf_counter()
+    qseed = query_seed(seed, query.name)
+    refs = [r for r in retrieved if r in model]
+    camera = query.camera.to_pycolmap()
+    matched: list[tuple[str, np.ndarray]] = []
+    est: PoseEstimate | None = None
+    corr = correspondences_from_matches(query.name, [], model)
+    solved_at = -1  # number of references the current estimate was computed with
+    num_pnp = 0
+    stop, stop_reason = "fallback", ""
+    for ref in refs:
+        matched.append((ref, np.asarray(match_fn(query.name, ref)).reshape(-1, 2)))
+        corr = correspondences_from_matches(query.name, matched, model)
+        if len(corr) < conf.progressive_min_correspondences:
+            continue
+        est = _solve(corr, keypoints, weights, model, camera, conf, qseed, point_weights)
+        num_pnp, solved_at = num_pnp + 1, len(matched)
+        if passes_early_stop(est, len(corr), conf):
+            stop = "early"
+            stop_reason = (
+                f"{est.num_inliers} inliers ({est.num_inliers / len(corr):.2f} of {len(corr)}) after "
+                f"{len(matched)} of {len(refs)} references"
+            )
+            break
+    if stop == "fallback":
+        if 0 < len(corr) and solved_at != len(matched):  # the last references added too few to solve before
+            est = _solve(corr, keypoints, weights, model, camera, conf, qseed, point_weights)
+            num_pnp += 1
+        got = f"{est.num_inliers} inliers of {len(corr)}" if est is not None else f"no pose from {len(corr)}"
+        stop_reason = (
+            f"all {len(refs)} references matched; {got} (rule: >= {conf.early_stop_inliers} inliers, "
+            f"ratio >= {conf.early_stop_inlier_ratio})"
+        )
+    result = QueryResult(
+        name=query.name,
+        qvec=[],
+        tvec=[],
+        fallback=False,
+        retrieved=list(retrieved),
+        num_matches=int(corr.num_matches),
+        num_correspondences=len(corr),
+        num_clusters=1,
+        seed=qseed,
+        method="weighted-ransac" if weights is not None else "pycolmap-lo-ransac",
+        matched=[r for r, _ in matched],
+        stop=stop,
+        stop_reason=stop_reason,
+        num_pnp=num_pnp,
+    )
+    best = (est, 0, corr, [r for r, _ in matched]) if est is not None else None
+    return _finish(result, best, refs, retrieved, model, conf, t0)
+
+
+def _localize_query(
+    query: ImageRecord,
+    retrieved: Sequence[str],
+    model: ReferenceModel,
+    features: str | Path,
+    matches: str | Path | MatchFn,
+    conf: LocalizationConfig,
+    seed: int,
+    point_weights: dict[int, float] | None = None,
+) -> tuple[QueryResult, QueryInliers]:
+    keypoints, weights = _prepare(query, model, features, conf, point_weights)
+    match_fn = _to_match_fn(matches)
+    if conf.progressive:
+        return localize_query_progressive(
+            query, retrieved, model, keypoints, match_fn, conf, seed, weights, point_weights
+        )
+    t0 = time.perf_counter()
+    qseed = query_seed(seed, query.name)
+    refs = [r for r in retrieved if r in model]
     camera = query.camera.to_pycolmap()
     clusters = covisibility_clusters(refs, model) if (conf.covisibility_clustering and refs) else [refs]
-    best: tuple[PoseEstimate, int, Correspondences] | None = None
-    num_matches = num_corr = 0
+    best: tuple[PoseEstimate, int, Correspondences, list[str]] | None = None
+    num_matches = num_corr = num_pnp = 0
     for c_idx, cluster in enumerate(clusters):
-        corr = gather_correspondences(query.name, cluster, model, matches)
+        corr = gather_correspondences(query.name, cluster, model, match_fn)
         num_matches += corr.num_matches
         num_corr += len(corr)
         est = _solve(corr, keypoints, weights, model, camera, conf, qseed, point_weights)
+        num_pnp += int(len(corr) > 0)
         if est is not None and (best is None or est.num_inliers > best[0].num_inliers):
-            best = (est, c_idx, corr)
-    method = "weighted-ransac" if weights is not None else "pycolmap-lo-ransac"
+            best = (est, c_idx, corr, list(cluster))
     result = QueryResult(
         name=query.name,
         qvec=[],
@@ -220,29 +403,27 @@ def localize_query(
         num_correspondences=int(num_corr),
         num_clusters=len(clusters),
         seed=qseed,
-        method=method,
+        method="weighted-ransac" if weights is not None else "pycolmap-lo-ransac",
+        matched=list(refs),
+        num_pnp=num_pnp,
     )
-    if best is not None and best[0].num_inliers >= conf.min_inliers:
-        est, c_idx, _ = best
-        result.num_inliers, result.cluster = est.num_inliers, c_idx
-        pose = est.pose
-    else:
-        result.fallback = True
-        result.num_inliers = best[0].num_inliers if best is not None else 0
-        if not retrieved:
-            result.reason = "no retrieved reference images"
-        elif not refs:
-            result.reason = "no retrieved image is in the reference model"
-        elif num_corr == 0:
-            result.reason = "no 2D-3D correspondences"
-        elif best is None:
-            result.reason = "RANSAC found no pose"
-        else:
-            result.reason = f"{result.num_inliers} inliers < min_inliers={conf.min_inliers}"
-        pose = model.pose(refs[0]) if refs else Pose.identity()
-    result.qvec, result.tvec = [float(v) for v in pose.qvec], [float(v) for v in pose.t]
-    result.time_s = round(time.perf_counter() - t0, 4)
-    return result
+    return _finish(result, best, refs, retrieved, model, conf, t0)
+
+
+def localize_query(
+    query: ImageRecord,
+    retrieved: Sequence[str],
+    model: ReferenceModel,
+    features: str | Path,
+    matches: str | Path | MatchFn,
+    conf: LocalizationConfig,
+    seed: int,
+    point_weights: dict[int, float] | None = None,
+) -> QueryResult:
+    """Localize one query against its retrieved reference images (all of them, or progressively
+    with ``conf.progressive``); never raises for a query without matches or with a degenerate
+    (e.g. planar) configuration — that is a fallback. ``matches``: a matches file or a :data:`MatchFn`."""
+    return _localize_query(query, retrieved, model, features, matches, conf, seed, point_weights)[0]
 
 
 def read_log(path: str | Path) -> dict[str, QueryResult]:
@@ -274,14 +455,20 @@ def localize(
     queries: Sequence[ImageRecord],
     model: str | Path,
     features: str | Path,
-    matches: str | Path,
+    matches: str | Path | None,
     pairs: str | Path,
     conf: LocalizationConfig,
     output: str | Path,
     seed: int = 0,
+    match_fn: MatchFn | None = None,
+    precision: str = "",
 ) -> Path:
     """Localize every query; returns the poses file (``<output>/poses.txt``). Queries already in
-    ``<output>/log.jsonl`` are not redone."""
+    ``<output>/log.jsonl`` are not redone.
+
+    ``matches``: the matches file of the query pairs; with ``match_fn`` (on-demand matching, e.g.
+    for ``progressive``) it may be None. ``precision``: the matcher's precision for the log (read
+    from the matches file's ``semloc_matches`` attribute when not given)."""
     output = Path(output)
     poses_path = output / POSES_FILE
     if is_finished(output):
@@ -295,21 +482,31 @@ def localize(
 
         point_weights = reference_point_weights(ref_model, features, list(ref_model.ids))
     retrieval = retrieved_by_query(pairs)
+    if match_fn is None and matches is None:
+        raise ValueError("localize: give a matches file or a match function")
+    source: str | Path | MatchFn = match_fn if match_fn is not None else matches  # type: ignore[assignment]
+    if not precision and matches is not None and Path(matches).exists():
+        info = read_attrs(matches).get("semloc_matches")
+        precision = str(info.get("precision", "")) if isinstance(info, dict) else ""
     log_path = output / LOG_FILE
+    inliers_path = output / INLIERS_FILE
     done = read_log(log_path)
     names = {q.name for q in queries}
     todo = [q for q in sorted(queries, key=lambda q: q.name) if q.name not in done]
     if done:
         logger.info("%d of %d queries already localized", len(names & set(done)), len(names))
     t0 = time.perf_counter()
-    if log_path.exists() and log_path.stat().st_size and not log_path.read_bytes().endswith(b"\n"):
-        with open(log_path, "a") as log:  # a killed run left half a line: end it, read_log skips it
-            log.write("\n")
-    with open(log_path, "a") as log:
+    for path in (log_path, inliers_path):
+        if path.exists() and path.stat().st_size and not path.read_bytes().endswith(b"\n"):
+            with open(path, "a") as fh:  # a killed run left half a line: end it, the readers skip it
+                fh.write("\n")
+    with open(log_path, "a") as log, open(inliers_path, "a") as inl:
         for query in tqdm(todo, desc="localize", unit="query", disable=None):
-            res = localize_query(
-                query, retrieval.get(query.name, []), ref_model, features, matches, conf, seed, point_weights
+            res, inliers = _localize_query(
+                query, retrieval.get(query.name, []), ref_model, features, source, conf, seed, point_weights
             )
+            res.precision = precision
+            write_inliers(inl, inliers)  # before the log line: a logged query always has its inliers
             log.write(json.dumps(asdict(res)) + "\n")
             log.flush()
             done[res.name] = res
@@ -327,6 +524,10 @@ def localize(
         # reference-side weight mode: 3D points down-weighted because they were seen on dynamic objects
         "num_weighted_points": sum(1 for w in point_weights.values() if w < 1.0),
         "covisibility_clustering": conf.covisibility_clustering,
+        "progressive": conf.progressive,
+        "num_early_stops": sum(1 for r in results if r.stop == "early"),
+        "mean_matched": float(np.mean([len(r.matched) for r in results])) if results else 0.0,
+        "precision": precision,
         "time_s": round(time.perf_counter() - t0, 3),
     }
     atomic_write_text(output / SUMMARY_FILE, json.dumps(summary, indent=2) + "\n")

@@ -144,6 +144,37 @@ def _localization(
     return {"poses": poses, "log": out / "log.jsonl", "summary": out / "summary.json"}
 
 
+def _progressive_localization(
+    dataset: LocalizationDataset,
+    conf: PipelineConfig,
+    model: Path,
+    query_feats: Path,
+    ref_feats: Path,
+    loc_feats: Path,
+    pairs: Path,
+    out: Path,
+) -> dict[str, Path]:
+    """Localization with on-demand matching (``localization.progressive``, issue 13)."""
+    from semloc.localization import localize
+    from semloc.pipeline.progressive import OnDemandMatcher
+
+    loc_conf = from_dict(LocalizationConfig, effective_localization(conf))
+    with OnDemandMatcher(conf.matching, query_feats, ref_feats, out / "matches.h5") as match_fn:
+        poses = localize(
+            dataset.queries,
+            model,
+            loc_feats,
+            None,
+            pairs,
+            loc_conf,
+            out,
+            seed=conf.seed,
+            match_fn=match_fn,
+            precision=match_fn.precision,
+        )
+    return {"poses": poses, "log": out / "log.jsonl", "summary": out / "summary.json", "matches": out / "matches.h5"}
+
+
 # -- the pipeline ------------------------------------------------------------------------------------
 
 
@@ -220,12 +251,27 @@ def run_pipeline(dataset: LocalizationDataset, conf: PipelineConfig, output_dir:
         "model"
     ]
     query_pairs = run_stage(stages["query_pairs"], lambda d: _query_pairs(dataset, conf, features, d))["pairs"]
-    query_matches = run_stage(stages["query_matches"], lambda d: _match(query_pairs, query_feats, ref_feats, conf, d))[
-        "matches"
-    ]
-    loc = run_stage(
-        stages["localization"], lambda d: _localization(dataset, conf, model, loc_feats, query_matches, query_pairs, d)
-    )
+    # -- progressive localization (issue 13, branch speed): localization matches the retrieved
+    # references itself, in rank order, and stops early; the query_matches stage does not run (its
+    # key still enters the localization key through plan_stages, so the cache is the same). The
+    # lead's stage table replaces this block.
+    if conf.localization.progressive:
+        stages.pop("query_matches", None)
+        loc = run_stage(
+            stages["localization"],
+            lambda d: _progressive_localization(
+                dataset, conf, model, query_feats, ref_feats, loc_feats, query_pairs, d
+            ),
+        )
+    else:
+        query_matches = run_stage(
+            stages["query_matches"], lambda d: _match(query_pairs, query_feats, ref_feats, conf, d)
+        )["matches"]
+        loc = run_stage(
+            stages["localization"],
+            lambda d: _localization(dataset, conf, model, loc_feats, query_matches, query_pairs, d),
+        )
+    # -- end of the progressive block
 
     poses = _copy(loc["poses"], run_dir / "poses.txt")
     submissions = _write_submissions(dataset, conf, loc["poses"], run_dir)

@@ -1,0 +1,86 @@
+"""Glue for progressive localization (``localization.progressive``): a match function that runs the
+configured matcher on demand, so localization matches only the retrieved references it needs.
+
+The query's features are read once and reused for all its retrieved images; reference features
+are cached. Every pair that is matched is also written to ``<localization dir>/matches.h5`` (the
+usual matches layout), so a report can show the matches that were actually used.
+"""
+
+from __future__ import annotations
+
+from collections import OrderedDict
+from pathlib import Path
+
+import numpy as np
+
+from semloc.features.base import Features
+from semloc.features.extract import features_info, read_features
+from semloc.io.h5 import H5Store, names_to_pair
+from semloc.matching.base import Matcher, MatcherConfig, build_matcher
+
+
+class OnDemandMatcher:
+    """A :data:`semloc.localization.localize.MatchFn`: ``(query, reference) -> (K, 2)`` matches
+    (query keypoint, reference keypoint) with ``matcher``; see the module docstring.
+
+    Use as a context manager (the matches store is committed on exit)."""
+
+    def __init__(
+        self,
+        conf: MatcherConfig,
+        features: str | Path,
+        features_ref: str | Path,
+        output: str | Path | None = None,
+        matcher: Matcher | None = None,
+        cache_size: int = 256,
+    ):
+        self.features, self.features_ref = Path(features), Path(features_ref)
+        self.matcher = matcher or build_matcher(conf)
+        self.matcher.check(features_info(self.features))
+        if self.features_ref != self.features:
+            self.matcher.check(features_info(self.features_ref))
+        self._query: tuple[str, Features] | None = None
+        self._refs: OrderedDict[str, Features] = OrderedDict()
+        self._cache_size = cache_size
+        self.store = H5Store(output, attrs={"semloc_matches": self.matcher.info()}) if output else None
+        self.num_pairs = 0
+
+    @property
+    def precision(self) -> str:
+        return self.matcher.precision
+
+    def __enter__(self) -> OnDemandMatcher:
+        if self.store is not None:
+            self.store.open()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        if self.store is not None:
+            self.store.close()
+
+    def _query_features(self, name: str) -> Features:
+        if self._query is None or self._query[0] != name:
+            self._query = (name, read_features(self.features, name))
+        return self._query[1]
+
+    def _ref_features(self, name: str) -> Features:
+        if name in self._refs:
+            self._refs.move_to_end(name)
+            return self._refs[name]
+        feats = read_features(self.features_ref, name)
+        self._refs[name] = feats
+        if len(self._refs) > self._cache_size:
+            self._refs.popitem(last=False)
+        return feats
+
+    def __call__(self, query: str, reference: str) -> np.ndarray:
+        """Match one pair now (a resumed run re-matches pairs it had stored: cheap compared to a
+        stale answer)."""
+        m0, s0 = self.matcher(self._query_features(query), self._ref_features(reference))
+        self.num_pairs += 1
+        if self.store is not None:
+            key = names_to_pair(query, reference)
+            if key not in self.store:
+                self.store.put(key, {"matches0": m0.astype(np.int32), "matching_scores0": s0.astype(np.float32)})
+        valid = np.flatnonzero(m0 >= 0)
+        return np.stack([valid, m0[valid]], 1).astype(np.int64)
