@@ -152,7 +152,7 @@ def test_lightglue_bf16_with_point_pruning_matches_like_float32(homography_image
         m = build_matcher(MatcherConfig(model="lightglue", features="aliked", precision=prec, width_confidence=0.99))
         assert m.precision == prec
         out[prec] = m(f0, f1)
-    (m32, s32), (m16, s16) = out["float32"], out["bfloat16"]
+    (m32, _), (m16, s16) = out["float32"], out["bfloat16"]
     assert s16.dtype == np.float32
     valid = m32 >= 0
     assert valid.sum() > 100
