@@ -22,6 +22,7 @@ MATCHERS: Registry = Registry(
         "semloc.matching.lightglue",
         "semloc.matching.lighterglue",
         "semloc.matching.superglue",
+        "semloc.matching.guided",
     ],
     hints={
         "nn": "semloc.matching.nn",
@@ -29,6 +30,7 @@ MATCHERS: Registry = Registry(
         "lightglue": "semloc.matching.lightglue",
         "lighterglue": "semloc.matching.lighterglue",
         "superglue": "semloc.matching.superglue",
+        "guided": "semloc.matching.guided",
     },
 )
 
@@ -72,6 +74,8 @@ class Matcher(abc.ABC):
 
     #: whether the model runs under autocast when ``precision`` resolves to bf16/fp16 (learned matchers)
     uses_precision: ClassVar[bool] = False
+    #: whether :meth:`match_guided` uses a known two-view geometry (see semloc.matching.guided)
+    uses_geometry: ClassVar[bool] = False
 
     def __init__(self, conf: MatcherConfig):
         self.conf = conf
@@ -101,6 +105,11 @@ class Matcher(abc.ABC):
         s0 = np.asarray(s0, np.float32).reshape(n0)
         s0[m0 < 0] = 0.0
         return m0, s0
+
+    def match_guided(self, f0: Features, f1: Features, F: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+        """Like ``self(f0, f1)``, given the pair's fundamental matrix (None: unknown); matchers
+        without :attr:`uses_geometry` ignore it."""
+        return self(f0, f1)
 
     @abc.abstractmethod
     def _match(self, f0: Features, f1: Features) -> tuple[np.ndarray, np.ndarray]:

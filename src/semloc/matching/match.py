@@ -34,13 +34,16 @@ def match(
     overwrite: bool = False,
     matcher: Matcher | None = None,
     feature_filter: Callable[[str, Features], Features] | None = None,
+    geometry: Callable[[str, str], np.ndarray | None] | None = None,
 ) -> Path:
     """Match every pair (``name0`` from ``features``, ``name1`` from ``features_ref`` or ``features``).
 
     Pairs already in ``output`` (in either order) are skipped unless ``overwrite``. A pair listed
     twice, or both ways, is matched once. ``feature_filter(name, feats) -> feats`` may subset the
     features (e.g. drop dynamic keypoints); the stored ``matches0`` then index the *subset*, so a
-    filter must be deterministic and re-applied by every consumer. Returns ``output``.
+    filter must be deterministic and re-applied by every consumer. ``geometry(name0, name1)`` gives a
+    pair's fundamental matrix when the poses are known (reference pairs); matchers that use it
+    (``guided``) restrict candidates to the epipolar band. Returns ``output``.
     """
     features = Path(features)
     features_ref = Path(features_ref) if features_ref else features
@@ -81,7 +84,10 @@ def match(
         for n0, n1 in tqdm(todo, desc=f"match {conf.model}", unit="pair", disable=None):
             f0, f1 = load(features, n0), load(features_ref, n1)
             t0 = time.perf_counter()
-            m0, s0 = matcher(f0, f1)
+            if geometry is not None and matcher.uses_geometry:
+                m0, s0 = matcher.match_guided(f0, f1, geometry(n0, n1))
+            else:
+                m0, s0 = matcher(f0, f1)
             timings.append(time.perf_counter() - t0)
             store.put(
                 names_to_pair(n0, n1), {"matches0": m0.astype(np.int32), "matching_scores0": s0.astype(np.float32)}

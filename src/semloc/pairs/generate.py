@@ -94,6 +94,77 @@ def query_pairs_from_poses(
     return write_pairs(output, pairs)
 
 
+def frustum_samples(record: ImageRecord, near: float, far: float, grid: tuple[int, int] = (8, 6), depths: int = 6):
+    """World points filling the view frustum of ``record`` between ``near`` and ``far`` metres: a
+    pixel grid back-projected at geometrically spaced depths (G×3)."""
+    cam, pose = record.camera, record.pose
+    K_inv = np.linalg.inv(cam.K())
+    u = (np.arange(grid[0]) + 0.5) * cam.width / grid[0] - 0.5
+    v = (np.arange(grid[1]) + 0.5) * cam.height / grid[1] - 0.5
+    uu, vv = np.meshgrid(u, v)
+    rays = np.stack([uu.ravel(), vv.ravel(), np.ones(uu.size)], 1) @ K_inv.T  # z = 1
+    zs = np.geomspace(near, far, depths)
+    Xc = (rays[None] * zs[:, None, None]).reshape(-1, 3)
+    return (Xc - pose.t) @ pose.R  # camera → world: R^T (Xc - t)
+
+
+def frustum_overlap(records: Sequence[ImageRecord], near: float = 1.0, far: float = 40.0) -> np.ndarray:
+    """N×N symmetric overlap of view frustums: for (i, j) the mean of the share of i's frustum
+    samples that j sees (in its image, in front of it) and the share of j's that i sees."""
+    n = len(records)
+    samples = [frustum_samples(r, near, far) for r in records]
+    seen = np.zeros((n, n))
+    for j, rec in enumerate(records):
+        cam, pose, K = rec.camera, rec.pose, rec.camera.K()
+        for i in range(n):
+            if i == j:
+                continue
+            Xc = pose.transform(samples[i])
+            z = Xc[:, 2]
+            with np.errstate(divide="ignore", invalid="ignore"):
+                uv = (Xc @ K.T)[:, :2] / z[:, None]
+            inside = (z > 0) & (uv[:, 0] >= -0.5) & (uv[:, 0] <= cam.width - 0.5)
+            inside &= (uv[:, 1] >= -0.5) & (uv[:, 1] <= cam.height - 0.5)
+            seen[i, j] = float(inside.mean())
+    return 0.5 * (seen + seen.T)
+
+
+def pairs_from_frustums(
+    references: Sequence[ImageRecord],
+    output: str | Path,
+    num_pairs: int = 20,
+    min_overlap: float = 0.3,
+    near: float = 1.0,
+    far: float = 40.0,
+) -> Path:
+    """Reference pairs by view-frustum overlap (known poses and intrinsics): each image with up to
+    ``num_pairs`` partners whose overlap is at least ``min_overlap``, most overlapping first; a
+    pair found from both sides is listed once."""
+    refs = _posed(references, "reference")
+    overlap = frustum_overlap(refs, near, far)
+    names = [r.name for r in refs]
+    pairs: list[tuple[str, str]] = []
+    seen: set[frozenset[str]] = set()
+    for i in range(len(refs)):
+        cand = [j for j in range(len(refs)) if j != i and overlap[i, j] >= min_overlap]
+        cand.sort(key=lambda j: (-overlap[i, j], names[j]))
+        for j in cand[:num_pairs]:
+            key = frozenset((names[i], names[j]))
+            if key not in seen:
+                seen.add(key)
+                pairs.append((names[i], names[j]))
+    logger.info(
+        "%d reference pairs from frustum overlap (%d images, k=%d, overlap >= %.2f, depths %.1f-%.1f m)",
+        len(pairs),
+        len(refs),
+        num_pairs,
+        min_overlap,
+        near,
+        far,
+    )
+    return write_pairs(output, pairs)
+
+
 def pairs_exhaustive(names: Sequence[str], output: str | Path, names_ref: Sequence[str] | None = None) -> Path:
     """All pairs among ``names`` (each unordered pair once), or all of ``names`` × ``names_ref``."""
     names = sorted(names)
@@ -142,6 +213,8 @@ def make_pairs(references: Sequence[ImageRecord], conf: PairsConfig, output: str
     """Reference pairs by ``conf.method``."""
     if conf.method == "poses":
         return pairs_from_poses(references, output, conf.num_pairs, conf.max_angle, conf.max_distance)
+    if conf.method == "frustum":
+        return pairs_from_frustums(references, output, conf.num_pairs, conf.min_overlap, conf.near, conf.far)
     if conf.method == "covisibility":
         if not conf.model:
             raise ValueError("pairs.method=covisibility needs pairs.model (a COLMAP model folder)")

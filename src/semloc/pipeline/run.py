@@ -93,10 +93,16 @@ def _reference_pairs(dataset: LocalizationDataset, conf: PipelineConfig, out: Pa
     return {"pairs": make_pairs(dataset.references, conf.reference_pairs, out / "pairs-ref.txt")}
 
 
-def _match(pairs: Path, features: Path, features_ref: Path, conf: PipelineConfig, out: Path) -> dict[str, Path]:
+def _match(
+    pairs: Path, features: Path, features_ref: Path, conf: PipelineConfig, out: Path, geometry=None
+) -> dict[str, Path]:
     from semloc.matching.match import match
 
-    return {"matches": match(pairs, features, conf.matching, out / "matches.h5", features_ref=features_ref)}
+    return {
+        "matches": match(
+            pairs, features, conf.matching, out / "matches.h5", features_ref=features_ref, geometry=geometry
+        )
+    }
 
 
 def _mapping(
@@ -244,9 +250,14 @@ def run_pipeline(dataset: LocalizationDataset, conf: PipelineConfig, output_dir:
         ref_feats = filtered if ref_filtered else features
         query_feats = filtered if query_filtered else features
     ref_pairs = run_stage(stages["reference_pairs"], lambda d: _reference_pairs(dataset, conf, d))["pairs"]
-    ref_matches = run_stage(stages["reference_matches"], lambda d: _match(ref_pairs, ref_feats, ref_feats, conf, d))[
-        "matches"
-    ]
+    # known reference poses → the fundamental matrix of every reference pair, for matchers that use
+    # it (matching.model=guided; issue 13, branch speed); other matchers ignore it
+    from semloc.matching.guided import pose_geometry
+
+    ref_geometry = pose_geometry(dataset.references)
+    ref_matches = run_stage(
+        stages["reference_matches"], lambda d: _match(ref_pairs, ref_feats, ref_feats, conf, d, geometry=ref_geometry)
+    )["matches"]
     model = run_stage(stages["mapping"], lambda d: _mapping(dataset, conf, ref_feats, ref_matches, ref_pairs, d))[
         "model"
     ]
