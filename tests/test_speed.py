@@ -260,3 +260,136 @@ def test_progressive_on_tiny_benchmark(tiny_pipeline_run, tmp_path):
         dt_p, _ = pose_error(r.pose, gt[r.name])
         dt_f, _ = pose_error(full[r.name].pose, gt[r.name])
         assert dt_p < max(2 * dt_f, 0.25), (r.name, dt_p, dt_f)
+
+
+@pytest.mark.slow
+def test_bf16_and_float32_give_the_same_poses_on_tiny(tiny_pipeline_run, tmp_path):
+    """LightGlue (pruning on) in bf16 and in float32 on the rendered benchmark's day and autumn
+    queries: the same queries are localized, at the same poses within a few centimetres."""
+    from semloc.localization import LocalizationConfig, localize, read_log
+    from semloc.matching.base import MatcherConfig
+    from semloc.pipeline.progressive import OnDemandMatcher
+
+    run, conf, dataset = tiny_pipeline_run["result"], tiny_pipeline_run["conf"], tiny_pipeline_run["dataset"]
+    feats = run.stages["features"].outputs["features"]
+    model = run.stages["mapping"].outputs["model"]
+    pairs = run.stages["query_pairs"].outputs["pairs"]
+    queries = [q for q in dataset.queries if q.condition in ("day", "autumn")]
+    assert queries
+    logs = {}
+    for prec in ("float32", "bfloat16"):
+        mconf = MatcherConfig(model="lightglue", features="aliked", precision=prec)
+        out = tmp_path / prec
+        with OnDemandMatcher(mconf, feats, feats) as match_fn:
+            assert match_fn.precision == prec
+            localize(
+                queries,
+                model,
+                feats,
+                None,
+                pairs,
+                LocalizationConfig(**vars(conf.localization)),
+                out,
+                seed=conf.seed,
+                match_fn=match_fn,
+                precision=match_fn.precision,
+            )
+        logs[prec] = read_log(out / "log.jsonl")
+        assert {r.precision for r in logs[prec].values()} == {prec}
+    f32, b16 = logs["float32"], logs["bfloat16"]
+    localized = [n for n in f32 if not f32[n].fallback]
+    assert len(localized) >= len(queries) // 2
+    assert {n for n in b16 if not b16[n].fallback} == set(localized)
+    for n in localized:
+        dt = float(np.linalg.norm(f32[n].pose.center - b16[n].pose.center))
+        assert dt < 0.05, (n, dt)
+        assert abs(f32[n].num_inliers - b16[n].num_inliers) <= max(10, 0.15 * f32[n].num_inliers)
+
+
+# -- map side: frustum pairs and epipolar-guided matching ------------------------------------------
+
+
+def _two_views(seed: int = 0, desc_noise: float = 1.2):
+    """Two cameras 1 m apart looking at a block of points; descriptors = a per-point code plus
+    strong noise, so plain nearest neighbours often pick a wrong point."""
+    from semloc.features.base import Features
+    from semloc.geometry import Camera, project
+    from test_mapping import look_at
+
+    rng = np.random.default_rng(seed)
+    pts = np.stack([rng.uniform(-4, 4, 800), rng.uniform(8, 11, 800), rng.uniform(0, 4, 800)], 1)
+    code = rng.normal(size=(800, 32))
+    cam = Camera.pinhole(500.0, 500.0, 320.0, 240.0, 640, 480)
+    poses = [look_at(np.array([x, 0.0, 1.6]), np.array([0.0, 9.5, 2.0])) for x in (-0.5, 0.5)]
+    views = []
+    for pose in poses:
+        uv, depth = project(cam, pose, pts)
+        ids = np.flatnonzero((depth > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < 639) & (uv[:, 1] >= 0) & (uv[:, 1] < 479))
+        ids = ids[rng.permutation(len(ids))]
+        kp = uv[ids] + rng.normal(0, 0.3, (len(ids), 2))
+        desc = code[ids] + desc_noise * rng.normal(size=(len(ids), 32))
+        views.append((ids, Features(kp, np.ones(len(ids)), desc, (640, 480))))
+    return cam, poses, views
+
+
+def test_guided_matching_beats_plain_nn_with_known_poses():
+    from semloc.matching.base import MatcherConfig, build_matcher
+    from semloc.matching.guided import epipolar_distances, fundamental_matrix
+
+    cam, poses, ((ids0, f0), (ids1, f1)) = _two_views()
+    F = fundamental_matrix(cam, poses[0], cam, poses[1])
+    where1 = {int(p): k for k, p in enumerate(ids1)}
+    truth = np.array([where1.get(int(p), -1) for p in ids0])
+    has = truth >= 0
+    d = epipolar_distances(f0.keypoints.astype(float), f1.keypoints.astype(float), F)
+    assert np.median(d[np.flatnonzero(has), truth[has]]) < 1.0  # F is right: true matches lie on their lines
+
+    def precision_recall(m0):
+        ok = m0 >= 0
+        correct = int(np.sum(m0[ok] == truth[ok]))
+        return correct / max(ok.sum(), 1), correct / has.sum()
+
+    plain = build_matcher(MatcherConfig(model="nn", features=""))
+    guided = build_matcher(MatcherConfig(model="guided", features="", options={"inner": "nn", "band": 2.0}))
+    assert guided.uses_geometry and guided.info()["guided"] == "nn"
+    p_plain, r_plain = precision_recall(plain(f0, f1)[0])
+    m_guided, _ = guided.match_guided(f0, f1, F)
+    p_guided, r_guided = precision_recall(m_guided)
+    assert p_guided > p_plain + 0.1 and r_guided > r_plain, (p_plain, r_plain, p_guided, r_guided)
+    ok = np.flatnonzero(m_guided >= 0)
+    assert np.all(d[ok, m_guided[ok]] <= 2.0)
+    # without geometry the guided matcher is its inner matcher
+    assert np.array_equal(guided.match_guided(f0, f1, None)[0], plain(f0, f1)[0])
+
+
+def test_guided_matcher_options_are_checked():
+    from semloc.config import ConfigError
+    from semloc.matching.base import MatcherConfig, build_matcher
+
+    for opts, word in (({"guided": "sift"}, "guided"), ({"band": 0}, "band"), ({"inner": "guided"}, "inner")):
+        with pytest.raises(ConfigError, match=word):
+            build_matcher(MatcherConfig(model="guided", features="", options={"inner": "nn", **opts}))
+
+
+def test_frustum_pairs_follow_view_overlap(tmp_path):
+    from semloc.datasets.base import ImageRecord
+    from semloc.geometry import Camera
+    from semloc.io.pairs import read_pairs
+    from semloc.pairs import PairsConfig, make_pairs
+    from semloc.pairs.generate import frustum_overlap
+    from test_mapping import look_at
+
+    cam = Camera.pinhole(300.0, 300.0, 160.0, 120.0, 320, 240)
+    fwd = [
+        ImageRecord(f"f{i}", cam, look_at(np.array([4.0 * i, 0, 1.5]), np.array([4.0 * i, 30, 1.5]))) for i in range(5)
+    ]
+    back = ImageRecord("back", cam, look_at(np.array([8.0, 0, 1.5]), np.array([8.0, -30, 1.5])))
+    recs = fwd + [back]
+    ov = frustum_overlap(recs, near=2.0, far=40.0)
+    assert np.allclose(ov, ov.T) and ov[0, 1] > ov[0, 2] > ov[0, 4]  # farther apart, less overlap
+    assert ov[5, :5].max() < 0.05  # looking the other way: nothing in common
+    pairs = read_pairs(
+        make_pairs(recs, PairsConfig(method="frustum", num_pairs=2, min_overlap=0.2), tmp_path / "p.txt")
+    )
+    assert pairs and all("back" not in p for p in pairs)
+    assert ("f0", "f1") in pairs and len({frozenset(p) for p in pairs}) == len(pairs)
