@@ -34,6 +34,28 @@ def _query_side(sec: dict[str, float], n_q: int, n_r: int) -> float:
     return extract + sec.get("query_pairs", 0.0) + sec.get("query_matches", 0.0) + sec.get("localization", 0.0)
 
 
+def _row_from_result(path: Path, n_q: int, n_r: int) -> dict:
+    """A configuration's row from an earlier ``run_pipeline`` result.json (its recorded stage times)."""
+    res = json.loads(path.read_text())
+    sec = {k: float(v["seconds"]) for k, v in res["stages"].items()}
+    loc = res.get("localization", {})
+    return {
+        "seconds": sec,
+        "reused": [k for k, v in res["stages"].items() if v.get("skipped")],
+        "total": round(sum(sec.values()), 2),
+        "wall_this_run": None,
+        "query_side_s": round(_query_side(sec, n_q, n_r), 2),
+        "queries_per_min": round(60.0 * n_q / max(_query_side(sec, n_q, n_r), 1e-9), 2),
+        "recall": res["metrics"]["recall"],
+        "labels": res["metrics"]["threshold_labels"],
+        "precision": loc.get("precision", "float32 (before precision was logged)"),
+        "mean_matched": loc.get("mean_matched"),
+        "num_early_stops": loc.get("num_early_stops"),
+        "model_points": res["model"]["num_points3D"],
+        "from": str(path),
+    }
+
+
 def _load_dataset(preset: str, benchmark: Path):
     from semloc.datasets.synth import load_synth_dataset
     from semloc.pipeline.presets import demo_dataset
@@ -52,7 +74,16 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
     parser.add_argument("--threads", type=int, default=None)
     parser.add_argument("--fresh", action="store_true", help="delete the run folder first")
+    parser.add_argument("--run-dir", type=Path, help="pipeline folder (default OUTPUT/run-DATASET-PRESET)")
     parser.add_argument("--json", type=Path, help="also write the numbers here")
+    parser.add_argument(
+        "--baseline",
+        action="append",
+        default=[],
+        metavar="NAME=RESULT_JSON",
+        help="take configuration NAME from an earlier run's runs/<hash>/result.json instead of running it "
+        "(for a loaded machine; say so when you report it)",
+    )
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
 
@@ -65,13 +96,17 @@ def main(argv: list[str] | None = None) -> int:
 
     dataset = _load_dataset(args.preset, args.benchmark or args.output / f"benchmark-{args.preset}")
     base = "synth-tiny" if args.preset == "tiny" else "synth-small"
-    run_dir = args.output / f"run-{dataset.name}-{args.preset}"
+    run_dir = args.run_dir or args.output / f"run-{dataset.name}-{args.preset}"
     if args.fresh and run_dir.exists():
         shutil.rmtree(run_dir)
     n_q, n_r = len(dataset.queries), len(dataset.references)
     rows: dict[str, dict] = {}
+    earlier = dict(b.split("=", 1) for b in args.baseline)
     load_before = os.getloadavg()
     for name in args.configs.split(","):
+        if name in earlier:
+            rows[name] = _row_from_result(Path(earlier[name]), n_q, n_r)
+            continue
         conf = build_pipeline_config(name, args.overrides, base)
         t0 = time.perf_counter()
         result = run_pipeline(dataset, conf, run_dir)
@@ -95,6 +130,9 @@ def main(argv: list[str] | None = None) -> int:
     load_after = os.getloadavg()
 
     names = list(rows)
+    for n in names:
+        if rows[n].get("from"):
+            print(f"({n}: stage times recorded by an earlier run, {rows[n]['from']})")
     print(f"## Speed: synth-{args.preset} `{dataset.name}` ({n_r} references, {n_q} queries), base preset {base}")
     print(
         f"machine: {platform.machine()}, {policy.available} usable cores, thread policy {policy.threads}, "
