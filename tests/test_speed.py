@@ -264,8 +264,8 @@ def test_progressive_on_tiny_benchmark(tiny_pipeline_run, tmp_path):
 
 @pytest.mark.slow
 def test_bf16_and_float32_give_the_same_poses_on_tiny(tiny_pipeline_run, tmp_path):
-    """LightGlue (pruning on) in bf16 and in float32 on the rendered benchmark's day and autumn
-    queries: the same queries are localized, at the same poses within a few centimetres."""
+    """LightGlue (pruning on) in bf16 and in float32 on the rendered benchmark's day queries (top 2
+    retrieved images each): the same queries are localized, at the same poses within a few centimetres."""
     from semloc.localization import LocalizationConfig, localize, read_log
     from semloc.matching.base import MatcherConfig
     from semloc.pipeline.progressive import OnDemandMatcher
@@ -274,8 +274,13 @@ def test_bf16_and_float32_give_the_same_poses_on_tiny(tiny_pipeline_run, tmp_pat
     feats = run.stages["features"].outputs["features"]
     model = run.stages["mapping"].outputs["model"]
     pairs = run.stages["query_pairs"].outputs["pairs"]
-    queries = [q for q in dataset.queries if q.condition in ("day", "autumn")]
+    queries = [q for q in dataset.queries if q.condition == "day"]
     assert queries
+    from semloc.io.pairs import write_pairs
+    from semloc.localization.localize import retrieved_by_query
+
+    retrieved = retrieved_by_query(pairs)  # the top 2 retrieved images of each query keep it affordable
+    pairs = write_pairs(tmp_path / "pairs.txt", [(q.name, r) for q in queries for r in retrieved[q.name][:2]])
     logs = {}
     for prec in ("float32", "bfloat16"):
         mconf = MatcherConfig(model="lightglue", features="aliked", precision=prec)

@@ -95,7 +95,6 @@ class EpipolarGuided(Matcher):
             raise ConfigError("matching.options.inner cannot be 'guided'")
         self.inner = build_matcher(dataclasses.replace(conf, model=self.inner_name, options=opts))
         self.precision = self.inner.precision
-        self.accepts = self.inner.accepts
 
     def info(self) -> dict[str, Any]:
         return {**super().info(), "inner": self.inner_name, "guided": self.mode, "band": self.band}
