@@ -77,7 +77,9 @@ def features_producer(info: dict) -> dict:
     """The identity a features file is made with: the extractor description without the device
     (which only changes where the model runs, not what it computes)."""
     # the device only changes where the model runs; max_pixels only which images are refused
-    conf = {k: v for k, v in dict(info.get("conf") or {}).items() if k not in ("device", "max_pixels")}
+    # ("precision" as configured may be "auto": the resolved one is recorded beside the conf)
+    skip = ("device", "max_pixels", "precision")
+    conf = {k: v for k, v in dict(info.get("conf") or {}).items() if k not in skip}
     return {"stage": "features", **{k: v for k, v in info.items() if k != "conf"}, "conf": conf}
 
 

@@ -25,6 +25,18 @@ class LocalizationConfig:
         False, help="use per-keypoint 'weights' of the query features file: weighted-sampling RANSAC"
     )
     num_threads: int = field(1, help="RANSAC threads (1 keeps seeded runs bit-identical)")
+    progressive: bool = field(
+        False,
+        help="match retrieved images in rank order during localization; stop once a pose passes the "
+        "early-stop rule (the full top-n is the fallback)",
+    )
+    progressive_min_correspondences: int = field(
+        24, help="progressive: run PnP once this many 2D-3D correspondences exist"
+    )
+    early_stop_inliers: int = field(64, help="progressive: stop when a pose has at least this many inliers ...")
+    early_stop_inlier_ratio: float = field(
+        0.4, help="progressive: ... and this share of the correspondences are inliers"
+    )
 
     def __post_init__(self) -> None:
         check_number(self.ransac_max_error, "ransac_max_error", minimum=0, exclusive_minimum=True)
@@ -45,3 +57,7 @@ class LocalizationConfig:
         check_number(self.num_threads, "num_threads", minimum=1, allowed=(-1,))
         if self.ransac_min_trials > self.ransac_max_trials:
             raise FieldValueError("ransac_min_trials", f"must be <= ransac_max_trials ({self.ransac_max_trials})")
+        if not 0 <= self.early_stop_inlier_ratio <= 1:
+            raise FieldValueError("early_stop_inlier_ratio", f"must lie in [0, 1], got {self.early_stop_inlier_ratio}")
+        if self.progressive_min_correspondences < 4:
+            raise FieldValueError("progressive_min_correspondences", "must be >= 4 (a PnP sample)")
