@@ -129,7 +129,7 @@ def test_precision_resolution_and_stage_key(tmp_path):
     cam = Camera.pinhole(100.0, 100.0, 50.0, 40.0, 100, 80)
     dataset = LocalizationDataset("d", tmp_path, tmp_path, [ImageRecord("r.png", cam)], [ImageRecord("q.png", cam)])
     stages = plan_stages(conf, dataset, "/nonexistent")
-    assert stages["features"].key["features"]["precision"] == resolve_precision("auto")
+    assert stages["features"].key["config"]["features"]["precision"] == resolve_precision("auto")
     bf16 = plan_stages(replace(conf, ["features.precision=bfloat16", "matching.precision=bfloat16"]), dataset, "/x")
     f32 = plan_stages(replace(conf, ["features.precision=float32", "matching.precision=float32"]), dataset, "/x")
     assert bf16["features"].hash != f32["features"].hash

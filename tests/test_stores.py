@@ -56,6 +56,9 @@ class Counting:
     def info(self):
         return self.inner.info()
 
+    def too_small(self, width, height):
+        return self.inner.too_small(width, height)
+
     def __call__(self, image):
         self.calls += 1
         return self.inner(image)

@@ -267,8 +267,9 @@ class H5Store:
     def _release(self) -> None:
         if self._lock_fh is None:
             return
-        if self.staging.exists() and not any(self.staging.iterdir()):
-            self.staging.rmdir()
+        for folder in (self.staging, self.shards):
+            if folder.exists() and not any(folder.iterdir()):
+                folder.rmdir()
         self.path.with_name(self.path.name + ".lock").unlink(missing_ok=True)
         fcntl.flock(self._lock_fh, fcntl.LOCK_UN)
         self._lock_fh.close()
@@ -367,8 +368,8 @@ class H5Store:
         for f in self._staged.values():
             f.unlink(missing_ok=True)
         (self.staging / STAGED_ATTRS).unlink(missing_ok=True)
-        if self.shards.exists() and not any(self.shards.iterdir()):
-            self.shards.rmdir()
+        if self.shards.exists():  # every entry of every shard is in the .h5 now
+            shutil.rmtree(self.shards)
         self._sharded.clear()
         self._staged.clear()
         self._drop_existing = False

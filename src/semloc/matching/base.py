@@ -79,9 +79,16 @@ class Matcher(abc.ABC):
     uses_geometry: ClassVar[bool] = False
 
     def __init__(self, conf: MatcherConfig):
-        self.conf: MatcherConfig = ConfigView(conf, ("model", *RUNTIME_FIELDS, *self.uses))  # type: ignore[assignment]
+        allowed = ("model", *RUNTIME_FIELDS, *self.fields_read(conf))
+        self.conf: MatcherConfig = ConfigView(conf, allowed)  # type: ignore[assignment]
         #: the precision the model runs in (``float32`` for matchers without a learned network)
         self.precision = resolve_precision(conf.precision, conf.device) if self.uses_precision else "float32"
+
+    @classmethod
+    def fields_read(cls, conf: MatcherConfig) -> tuple[str, ...]:
+        """The MatcherConfig fields this matcher reads for ``conf`` (default :attr:`uses`; a matcher
+        that wraps another adds the inner one's)."""
+        return cls.uses
 
     def info(self) -> dict[str, Any]:
         """What is recorded in a matches file about the matcher that wrote it."""
@@ -125,7 +132,7 @@ def matcher_key(conf: MatcherConfig) -> dict[str, Any]:
     """What identifies the matches ``conf`` makes: the model and the fields it declares
     (:attr:`Matcher.uses`) — a change to ``ratio_threshold`` under LightGlue changes nothing."""
     cls = MATCHERS.get(conf.model)
-    key: dict[str, Any] = {f: getattr(conf, f) for f in ("model", *cls.uses)}
+    key: dict[str, Any] = {f: getattr(conf, f) for f in ("model", *cls.fields_read(conf))}
     # the precision it runs in, resolved on this machine ("auto" is bf16 on some CPUs only)
     key["precision"] = resolve_precision(conf.precision, conf.device) if cls.uses_precision else "float32"
     return key

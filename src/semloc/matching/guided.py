@@ -79,7 +79,14 @@ class EpipolarGuided(Matcher):
     """Epipolar-band candidates, then mutual NN or the inner matcher (see the module docstring)."""
 
     name = "guided"
+    uses = ("mutual", "ratio_threshold", "distance_threshold", "options")
     uses_geometry = True
+
+    @classmethod
+    def fields_read(cls, conf: MatcherConfig) -> tuple[str, ...]:
+        inner = str(dict(conf.options).get("inner", "lightglue"))
+        inner_fields = MATCHERS.get(inner).fields_read(conf) if inner != cls.name else ()
+        return tuple(dict.fromkeys((*cls.uses, *inner_fields)))
 
     def __init__(self, conf: MatcherConfig):
         super().__init__(conf)
