@@ -11,6 +11,7 @@ import sys
 from types import FrameType
 
 from semloc import __version__
+from semloc.errors import SemlocError, missing_dependency_message
 
 #: modules that each define ``register(subparsers)``; a new subcommand is one line here
 COMMAND_MODULES = [
@@ -24,6 +25,9 @@ COMMAND_MODULES = [
     "semloc.cli.report",
     "semloc.cli.training",
     "semloc.cli.synth",
+    "semloc.cli.map",
+    "semloc.cli.localize",
+    "semloc.cli.serve",
 ]
 
 
@@ -71,10 +75,10 @@ def _raise_interrupted(signum: int, frame: FrameType | None) -> None:
 
 def _one_line(err: BaseException) -> str | None:
     """The one-line message for an expected error, None for anything else (a bug: traceback)."""
-    from semloc.errors import SemlocError
-
     if isinstance(err, SemlocError):
         return str(err)
+    if isinstance(err, ModuleNotFoundError):  # an optional package: name its install command
+        return missing_dependency_message(err)
     if isinstance(err, OSError) and err.errno in USER_OSERRORS:
         where = f": {err.filename}" if err.filename else ""
         return f"{err.strerror or err}{where}"

@@ -2,24 +2,24 @@
 
 from __future__ import annotations
 
-import json
 import logging
 import time
 from collections.abc import Iterable
 from pathlib import Path
 
-import h5py
 import numpy as np
 from tqdm import tqdm
 
-from semloc.config import to_dict
-from semloc.errors import MissingEntryError, SemlocError
-from semloc.features.base import Extractor, ExtractorConfig, Features, build_extractor
-from semloc.io.h5 import H5Store, StoreError, read_attrs, read_staged_attrs
+from semloc.errors import SemlocError
+from semloc.features.base import Extractor, ExtractorConfig, build_extractor
+from semloc.io.features import features_info, features_producer, features_to_arrays, read_features
+from semloc.io.h5 import H5Store
 from semloc.io.images import ImageReadError, list_images, read_image
 from semloc.io.names import check_names, join_inside
 
 logger = logging.getLogger(__name__)
+
+__all__ = ["ExtractionFailed", "extract", "features_info", "features_producer", "features_to_arrays", "read_features"]
 
 
 class ExtractionFailed(SemlocError, RuntimeError):
@@ -30,46 +30,6 @@ class ExtractionFailed(SemlocError, RuntimeError):
         listed = "; ".join(f"{k} ({v})" for k, v in sorted(failures.items()))
         of = f" of {total}" if total is not None else ""
         super().__init__(f"{len(failures)}{of} image(s) failed, the others were extracted: {listed}")
-
-
-def features_to_arrays(feats: Features, as_half: bool) -> dict[str, np.ndarray]:
-    desc = feats.descriptors.T  # hloc layout: D×N
-    return {
-        "keypoints": feats.keypoints.astype(np.float32),
-        "descriptors": desc.astype(np.float16 if as_half else np.float32),
-        "scores": feats.scores.astype(np.float32),
-        "image_size": np.array(feats.image_size, np.int32),
-    }
-
-
-def read_features(path: str | Path, name: str) -> Features:
-    """Load one image's features from a features file (descriptors returned N×D float32)."""
-    with h5py.File(path, "r") as fh:
-        if name not in fh:
-            raise MissingEntryError(f"image {name!r} not found in features file {path}")
-        grp = fh[name]
-        kpts = grp["keypoints"][()]
-        desc = grp["descriptors"][()].astype(np.float32).T
-        scores = grp["scores"][()] if "scores" in grp else np.ones(len(kpts), np.float32)
-        size = tuple(int(v) for v in grp["image_size"][()])
-    return Features(kpts, scores, desc, size)  # type: ignore[arg-type]
-
-
-def _made_with_other_conf(stored: object, info: dict) -> bool:
-    """Whether a stored extractor description (``semloc_features`` attribute) has another conf."""
-    if not isinstance(stored, dict):
-        return False
-    # the device only changes where the model runs, not what it computes
-    ignored = ("device", "max_pixels")  # max_pixels only decides which images are refused
-    a = {k: v for k, v in (stored.get("conf") or {}).items() if k not in ignored}
-    b = {k: v for k, v in json.loads(json.dumps(to_dict(info["conf"]), default=str)).items() if k not in ignored}
-    return a != b
-
-
-def features_info(path: str | Path) -> dict:
-    """The extractor description stored in a features file's root attributes."""
-    attrs = read_attrs(path)
-    return attrs.get("semloc_features", {}) if isinstance(attrs.get("semloc_features"), dict) else {}
 
 
 def extract(
@@ -95,25 +55,16 @@ def extract(
     names = sorted(check_names(names, f"image names for {images}")) if names is not None else list_images(images)
     extractor = extractor or build_extractor(conf)
     info = extractor.info()
-    staged_differ = _made_with_other_conf((read_staged_attrs(output) or {}).get("semloc_features"), info)
-    if not overwrite:
-        stored = read_attrs(output).get("semloc_features") if output.exists() else None
-        if _made_with_other_conf(stored, info):
-            raise StoreError(
-                f"{output} holds features made with another config ({stored.get('extractor')} "
-                f"{stored.get('variant')}); use another output or --overwrite"
-            )
-        if staged_differ:
-            raise StoreError(
-                f"{output}: an interrupted run with another config left staged features; "
-                "rerun it with the same config, or use --overwrite"
-            )
     failures: dict[str, str] = {}
     timings: list[float] = []
-    with H5Store(output, overwrite=overwrite, attrs={"semloc_features": info}, commit_every=commit_every) as store:
-        if staged_differ:
-            logger.warning("%s: discarding features staged by an interrupted run with another config", output.name)
-            store.discard_staged()
+    store = H5Store(
+        output,
+        overwrite=overwrite,
+        attrs={"semloc_features": info},
+        commit_every=commit_every,
+        producer=features_producer(info),
+    )
+    with store:
         todo = [n for n in names if n not in store]
         if len(todo) < len(names):
             logger.info("%s: %d of %d images already done", output.name, len(names) - len(todo), len(names))
