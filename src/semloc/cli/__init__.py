@@ -79,6 +79,8 @@ def _one_line(err: BaseException) -> str | None:
         return str(err)
     if isinstance(err, ModuleNotFoundError):  # an optional package: name its install command
         return missing_dependency_message(err)
+    if isinstance(err, OSError) and err.errno in (errno.ENOSPC, errno.EDQUOT):
+        return f"no space left on device while writing {err.filename or '(unknown file)'}"
     if isinstance(err, OSError) and err.errno in USER_OSERRORS:
         where = f": {err.filename}" if err.filename else ""
         return f"{err.strerror or err}{where}"

@@ -110,7 +110,7 @@ def read_image(path: str | Path, grayscale: bool = False, max_pixels: int = DEFA
     try:
         with warnings.catch_warnings():  # the size is checked right below, with the file's name
             warnings.simplefilter("ignore", Image.DecompressionBombWarning)
-            img = Image.open(path)
+            img: Image.Image = Image.open(path)
         with img:
             w, h = img.size
             if w * h > max_pixels:
