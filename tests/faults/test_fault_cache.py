@@ -11,8 +11,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from faultkit import run_args
 
-from conftest import run_args
 from semloc.cli import main
 from semloc.io.h5 import iter_entries
 

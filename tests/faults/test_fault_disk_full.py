@@ -11,8 +11,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from faultkit import assert_no_traceback, semloc_subprocess
 
-from conftest import assert_no_traceback, semloc_subprocess
 from semloc.io.h5 import iter_entries
 
 pytestmark = [pytest.mark.faults, pytest.mark.slow]  # two extractions of the tiny benchmark in child processes

@@ -9,8 +9,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+from faultkit import cli_errors, copy_benchmark, read_only, run_args
 
-from conftest import cli_errors, copy_benchmark, read_only, run_args
 from semloc.datasets import load_dataset
 from semloc.datasets.common import DatasetFormatError
 from semloc.features.extract import read_features

@@ -11,8 +11,8 @@ import sys
 from pathlib import Path
 
 import pytest
+from faultkit import run_args
 
-from conftest import run_args
 from semloc.cli import main
 from semloc.io.locks import LockedError, folder_lock
 

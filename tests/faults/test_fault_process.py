@@ -12,8 +12,8 @@ import time
 from pathlib import Path
 
 import pytest
+from faultkit import assert_no_traceback, run_args, semloc_subprocess
 
-from conftest import assert_no_traceback, run_args, semloc_subprocess
 from semloc.io.h5 import iter_entries
 
 pytestmark = [pytest.mark.faults, pytest.mark.slow]  # full pipeline runs in child processes

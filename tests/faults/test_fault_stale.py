@@ -10,10 +10,9 @@ import json
 from pathlib import Path
 
 import pytest
+from faultkit import copy_benchmark, run_args
 
 from semloc.cli import main
-
-from .conftest import copy_benchmark, run_args
 
 pytestmark = pytest.mark.faults
 

@@ -137,6 +137,30 @@ def _no_space(err: OSError, path: Path) -> StoreError | None:
     return None
 
 
+#: room kept free beyond a write's estimated size (HDF5 metadata, the filesystem's own blocks)
+SPACE_MARGIN = 1 << 20
+
+
+def _ensure_space(folder: Path, inputs: list[Path], path: Path) -> None:
+    """Refuse (one-line :class:`StoreError`) to write an HDF5 file into ``folder`` when it visibly
+    cannot hold it: about the size of ``inputs`` (staged entries, shards, the previous file).
+
+    HDF5 that runs out of space in the middle of a write fails in its C library and h5py can crash
+    the process when it cleans up (segfault after thousands of error lines, docs/reliability.md case
+    2); plain Python writes (staged entries) fail cleanly. So the HDF5 writes are only started when
+    the space is there; a disk that fills from elsewhere during the write is still caught as an
+    OSError at the write points."""
+    try:
+        free = shutil.disk_usage(folder).free
+    except OSError:
+        return
+    needed = int(1.1 * sum(p.stat().st_size for p in inputs if p.exists())) + SPACE_MARGIN
+    if needed > free:
+        raise StoreError(
+            f"no space left on device while writing {path} (needs about {needed >> 20} MiB, {free >> 20} MiB free)"
+        )
+
+
 class H5Store:
     """A store of named entries, each a dict of numpy arrays plus scalar attributes.
 
@@ -331,6 +355,7 @@ class H5Store:
         self.shards.mkdir(exist_ok=True)
         number = 1 + max((int(p.stem) for p in self.shards.glob("*.h5") if p.stem.isdigit()), default=0)
         shard = self.shards / f"{number:06d}.h5"
+        _ensure_space(self.shards, list(self._staged.values()), shard)
         try:
             with atomic_path(shard, suffix=".h5.tmp") as tmp:
                 with h5py.File(tmp, "w") as fh:
@@ -376,6 +401,10 @@ class H5Store:
 
     def _merge(self) -> None:
         newer = set(self._sharded) | set(self._staged)
+        inputs = [*set(self._sharded.values()), *self._staged.values()]
+        if self.path.exists() and not self._drop_existing:
+            inputs.append(self.path)
+        _ensure_space(self.path.parent, inputs, self.path)
         try:
             with atomic_path(self.path, suffix=".h5.tmp") as tmp:
                 with h5py.File(tmp, "w") as out:
