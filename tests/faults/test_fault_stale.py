@@ -7,6 +7,7 @@ below them) recompute, and that the result differs where it must."""
 from __future__ import annotations
 
 import json
+import shutil
 from pathlib import Path
 
 import pytest
@@ -61,10 +62,13 @@ def test_replaced_image_recomputes_every_stage(finished):
     images = bench / "images"
     target = images.resolve()
     (bench / "images").unlink()  # the copy links the images: give it a real folder to change
-    (bench / "images").mkdir()
-    for p in target.iterdir():
-        (bench / "images" / p.name).write_bytes(p.read_bytes())
-    name = sorted((bench / "images").iterdir())[0]
+    shutil.copytree(target, bench / "images")  # the benchmark nests images in sequence folders
+    listed = [
+        line.split()[0]
+        for line in (bench / "sequences.txt").read_text().splitlines()
+        if line.strip() and not line.startswith("#")
+    ]
+    name = bench / "images" / listed[0]  # an image of the (cut) dataset
     name.write_bytes(name.read_bytes())  # same bytes, new mtime: the fingerprint cannot know it is the same
     assert main(run_args(bench, out)) == 0
     assert "features" in _recomputed(out)
