@@ -17,6 +17,7 @@ import numpy as np
 
 from semloc.config import ConfigView, check_number, field
 from semloc.io.features import Features
+from semloc.precision import check_precision, resolve_precision
 from semloc.registry import Registry
 
 #: extractor plug-ins: one module per model in this package (``semloc.features.<name>``), found by the
@@ -40,7 +41,7 @@ SHARED_FIELDS = (
     "as_half",
 )
 #: fields that change where a model runs, not what it computes: readable by every model, never in cache keys
-RUNTIME_FIELDS = ("device",)
+RUNTIME_FIELDS = ("device", "precision")
 
 
 @dataclass
@@ -63,6 +64,9 @@ class ExtractorConfig:
         100_000_000,
         help="images with more pixels (width x height) are refused as a per-image failure before decoding",
     )
+    precision: str = field(
+        "auto", help="learned models: auto (bf16 on AMX/AVX512-BF16 CPUs and CUDA, else float32) | float32 | bfloat16"
+    )
     options: dict[str, Any] = field({}, help="model-specific options")
 
     def __post_init__(self) -> None:
@@ -73,6 +77,7 @@ class ExtractorConfig:
         check_number(self.resize_max, "resize_max", minimum=0)
         check_number(self.remove_borders, "remove_borders", minimum=0)
         check_number(self.max_pixels, "max_pixels", minimum=1)
+        check_precision(self.precision, "precision")
 
 
 def resize_scale(width: int, height: int, resize_max: int, resize_force: bool) -> float:
@@ -102,8 +107,13 @@ class Extractor(abc.ABC):
     #: smallest side (pixels, after resizing) the model can run on; smaller images get no keypoints
     min_side: ClassVar[int] = 1
 
+    #: whether the model runs under autocast when ``precision`` resolves to bf16/fp16 (learned models)
+    uses_precision: ClassVar[bool] = False
+
     def __init__(self, conf: ExtractorConfig):
         self.conf: ExtractorConfig = ConfigView(conf, SHARED_FIELDS + RUNTIME_FIELDS + ("variant",) + self.uses)  # type: ignore[assignment]
+        #: the precision the model runs in (``float32`` for extractors without a learned network)
+        self.precision = resolve_precision(conf.precision, conf.device) if self.uses_precision else "float32"
 
     def info(self) -> dict[str, Any]:
         """What a matcher needs to know about these features (stored in the features file)."""
@@ -112,6 +122,7 @@ class Extractor(abc.ABC):
             "family": self.family,
             "variant": self.conf.variant,
             "descriptor_dim": self.descriptor_dim,
+            "precision": self.precision,
             "conf": dataclasses.asdict(self.conf.unwrap()),  # type: ignore[attr-defined]
         }
 
@@ -175,4 +186,7 @@ def extractor_key(conf: ExtractorConfig) -> dict[str, Any]:
     """What identifies the features ``conf`` makes: the shared fields, the variant and the fields the
     model in use declares (:attr:`Extractor.uses`) — not the knobs of other models, not the device."""
     cls = EXTRACTORS.get(conf.model)
-    return {f: getattr(conf, f) for f in (*SHARED_FIELDS, "variant", *cls.uses)}
+    key: dict[str, Any] = {f: getattr(conf, f) for f in (*SHARED_FIELDS, "variant", *cls.uses)}
+    # the precision it runs in, resolved on this machine ("auto" is bf16 on some CPUs only)
+    key["precision"] = resolve_precision(conf.precision, conf.device) if cls.uses_precision else "float32"
+    return key

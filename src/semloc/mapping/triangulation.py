@@ -26,6 +26,7 @@ from semloc.io.pairs import read_pairs, write_pairs
 from semloc.mapping.config import MappingConfig
 from semloc.mapping.database import DatabaseIndex, write_database
 from semloc.mapping.stats import model_stats, read_stats, write_stats
+from semloc.threads import pycolmap_threads
 
 logger = logging.getLogger(__name__)
 
@@ -137,8 +138,8 @@ def _verify(
                     k1[candidates[:, 1]],
                     cams[index.camera_ids[n0]],
                     cams[index.camera_ids[n1]],
-                    records[n0].pose,
-                    records[n1].pose,
+                    _known_pose(records[n0]),
+                    _known_pose(records[n1]),
                 )
                 inliers = candidates[err <= conf.epipolar_max_error]
             if len(inliers) < conf.min_matches:
@@ -162,6 +163,13 @@ def _verify(
     }
 
 
+def _known_pose(record: ImageRecord) -> Pose:
+    """The pose of a reference image (:func:`triangulate` checks up front that every one has one)."""
+    if record.pose is None:
+        raise ValueError(f"triangulation needs reference poses; {record.name} has none")
+    return record.pose
+
+
 def _empty_reconstruction(records: Sequence[ImageRecord], index: DatabaseIndex):
     import pycolmap
 
@@ -170,7 +178,7 @@ def _empty_reconstruction(records: Sequence[ImageRecord], index: DatabaseIndex):
         rec.add_camera_with_trivial_rig(cam.to_pycolmap(camera_id=cid))
     for r in sorted(records, key=lambda r: r.name):
         image = pycolmap.Image(name=r.name, camera_id=index.camera_ids[r.name], image_id=index.image_ids[r.name])
-        rec.add_image_with_trivial_frame(image, r.pose.to_pycolmap())
+        rec.add_image_with_trivial_frame(image, _known_pose(r).to_pycolmap())
     return rec
 
 
@@ -178,7 +186,7 @@ def _pipeline_options(conf: MappingConfig, seed: int):
     import pycolmap
 
     opts = pycolmap.IncrementalPipelineOptions()
-    opts.num_threads = conf.num_threads
+    opts.num_threads = pycolmap_threads(conf.num_threads)  # -1: the thread policy's count, not every core
     opts.random_seed = int(seed)
     opts.triangulation.min_angle = conf.min_tri_angle
     opts.mapper.filter_min_tri_angle = conf.min_tri_angle

@@ -11,6 +11,7 @@ import numpy as np
 from semloc.config import ConfigView, FieldValueError, check_number, field
 from semloc.errors import SemlocError
 from semloc.features.base import Features
+from semloc.precision import check_precision, resolve_precision
 from semloc.registry import Registry
 
 #: matcher plug-ins: one module per model in this package, found by the registry (:mod:`semloc.registry`)
@@ -19,7 +20,7 @@ MATCHERS: Registry = Registry(
 )
 
 #: fields that change where a matcher runs, not what it computes (never in cache keys)
-RUNTIME_FIELDS = ("device",)
+RUNTIME_FIELDS = ("device", "precision")
 
 
 class IncompatibleFeaturesError(SemlocError, ValueError):
@@ -45,6 +46,9 @@ class MatcherConfig:
     width_confidence: float = field(0.99, help="lightglue: point-pruning confidence (-1 = off)")
     filter_threshold: float = field(0.1, help="lightglue/lighterglue: min match score")
     device: str = field("cpu", help="torch device")
+    precision: str = field(
+        "auto", help="learned matchers: auto (bf16 on AMX/AVX512-BF16 CPUs and CUDA, else float32) | float32 | bfloat16"
+    )
     options: dict[str, Any] = field({}, help="matcher-specific options")
 
     def __post_init__(self) -> None:
@@ -58,6 +62,7 @@ class MatcherConfig:
         check_number(self.filter_threshold, "filter_threshold", minimum=0, maximum=1)
         for name in ("depth_confidence", "width_confidence"):
             check_number(getattr(self, name), name, minimum=0, maximum=1, allowed=(-1,))
+        check_precision(self.precision, "matching.precision")
 
 
 class Matcher(abc.ABC):
@@ -68,8 +73,19 @@ class Matcher(abc.ABC):
     #: feature families this matcher accepts; empty = any descriptor
     accepts: ClassVar[tuple[str, ...]] = ()
 
+    #: whether the model runs under autocast when ``precision`` resolves to bf16/fp16 (learned matchers)
+    uses_precision: ClassVar[bool] = False
+    #: whether :meth:`match_guided` uses a known two-view geometry (see semloc.matching.guided)
+    uses_geometry: ClassVar[bool] = False
+
     def __init__(self, conf: MatcherConfig):
         self.conf: MatcherConfig = ConfigView(conf, ("model", *RUNTIME_FIELDS, *self.uses))  # type: ignore[assignment]
+        #: the precision the model runs in (``float32`` for matchers without a learned network)
+        self.precision = resolve_precision(conf.precision, conf.device) if self.uses_precision else "float32"
+
+    def info(self) -> dict[str, Any]:
+        """What is recorded in a matches file about the matcher that wrote it."""
+        return {"matcher": self.name, "precision": self.precision}
 
     def check(self, info: dict[str, Any]) -> None:
         """Raise :class:`IncompatibleFeaturesError` if features described by ``info`` don't fit."""
@@ -91,6 +107,11 @@ class Matcher(abc.ABC):
         s0[m0 < 0] = 0.0
         return m0, s0
 
+    def match_guided(self, f0: Features, f1: Features, F: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+        """Like ``self(f0, f1)``, given the pair's fundamental matrix (None: unknown); matchers
+        without :attr:`uses_geometry` ignore it."""
+        return self(f0, f1)
+
     @abc.abstractmethod
     def _match(self, f0: Features, f1: Features) -> tuple[np.ndarray, np.ndarray]:
         """Model-specific work; see the class docstring."""
@@ -104,4 +125,7 @@ def matcher_key(conf: MatcherConfig) -> dict[str, Any]:
     """What identifies the matches ``conf`` makes: the model and the fields it declares
     (:attr:`Matcher.uses`) — a change to ``ratio_threshold`` under LightGlue changes nothing."""
     cls = MATCHERS.get(conf.model)
-    return {f: getattr(conf, f) for f in ("model", *cls.uses)}
+    key: dict[str, Any] = {f: getattr(conf, f) for f in ("model", *cls.uses)}
+    # the precision it runs in, resolved on this machine ("auto" is bf16 on some CPUs only)
+    key["precision"] = resolve_precision(conf.precision, conf.device) if cls.uses_precision else "float32"
+    return key

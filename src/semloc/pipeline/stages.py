@@ -44,14 +44,17 @@ from semloc.features.base import extractor_key
 from semloc.features.extract import extract
 from semloc.io.atomic import atomic_write_text
 from semloc.io.h5 import StoreError, check_store
+from semloc.io.inliers import INLIERS_FILE
 from semloc.io.locks import folder_lock
 from semloc.localization import localize
 from semloc.localization.config import LocalizationConfig
 from semloc.mapping import build_model
-from semloc.matching.base import matcher_key
+from semloc.matching.base import MATCHERS, matcher_key
+from semloc.matching.guided import pose_geometry
 from semloc.matching.match import match
 from semloc.pairs import make_pairs, pairs_exhaustive, query_pairs_from_poses
 from semloc.pipeline.config import PipelineConfig
+from semloc.pipeline.progressive import OnDemandMatcher
 from semloc.retrieval import retrieve
 from semloc.semantics.filtering import filter_features
 from semloc.semantics.masking import MaskImages
@@ -421,6 +424,24 @@ def _match(run: StageRun) -> dict[str, Path]:
     return {"matches": matches}
 
 
+def _match_references(run: StageRun) -> dict[str, Path]:
+    """Reference pairs matched; a matcher that uses geometry (``matching.model: guided``) gets the
+    fundamental matrix of each pair from the known reference poses."""
+    matches = match(
+        run.input("pairs"),
+        run.input("features"),
+        run.conf.matching,
+        run.dir / "matches.h5",
+        features_ref=run.input("features_ref"),
+        geometry=pose_geometry(run.dataset.references),
+    )
+    return {"matches": matches}
+
+
+def _uses_geometry(conf: PipelineConfig) -> bool:
+    return bool(MATCHERS.get(conf.matching.model).uses_geometry)
+
+
 def _mapping(run: StageRun) -> dict[str, Path]:
     conf, ds = run.conf, run.dataset
     model = build_model(
@@ -458,6 +479,24 @@ def _query_pairs(run: StageRun) -> dict[str, Path]:
 
 def _localization(run: StageRun) -> dict[str, Path]:
     loc_conf = from_dict(LocalizationConfig, effective_localization(run.conf))
+    outputs = {"log": run.dir / "log.jsonl", "summary": run.dir / "summary.json", "inliers": run.dir / INLIERS_FILE}
+    if loc_conf.progressive:  # matches the retrieved references itself, in rank order, and stops early
+        with OnDemandMatcher(
+            run.conf.matching, run.input("query_features"), run.input("reference_features"), run.dir / "matches.h5"
+        ) as match_fn:
+            poses = localize(
+                run.dataset.queries,
+                run.input("model"),
+                run.input("features"),
+                None,
+                run.input("pairs"),
+                loc_conf,
+                run.dir,
+                seed=run.conf.seed,
+                match_fn=match_fn,
+                precision=match_fn.precision,
+            )
+        return {"poses": poses, **outputs, "matches": run.dir / "matches.h5"}
     poses = localize(
         run.dataset.queries,
         run.input("model"),
@@ -468,7 +507,25 @@ def _localization(run: StageRun) -> dict[str, Path]:
         run.dir,
         seed=run.conf.seed,
     )
-    return {"poses": poses, "log": run.dir / "log.jsonl", "summary": run.dir / "summary.json"}
+    return {"poses": poses, **outputs}
+
+
+def _progressive(conf: PipelineConfig) -> bool:
+    return bool(conf.localization.progressive)
+
+
+def _localization_inputs(conf: PipelineConfig) -> dict[str, str]:
+    inputs = {"model": "mapping.model", "features": _loc_features(conf), "pairs": "query_pairs.pairs"}
+    if _progressive(conf):  # no query_matches stage: the features it would have matched
+        return {**inputs, "query_features": _query_features(conf), "reference_features": _ref_features(conf)}
+    return {**inputs, "matches": "query_matches.matches"}
+
+
+def _localization_config(conf: PipelineConfig) -> dict[str, Any]:
+    key: dict[str, Any] = {"localization": effective_localization(conf), "seed": conf.seed}
+    if _progressive(conf):  # it matches, so the matcher is part of what it computes
+        key.update(_matching_config(conf))
+    return key
 
 
 #: the default pipeline, in execution order
@@ -511,7 +568,7 @@ STAGES: tuple[StageSpec, ...] = (
     ),
     StageSpec(
         "reference_matches",
-        _match,
+        _match_references,
         config=_matching_config,
         outputs=("matches",),
         inputs=lambda c: {
@@ -519,7 +576,8 @@ STAGES: tuple[StageSpec, ...] = (
             "features": _ref_features(c),
             "features_ref": _ref_features(c),
         },
-        help="reference pairs matched (matching)",
+        dataset=lambda c: ("references",) if _uses_geometry(c) else (),
+        help="reference pairs matched (matching; guided by the known poses with matching.model=guided)",
     ),
     StageSpec(
         "mapping",
@@ -553,21 +611,18 @@ STAGES: tuple[StageSpec, ...] = (
             "features": _query_features(c),
             "features_ref": _ref_features(c),
         },
-        help="query pairs matched (matching)",
+        applies=lambda c: not _progressive(c),
+        help="query pairs matched (matching; skipped with localization.progressive, which matches on demand)",
     ),
     StageSpec(
         "localization",
         _localization,
-        config=lambda c: {"localization": effective_localization(c), "seed": c.seed},
-        outputs=("poses", "log", "summary"),
-        inputs=lambda c: {
-            "model": "mapping.model",
-            "features": _loc_features(c),
-            "matches": "query_matches.matches",
-            "pairs": "query_pairs.pairs",
-        },
+        config=_localization_config,
+        outputs=("poses", "log", "summary", "inliers"),
+        inputs=_localization_inputs,
         dataset=("queries",),
-        help="2D–3D correspondences + seeded PnP-RANSAC per query (localization, seed)",
+        version=2,  # 2: writes inliers.jsonl; progressive matching
+        help="2D–3D correspondences + seeded PnP-RANSAC per query, inliers kept (localization, seed)",
     ),
 )
 
