@@ -79,7 +79,9 @@ def extract(
                 continue
             if image_transform is not None:
                 image = image_transform(name, image)
-            small = extractor.too_small(image.shape[1], image.shape[0])
+            # wrappers that only forward __call__ / info() have no size rule of their own
+            too_small = getattr(extractor, "too_small", None)
+            small = too_small(image.shape[1], image.shape[0]) if too_small is not None else None
             if small:
                 logger.warning("%s: %s: stored with no keypoints", name, small)
             t0 = time.perf_counter()
