@@ -32,3 +32,36 @@ def build_config(cls: type[T], base: T | dict | None, args: argparse.Namespace) 
     if getattr(args, "config", None):
         data = deep_merge(data, read_yaml(args.config))
     return load_config(cls, data, args.overrides)
+
+
+def add_executor_args(parser: argparse.ArgumentParser) -> None:
+    """``--executor-kind``, ``--executor-address``, ``--num-workers``, ``--max-retries`` (see docs/scale.md)."""
+    g = parser.add_argument_group("executor (where work units run; results are the same)")
+    g.add_argument("--executor-kind", choices=["local", "ray"], help="local (default) or ray")
+    g.add_argument(
+        "--executor-address",
+        metavar="ADDR",
+        help="ray: 'local' starts a Ray for this run and stops it; 'auto' or ray://HOST:PORT joins a running cluster",
+    )
+    g.add_argument("--num-workers", type=int, metavar="N", help="ray: worker actors per stage (default: one per CPU)")
+    g.add_argument("--max-retries", type=int, metavar="N", help="ray: retries of a failed work unit (default 2)")
+    g.add_argument("--ray-temp-dir", metavar="DIR", help="ray, address local: Ray's session folder")
+
+
+def executor_overrides(args: argparse.Namespace, prefix: str = "executor.") -> list[str]:
+    """The executor flags as ``--set`` overrides (``executor.kind=ray``, ...)."""
+    flags = {
+        "kind": args.executor_kind,
+        "address": args.executor_address,
+        "num_workers": args.num_workers,
+        "max_retries": args.max_retries,
+        "temp_dir": args.ray_temp_dir,
+    }
+    return [f"{prefix}{k}={v}" for k, v in flags.items() if v is not None]
+
+
+def executor_config(args: argparse.Namespace):
+    """An :class:`~semloc.executor.ExecutorConfig` from the executor flags (commands without a pipeline config)."""
+    from semloc.executor import ExecutorConfig
+
+    return load_config(ExecutorConfig, {}, executor_overrides(args, prefix=""))

@@ -6,7 +6,7 @@ import argparse
 import logging
 from pathlib import Path
 
-from semloc.cli.common import add_config_args, build_config, config_help
+from semloc.cli.common import add_config_args, add_executor_args, build_config, config_help, executor_config
 from semloc.features.base import ExtractorConfig
 
 logger = logging.getLogger(__name__)
@@ -31,6 +31,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--commit-every", type=int, default=500, metavar="N", help="merge finished images into OUTPUT every N images"
     )
     add_config_args(p)
+    add_executor_args(p)
     p.set_defaults(func=run)
 
 
@@ -61,6 +62,7 @@ def run(args: argparse.Namespace) -> int:
             overwrite=args.overwrite,
             strict=args.strict,
             commit_every=args.commit_every,
+            executor=executor_config(args),
         )
     except (ExtractionFailed, ImageReadError, StoreError) as err:
         logger.error("%s", err)

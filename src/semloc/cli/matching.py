@@ -6,7 +6,7 @@ import argparse
 import logging
 from pathlib import Path
 
-from semloc.cli.common import add_config_args, build_config, config_help
+from semloc.cli.common import add_config_args, add_executor_args, build_config, config_help, executor_config
 from semloc.matching.base import MatcherConfig
 
 logger = logging.getLogger(__name__)
@@ -28,6 +28,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--overwrite", action="store_true", help="redo pairs already in the output")
     p.add_argument("--list", action="store_true", help="list matcher presets and exit")
     add_config_args(p)
+    add_executor_args(p)
     p.set_defaults(func=run)
 
 
@@ -43,6 +44,14 @@ def run(args: argparse.Namespace) -> int:
     if not (args.pairs and args.features and args.output):
         raise FileNotFoundError("--pairs, --features and --output are required")
     conf = build_config(MatcherConfig, matcher_preset(args.preset), args)
-    out = match(args.pairs, args.features, conf, args.output, features_ref=args.features_ref, overwrite=args.overwrite)
+    out = match(
+        args.pairs,
+        args.features,
+        conf,
+        args.output,
+        features_ref=args.features_ref,
+        overwrite=args.overwrite,
+        executor=executor_config(args),
+    )
     logger.info("matches written to %s", out)
     return 0

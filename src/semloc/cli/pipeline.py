@@ -6,7 +6,7 @@ import argparse
 import logging
 from pathlib import Path
 
-from semloc.cli.common import add_config_args, config_help
+from semloc.cli.common import add_config_args, add_executor_args, config_help, executor_overrides
 from semloc.pipeline.config import PipelineConfig
 from semloc.pipeline.presets import build_pipeline_config, demo_dataset
 
@@ -36,6 +36,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--kind", default="auto", help="dataset kind: auto | synth | aachen | fourseasons")
     p.add_argument("--output", type=Path, required=True, help="output folder (shared by runs: stages are cached)")
     add_config_args(p)
+    add_executor_args(p)
     p.set_defaults(func=run_command)
 
     d = sub.add_parser(
@@ -62,6 +63,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         "default none,query-drop,reference-drop,both-drop,query-weight. Written to OUTPUT/compare-filtering",
     )
     add_config_args(d)
+    add_executor_args(d)
     d.set_defaults(func=demo_command)
 
 
@@ -83,7 +85,7 @@ def run_command(args: argparse.Namespace) -> int:
     from semloc.datasets import load_dataset
     from semloc.pipeline.run import run_pipeline
 
-    conf = build_pipeline_config(args.config, args.overrides)
+    conf = build_pipeline_config(args.config, args.overrides + executor_overrides(args))
     dataset = load_dataset(args.dataset, args.kind)
     result = run_pipeline(dataset, conf, args.output)
     _report(result)
@@ -96,7 +98,9 @@ def demo_command(args: argparse.Namespace) -> int:
     variants = _filtering_variants(args.compare_filtering) if args.compare_filtering else []
     dataset = demo_dataset(args.preset, args.output / f"benchmark-{args.preset}")
     conf = build_pipeline_config(
-        args.config, args.overrides, base=f"synth-{'small' if args.preset == 'full' else args.preset}"
+        args.config,
+        args.overrides + executor_overrides(args),
+        base=f"synth-{'small' if args.preset == 'full' else args.preset}",
     )
     result = run_pipeline(dataset, conf, args.output / "run")
     _report(result)

@@ -5,18 +5,18 @@ from __future__ import annotations
 import json
 import logging
 import time
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from pathlib import Path
 
 import h5py
 import numpy as np
-from tqdm import tqdm
 
 from semloc.config import to_dict
 from semloc.errors import SemlocError
+from semloc.executor import Executor, ExecutorConfig, Task, WorkUnit, as_executor, chunk_size, make_units
 from semloc.features.base import Extractor, ExtractorConfig, Features, build_extractor
 from semloc.io.h5 import H5Store, StoreError, read_attrs, read_staged_attrs
-from semloc.io.images import ImageReadError, list_images, read_image
+from semloc.io.images import ImageReadError, decode_image, list_images, read_image
 
 logger = logging.getLogger(__name__)
 
@@ -38,6 +38,70 @@ def features_to_arrays(feats: Features, as_half: bool) -> dict[str, np.ndarray]:
         "scores": feats.scores.astype(np.float32),
         "image_size": np.array(feats.image_size, np.int32),
     }
+
+
+#: images per work unit when the executor config does not say
+EXTRACT_CHUNK = 8
+
+
+def extract_arrays(extractor: Extractor, image: np.ndarray) -> dict[str, np.ndarray]:
+    """The stored arrays of one image: a pure function of the extractor's config and the image."""
+    return features_to_arrays(extractor(image), extractor.conf.as_half)
+
+
+class ExtractWorker:
+    """Runs on a worker: a chunk of ``(name, image file bytes | decoded image | read error)`` in,
+    ``(name, arrays | None, error reason, seconds)`` per image out (an unreadable image is a
+    per-image failure, not a failure of the chunk)."""
+
+    def __init__(self, extractor: Extractor):
+        self.extractor = extractor
+
+    def __call__(self, payload: list[tuple[str, bytes | np.ndarray | str]]) -> list[tuple]:
+        out = []
+        for name, data in payload:
+            if isinstance(data, str):  # the driver could not read the file
+                out.append((name, None, data, 0.0))
+                continue
+            if isinstance(data, bytes):
+                try:
+                    data = decode_image(data, name, grayscale=False)
+                except ImageReadError as err:
+                    out.append((name, None, err.reason, 0.0))
+                    continue
+            t0 = time.perf_counter()
+            arrays = extract_arrays(self.extractor, data)
+            out.append((name, arrays, "", time.perf_counter() - t0))
+        return out
+
+
+def make_extract_worker(conf: ExtractorConfig) -> ExtractWorker:
+    """Worker setup: the extractor is built (its model loaded) once per worker, from the config."""
+    return ExtractWorker(build_extractor(conf))
+
+
+def _image_loader(images: Path, image_transform: Callable | None) -> Callable[[WorkUnit], list]:
+    """Driver side of extraction: the file bytes of each image of a unit (decoded and transformed
+    here when there is an ``image_transform``, e.g. masking, which reads driver-side files)."""
+
+    def load(unit: WorkUnit) -> list[tuple[str, bytes | np.ndarray | str]]:
+        out: list[tuple[str, bytes | np.ndarray | str]] = []
+        for name in unit.names:
+            try:
+                if image_transform is None:
+                    path = images / name
+                    if not path.exists():
+                        raise ImageReadError(path, "file does not exist")
+                    out.append((name, path.read_bytes()))
+                else:
+                    out.append((name, image_transform(name, read_image(images / name, grayscale=False))))
+            except ImageReadError as err:
+                out.append((name, err.reason))
+            except OSError as err:
+                out.append((name, f"{type(err).__name__}: {err}"))
+        return out
+
+    return load
 
 
 def read_features(path: str | Path, name: str) -> Features:
@@ -80,6 +144,7 @@ def extract(
     extractor: Extractor | None = None,
     image_transform=None,
     commit_every: int = 500,
+    executor: Executor | ExecutorConfig | None = None,
 ) -> Path:
     """Extract features of ``names`` (default: all images under ``images``) into ``output``.
 
@@ -87,7 +152,8 @@ def extract(
     skipped; at the end :class:`ExtractionFailed` lists them (with ``strict`` the first one raises).
     ``image_transform(name, image) -> image`` (e.g. semantic masking) is applied after loading.
     Finished images are staged one file each and merged into ``output`` every ``commit_every``
-    images and at the end (see :class:`~semloc.io.h5.H5Store`). Returns ``output``.
+    images and at the end (see :class:`~semloc.io.h5.H5Store`). ``executor`` (default: this
+    process) runs chunks of images; the driver alone writes ``output``. Returns ``output``.
     """
     images, output = Path(images), Path(output)
     names = sorted(names) if names is not None else list_images(images)
@@ -115,21 +181,29 @@ def extract(
         todo = [n for n in names if n not in store]
         if len(todo) < len(names):
             logger.info("%s: %d of %d images already done", output.name, len(names) - len(todo), len(names))
-        for name in tqdm(todo, desc=f"extract {conf.model}", unit="img", disable=None):
-            try:
-                image = read_image(images / name, grayscale=False)
-            except ImageReadError as err:
-                if strict:
-                    raise
-                logger.error("%s", err)
-                failures[name] = err.reason
-                continue
-            if image_transform is not None:
-                image = image_transform(name, image)
-            t0 = time.perf_counter()
-            feats = extractor(image)
-            timings.append(time.perf_counter() - t0)
-            store.put(name, features_to_arrays(feats, conf.as_half))
+        executor_, owned = as_executor(executor, output.parent / "ray")
+        task = Task(
+            "extract",
+            setup=make_extract_worker,
+            setup_args=(conf,),
+            load=_image_loader(images, image_transform),
+            local_worker=ExtractWorker(extractor),
+        )
+        units = make_units(todo, chunk_size(executor_.conf, EXTRACT_CHUNK))
+        try:
+            for _, results in executor_.map_units(task, units, desc=f"extract {conf.model}", unit="img"):
+                for name, arrays, reason, seconds in results:
+                    if arrays is None:
+                        if strict:
+                            raise ImageReadError(images / name, reason)
+                        logger.error("%s", ImageReadError(images / name, reason))
+                        failures[name] = reason
+                        continue
+                    timings.append(seconds)
+                    store.put(name, arrays)
+        finally:
+            if owned:
+                executor_.close()
     if timings:
         logger.info("extracted %d images, %.3f s/image", len(timings), float(np.mean(timings)))
     if failures:

@@ -5,6 +5,7 @@ All loaders return float32 arrays in [0, 1]: H×W×3 (RGB) or H×W (grayscale).
 
 from __future__ import annotations
 
+import io
 import logging
 from pathlib import Path
 
@@ -53,11 +54,11 @@ def _is_16bit_colour(img: Image.Image) -> bool:
     return any(";16" in str(getattr(tile, "args", "")) for tile in (img.tile or []))
 
 
-def _read_unchanged(path: Path) -> np.ndarray:
+def _read_unchanged(data: bytes) -> np.ndarray:
     """Decode at full bit depth with OpenCV; RGB(A) channel order. EXIF orientation NOT applied."""
     import cv2
 
-    arr = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    arr = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
     if arr is None:
         raise OSError("OpenCV could not decode the file")
     if arr.ndim == 3 and arr.shape[2] == 3:
@@ -92,10 +93,21 @@ def read_image(path: str | Path, grayscale: bool = False) -> np.ndarray:
     if not path.exists():
         raise ImageReadError(path, "file does not exist")
     try:
-        with Image.open(path) as img:
+        data = path.read_bytes()
+    except OSError as err:
+        raise ImageReadError(path, f"{type(err).__name__}: {err}") from err
+    return decode_image(data, path, grayscale)
+
+
+def decode_image(data: bytes, path: str | Path, grayscale: bool = False) -> np.ndarray:
+    """:func:`read_image` on the bytes of an image file (e.g. shipped to a worker); ``path`` names
+    the image in errors."""
+    path = Path(path)
+    try:
+        with Image.open(io.BytesIO(data)) as img:
             if _is_16bit_colour(img):
                 # PIL reduces 16-bit colour to 8 bits; decode with OpenCV to keep the precision
-                arr = _orient(_read_unchanged(path), img.getexif().get(_ORIENTATION_TAG, 1))
+                arr = _orient(_read_unchanged(data), img.getexif().get(_ORIENTATION_TAG, 1))
             else:
                 img.load()
                 img = ImageOps.exif_transpose(img)

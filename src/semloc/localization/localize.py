@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import json
 import logging
+import tempfile
 import time
 import zlib
 from collections import defaultdict
@@ -23,9 +24,9 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
-from tqdm import tqdm
 
 from semloc.datasets.base import ImageRecord
+from semloc.executor import Executor, ExecutorConfig, Task, WorkUnit, as_executor, chunk_size, make_units
 from semloc.geometry import Pose
 from semloc.io.atomic import atomic_write_text
 from semloc.io.h5 import read_entry, read_matches
@@ -41,6 +42,12 @@ logger = logging.getLogger(__name__)
 LOG_FILE = "log.jsonl"
 POSES_FILE = "poses.txt"
 SUMMARY_FILE = "summary.json"
+
+#: queries per work unit when the executor config does not say
+LOCALIZE_CHUNK = 4
+
+#: a query's matches to its retrieved references, read by the driver: reference name → M×2 (query, ref) indices
+PairMatches = dict[str, np.ndarray]
 
 
 @dataclass
@@ -91,17 +98,23 @@ def is_finished(output: str | Path) -> bool:
 
 
 def gather_correspondences(
-    query: str, references: Sequence[str], model: ReferenceModel, matches: str | Path
+    query: str, references: Sequence[str], model: ReferenceModel, matches: str | Path | PairMatches
 ) -> Correspondences:
     """Query keypoint → 3D point pairs through the matches to each reference image (a pair seen
-    through several references is kept once)."""
+    through several references is kept once). ``matches``: a matches file, or the query's matches
+    already read (:func:`read_query_inputs`)."""
     kps, pts, refs = [], [], []
     num_matches = 0
     for r_idx, ref in enumerate(references):
-        try:
-            m, _ = read_matches(matches, query, ref)
-        except KeyError:
-            continue
+        if isinstance(matches, dict):
+            if ref not in matches:
+                continue
+            m = matches[ref]
+        else:
+            try:
+                m, _ = read_matches(matches, query, ref)
+            except KeyError:
+                continue
         num_matches += len(m)
         if not len(m):
             continue
@@ -148,7 +161,13 @@ def covisibility_clusters(references: Sequence[str], model: ReferenceModel) -> l
     return [[references[i] for i in g] for g in ordered]
 
 
-def _query_inputs(features: Path, name: str, want_weights: bool) -> tuple[np.ndarray, np.ndarray | None]:
+#: a query's keypoints (and keypoint weights), read by the driver
+QueryFeatures = tuple[np.ndarray, np.ndarray | None]
+
+
+def _query_inputs(features: Path | QueryFeatures, name: str, want_weights: bool) -> QueryFeatures:
+    if isinstance(features, tuple):
+        return features
     entry = read_entry(features, name)
     weights = entry.get("weights") if want_weights else None
     return entry["keypoints"].astype(np.float64), (None if weights is None else weights.astype(np.float64))
@@ -182,18 +201,21 @@ def localize_query(
     query: ImageRecord,
     retrieved: Sequence[str],
     model: ReferenceModel,
-    features: str | Path,
-    matches: str | Path,
+    features: str | Path | QueryFeatures,
+    matches: str | Path | PairMatches,
     conf: LocalizationConfig,
     seed: int,
     point_weights: dict[int, float] | None = None,
 ) -> QueryResult:
     """Localize one query against its retrieved reference images; never raises for a query
-    without matches or with a degenerate (e.g. planar) configuration — that is a fallback."""
+    without matches or with a degenerate (e.g. planar) configuration — that is a fallback.
+    ``features`` / ``matches``: the files, or the query's inputs already read (:func:`read_query_inputs`)."""
     t0 = time.perf_counter()
     qseed = query_seed(seed, query.name)
     refs = [r for r in retrieved if r in model]
-    keypoints, weights = _query_inputs(Path(features), query.name, conf.weighted)
+    keypoints, weights = _query_inputs(
+        features if isinstance(features, tuple) else Path(features), query.name, conf.weighted
+    )
     if conf.weighted and weights is None:
         if not point_weights:
             logger.warning("%s: no 'weights' in the features file; weighted RANSAC uses uniform weights", query.name)
@@ -245,6 +267,57 @@ def localize_query(
     return result
 
 
+def read_query_inputs(
+    query: str, retrieved: Sequence[str], features: Path, matches: Path, want_weights: bool
+) -> tuple[QueryFeatures, PairMatches]:
+    """What a worker needs from the files to localize ``query``: its keypoints (and weights) and its
+    matches to each retrieved reference that has any."""
+    pair_matches: PairMatches = {}
+    for ref in dict.fromkeys(retrieved):
+        try:
+            pair_matches[ref] = read_matches(matches, query, ref)[0]
+        except KeyError:
+            continue
+    return _query_inputs(features, query, want_weights), pair_matches
+
+
+#: the reference model for a worker: its folder (same filesystem) or its files' bytes (shipped)
+ModelSource = str | dict[str, bytes]
+
+
+def model_source(model: Path, remote: bool) -> ModelSource:
+    """The model folder's path, or for workers without the driver's filesystem its files' contents."""
+    if not remote:
+        return str(model)
+    return {p.name: p.read_bytes() for p in sorted(model.iterdir()) if p.is_file()}
+
+
+class LocalizeWorker:
+    """Runs on a worker: ``[(query, retrieved, QueryFeatures, PairMatches)]`` in, ``[QueryResult]`` out."""
+
+    def __init__(self, model: ReferenceModel, conf: LocalizationConfig, seed: int, point_weights: dict[int, float]):
+        self.model, self.conf, self.seed, self.point_weights = model, conf, seed, point_weights
+
+    def __call__(self, payload: list[tuple[ImageRecord, list[str], QueryFeatures, PairMatches]]) -> list[QueryResult]:
+        return [
+            localize_query(q, retrieved, self.model, feats, matches, self.conf, self.seed, self.point_weights)
+            for q, retrieved, feats, matches in payload
+        ]
+
+
+def make_localize_worker(
+    source: ModelSource, conf: LocalizationConfig, seed: int, point_weights: dict[int, float]
+) -> LocalizeWorker:
+    """Worker setup: the reference model is opened once per worker (from its shipped files when
+    the worker has no access to the driver's filesystem)."""
+    if isinstance(source, dict):
+        folder = Path(tempfile.mkdtemp(prefix="semloc-model-"))
+        for name, data in source.items():
+            (folder / name).write_bytes(data)
+        source = str(folder)
+    return LocalizeWorker(ReferenceModel(source), conf, seed, point_weights)
+
+
 def read_log(path: str | Path) -> dict[str, QueryResult]:
     """Entries of a localization log; a truncated last line (killed run) is ignored."""
     path = Path(path)
@@ -279,9 +352,11 @@ def localize(
     conf: LocalizationConfig,
     output: str | Path,
     seed: int = 0,
+    executor: Executor | ExecutorConfig | None = None,
 ) -> Path:
     """Localize every query; returns the poses file (``<output>/poses.txt``). Queries already in
-    ``<output>/log.jsonl`` are not redone."""
+    ``<output>/log.jsonl`` are not redone. ``executor`` (default: this process) runs chunks of
+    queries; the driver reads their keypoints and matches, ships them and alone writes the log."""
     output = Path(output)
     poses_path = output / POSES_FILE
     if is_finished(output):
@@ -305,14 +380,35 @@ def localize(
     if log_path.exists() and log_path.stat().st_size and not log_path.read_bytes().endswith(b"\n"):
         with open(log_path, "a") as log:  # a killed run left half a line: end it, read_log skips it
             log.write("\n")
-    with open(log_path, "a") as log:
-        for query in tqdm(todo, desc="localize", unit="query", disable=None):
-            res = localize_query(
-                query, retrieval.get(query.name, []), ref_model, features, matches, conf, seed, point_weights
-            )
-            log.write(json.dumps(asdict(res)) + "\n")
-            log.flush()
-            done[res.name] = res
+    executor_, owned = as_executor(executor, output / "ray")
+    features, matches = Path(features), Path(matches)
+
+    def load_unit(unit: WorkUnit) -> list[tuple[ImageRecord, list[str], QueryFeatures, PairMatches]]:
+        out = []
+        for query in unit.items:
+            retrieved = retrieval.get(query.name, [])
+            feats, pair_matches = read_query_inputs(query.name, retrieved, features, matches, conf.weighted)
+            out.append((query, retrieved, feats, pair_matches))
+        return out
+
+    task = Task(
+        "localize",
+        setup=make_localize_worker,
+        setup_args=(model_source(Path(model), executor_.remote), conf, seed, point_weights),
+        load=load_unit,
+        local_worker=LocalizeWorker(ref_model, conf, seed, point_weights),
+    )
+    units = make_units(todo, chunk_size(executor_.conf, LOCALIZE_CHUNK), name=lambda q: q.name)
+    try:
+        with open(log_path, "a") as log:
+            for _, results in executor_.map_units(task, units, desc="localize", unit="query"):
+                for res in results:
+                    log.write(json.dumps(asdict(res)) + "\n")
+                    log.flush()
+                    done[res.name] = res
+    finally:
+        if owned:
+            executor_.close()
     results = [done[n] for n in sorted(names)]
     write_submission(poses_path, {r.name: r.pose for r in results}, name_style="full")
     fallbacks = [r.name for r in results if r.fallback]

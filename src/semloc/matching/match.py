@@ -8,8 +8,8 @@ from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
-from tqdm import tqdm
 
+from semloc.executor import Executor, ExecutorConfig, Task, WorkUnit, as_executor, chunk_size, make_units
 from semloc.features.base import Features
 from semloc.features.extract import features_info, read_features
 from semloc.io.h5 import H5Store, names_to_pair
@@ -17,6 +17,36 @@ from semloc.io.pairs import read_pairs
 from semloc.matching.base import Matcher, MatcherConfig, build_matcher
 
 logger = logging.getLogger(__name__)
+
+#: pairs per work unit when the executor config does not say
+MATCH_CHUNK = 32
+
+
+def match_arrays(matcher: Matcher, f0: Features, f1: Features) -> dict[str, np.ndarray]:
+    """The stored arrays of one pair: a pure function of the matcher's config and the two feature sets."""
+    m0, s0 = matcher(f0, f1)
+    return {"matches0": m0.astype(np.int32), "matching_scores0": s0.astype(np.float32)}
+
+
+class MatchWorker:
+    """Runs on a worker: ``(features by key, [(key0, key1), ...])`` in, ``[(arrays, seconds)]`` per pair out."""
+
+    def __init__(self, matcher: Matcher):
+        self.matcher = matcher
+
+    def __call__(self, payload: tuple[dict[str, Features], list[tuple[str, str]]]) -> list[tuple[dict, float]]:
+        feats, pairs = payload
+        out = []
+        for k0, k1 in pairs:
+            t0 = time.perf_counter()
+            arrays = match_arrays(self.matcher, feats[k0], feats[k1])
+            out.append((arrays, time.perf_counter() - t0))
+        return out
+
+
+def make_match_worker(conf: MatcherConfig) -> MatchWorker:
+    """Worker setup: the matcher is built (its weights loaded) once per worker, from the config."""
+    return MatchWorker(build_matcher(conf))
 
 
 def match(
@@ -28,13 +58,16 @@ def match(
     overwrite: bool = False,
     matcher: Matcher | None = None,
     feature_filter: Callable[[str, Features], Features] | None = None,
+    executor: Executor | ExecutorConfig | None = None,
 ) -> Path:
     """Match every pair (``name0`` from ``features``, ``name1`` from ``features_ref`` or ``features``).
 
     Pairs already in ``output`` (in either order) are skipped unless ``overwrite``. A pair listed
     twice, or both ways, is matched once. ``feature_filter(name, feats) -> feats`` may subset the
     features (e.g. drop dynamic keypoints); the stored ``matches0`` then index the *subset*, so a
-    filter must be deterministic and re-applied by every consumer. Returns ``output``.
+    filter must be deterministic and re-applied by every consumer. ``executor`` (default: this
+    process) runs chunks of pairs; the driver reads their features, ships them and alone writes
+    ``output``. Returns ``output``.
     """
     features = Path(features)
     features_ref = Path(features_ref) if features_ref else features
@@ -72,14 +105,32 @@ def match(
             todo.append((n0, n1))
         if len(todo) < len(seen):
             logger.info("%s: %d of %d pairs already done", output.name, len(seen) - len(todo), len(seen))
-        for n0, n1 in tqdm(todo, desc=f"match {conf.model}", unit="pair", disable=None):
-            f0, f1 = load(features, n0), load(features_ref, n1)
-            t0 = time.perf_counter()
-            m0, s0 = matcher(f0, f1)
-            timings.append(time.perf_counter() - t0)
-            store.put(
-                names_to_pair(n0, n1), {"matches0": m0.astype(np.int32), "matching_scores0": s0.astype(np.float32)}
-            )
+
+        def load_unit(unit: WorkUnit) -> tuple[dict[str, Features], list[tuple[str, str]]]:
+            feats: dict[str, Features] = {}
+            keys = []
+            for n0, n1 in unit.items:
+                k0, k1 = f"0/{n0}", f"1/{n1}"
+                if k0 not in feats:
+                    feats[k0] = load(features, n0)
+                if k1 not in feats:
+                    feats[k1] = load(features_ref, n1)
+                keys.append((k0, k1))
+            return feats, keys
+
+        executor_, owned = as_executor(executor, output.parent / "ray")
+        task = Task(
+            "match", setup=make_match_worker, setup_args=(conf,), load=load_unit, local_worker=MatchWorker(matcher)
+        )
+        units = make_units(todo, chunk_size(executor_.conf, MATCH_CHUNK), name=lambda p: f"{p[0]} {p[1]}")
+        try:
+            for unit, results in executor_.map_units(task, units, desc=f"match {conf.model}", unit="pair"):
+                for (n0, n1), (arrays, seconds) in zip(unit.items, results):
+                    timings.append(seconds)
+                    store.put(names_to_pair(n0, n1), arrays)
+        finally:
+            if owned:
+                executor_.close()
     if timings:
         logger.info("matched %d pairs, %.3f s/pair", len(timings), float(np.mean(timings)))
     return output

@@ -6,6 +6,7 @@ from dataclasses import dataclass
 
 from semloc.config import field
 from semloc.evaluation.evaluate import EvaluationConfig
+from semloc.executor import ExecutorConfig
 from semloc.features.base import ExtractorConfig
 from semloc.localization.config import LocalizationConfig
 from semloc.mapping.config import MappingConfig
@@ -46,6 +47,9 @@ class PipelineConfig:
     evaluation: EvaluationConfig = field(EvaluationConfig(), help="recall thresholds")
     seed: int = field(0, help="seed of the localization RANSAC (mapping.seed and retrieval.seed seed those stages)")
     submission_names: str = field("full", help="names in submission.txt: full | basename (Aachen) | camera")
+    executor: ExecutorConfig = field(
+        ExecutorConfig(), help="where work units run (local | ray, docs/scale.md); not in any cache key"
+    )
 
     def __post_init__(self) -> None:
         if self.submission_names not in ("full", "basename", "camera"):

@@ -13,6 +13,7 @@ from pathlib import Path
 
 from semloc.config import config_hash, from_dict, save_yaml, to_dict
 from semloc.datasets.base import LocalizationDataset
+from semloc.executor import Executor, build_executor
 from semloc.io.atomic import atomic_path, atomic_write_text
 from semloc.localization.config import LocalizationConfig
 from semloc.pipeline.config import PipelineConfig
@@ -60,7 +61,9 @@ def _side_names(dataset: LocalizationDataset, side: str) -> list[str]:
     return {"query": queries, "reference": refs, "both": refs + queries, "none": []}[side]
 
 
-def _features(dataset: LocalizationDataset, conf: PipelineConfig, masks: Path | None, out: Path) -> dict[str, Path]:
+def _features(
+    dataset: LocalizationDataset, conf: PipelineConfig, masks: Path | None, out: Path, executor: Executor | None = None
+) -> dict[str, Path]:
     from semloc.features.extract import extract
 
     transform = None
@@ -70,7 +73,14 @@ def _features(dataset: LocalizationDataset, conf: PipelineConfig, masks: Path | 
         transform = MaskImages(masks, conf.semantics.mask_groups, _side_names(dataset, conf.semantics.mask_side))
     names = sorted({r.name for r in dataset.references + dataset.queries})
     try:
-        path = extract(dataset.image_dir, conf.features, out / "features.h5", names=names, image_transform=transform)
+        path = extract(
+            dataset.image_dir,
+            conf.features,
+            out / "features.h5",
+            names=names,
+            image_transform=transform,
+            executor=executor,
+        )
     finally:
         if transform is not None:
             transform.close()
@@ -93,10 +103,13 @@ def _reference_pairs(dataset: LocalizationDataset, conf: PipelineConfig, out: Pa
     return {"pairs": make_pairs(dataset.references, conf.reference_pairs, out / "pairs-ref.txt")}
 
 
-def _match(pairs: Path, features: Path, features_ref: Path, conf: PipelineConfig, out: Path) -> dict[str, Path]:
+def _match(
+    pairs: Path, features: Path, features_ref: Path, conf: PipelineConfig, out: Path, executor: Executor | None = None
+) -> dict[str, Path]:
     from semloc.matching.match import match
 
-    return {"matches": match(pairs, features, conf.matching, out / "matches.h5", features_ref=features_ref)}
+    matches = match(pairs, features, conf.matching, out / "matches.h5", features_ref=features_ref, executor=executor)
+    return {"matches": matches}
 
 
 def _mapping(
@@ -104,6 +117,8 @@ def _mapping(
 ) -> dict[str, Path]:
     from semloc.mapping import build_model
 
+    if conf.executor.kind != "local":
+        logger.info("mapping runs on this node: COLMAP triangulation / SfM is not distributed")
     model = build_model(
         dataset.references, dataset.image_dir, features, matches, pairs, conf.mapping, out, seed=conf.mapping.seed
     )
@@ -136,11 +151,12 @@ def _localization(
     matches: Path,
     pairs: Path,
     out: Path,
+    executor: Executor | None = None,
 ) -> dict[str, Path]:
     from semloc.localization import localize
 
     loc_conf = from_dict(LocalizationConfig, effective_localization(conf))
-    poses = localize(dataset.queries, model, features, matches, pairs, loc_conf, out, seed=conf.seed)
+    poses = localize(dataset.queries, model, features, matches, pairs, loc_conf, out, seed=conf.seed, executor=executor)
     return {"poses": poses, "log": out / "log.jsonl", "summary": out / "summary.json"}
 
 
@@ -188,22 +204,14 @@ def _write_submissions(dataset: LocalizationDataset, conf: PipelineConfig, poses
     return written
 
 
-def run_pipeline(dataset: LocalizationDataset, conf: PipelineConfig, output_dir: str | Path) -> PipelineResult:
-    """Run (or resume) the whole pipeline; finished stages are reused. Writes into ``output_dir``:
-    the stage folders, ``runs/<config hash>/`` (resolved ``config.yaml``, ``poses.txt``,
-    ``result.json``, evaluation files) and copies of the latest run's ``config.yaml``,
-    ``poses.txt`` and ``result.json`` at the top."""
-    _check_dataset(dataset)
-    t0 = time.perf_counter()
-    output_dir = Path(output_dir)
-    stages = plan_stages(conf, dataset, output_dir)
-    run_dir = output_dir / "runs" / config_hash({"config": to_dict(conf), "dataset": stages["features"].key["dataset"]})
-    save_yaml(conf, run_dir / "config.yaml")
-
+def _run_stages(
+    dataset: LocalizationDataset, conf: PipelineConfig, stages: dict[str, Stage], executor: Executor
+) -> dict[str, Path]:
+    """Run (or reuse) every planned stage; returns the localization stage's outputs."""
     masks = None
     if "segmentation" in stages:
         masks = run_stage(stages["segmentation"], lambda d: _segmentation(dataset, conf, d))["masks"]
-    features = run_stage(stages["features"], lambda d: _features(dataset, conf, masks, d))["features"]
+    features = run_stage(stages["features"], lambda d: _features(dataset, conf, masks, d, executor))["features"]
     ref_feats = query_feats = loc_feats = features
     if "filter" in stages:
         filtered = loc_feats = run_stage(stages["filter"], lambda d: _filter(dataset, conf, features, masks, d))[
@@ -213,19 +221,40 @@ def run_pipeline(dataset: LocalizationDataset, conf: PipelineConfig, output_dir:
         ref_feats = filtered if ref_filtered else features
         query_feats = filtered if query_filtered else features
     ref_pairs = run_stage(stages["reference_pairs"], lambda d: _reference_pairs(dataset, conf, d))["pairs"]
-    ref_matches = run_stage(stages["reference_matches"], lambda d: _match(ref_pairs, ref_feats, ref_feats, conf, d))[
-        "matches"
-    ]
+    ref_matches = run_stage(
+        stages["reference_matches"], lambda d: _match(ref_pairs, ref_feats, ref_feats, conf, d, executor)
+    )["matches"]
     model = run_stage(stages["mapping"], lambda d: _mapping(dataset, conf, ref_feats, ref_matches, ref_pairs, d))[
         "model"
     ]
     query_pairs = run_stage(stages["query_pairs"], lambda d: _query_pairs(dataset, conf, features, d))["pairs"]
-    query_matches = run_stage(stages["query_matches"], lambda d: _match(query_pairs, query_feats, ref_feats, conf, d))[
-        "matches"
-    ]
-    loc = run_stage(
-        stages["localization"], lambda d: _localization(dataset, conf, model, loc_feats, query_matches, query_pairs, d)
+    query_matches = run_stage(
+        stages["query_matches"], lambda d: _match(query_pairs, query_feats, ref_feats, conf, d, executor)
+    )["matches"]
+    return run_stage(
+        stages["localization"],
+        lambda d: _localization(dataset, conf, model, loc_feats, query_matches, query_pairs, d, executor),
     )
+
+
+def run_pipeline(dataset: LocalizationDataset, conf: PipelineConfig, output_dir: str | Path) -> PipelineResult:
+    """Run (or resume) the whole pipeline; finished stages are reused. Writes into ``output_dir``:
+    the stage folders, ``runs/<config hash>/`` (resolved ``config.yaml``, ``poses.txt``,
+    ``result.json``, evaluation files) and copies of the latest run's ``config.yaml``,
+    ``poses.txt`` and ``result.json`` at the top."""
+    _check_dataset(dataset)
+    t0 = time.perf_counter()
+    output_dir = Path(output_dir)
+    stages = plan_stages(conf, dataset, output_dir)
+    # the executor never changes results: not part of the run's hash (nor of any stage key)
+    run_key = {k: v for k, v in to_dict(conf).items() if k != "executor"}
+    run_dir = output_dir / "runs" / config_hash({"config": run_key, "dataset": stages["features"].key["dataset"]})
+    save_yaml(conf, run_dir / "config.yaml")
+    executor = build_executor(conf.executor, output_dir / "ray")
+    try:
+        loc = _run_stages(dataset, conf, stages, executor)
+    finally:
+        executor.close()
 
     poses = _copy(loc["poses"], run_dir / "poses.txt")
     submissions = _write_submissions(dataset, conf, loc["poses"], run_dir)

@@ -1,0 +1,215 @@
+"""Executors: who runs the independent work units of a stage (this process, or a Ray cluster).
+
+A stage cuts its work into :class:`WorkUnit` s (chunks of images, pairs or queries) and hands them,
+with a :class:`Task`, to an :class:`Executor`::
+
+    task = Task("match", setup=make_match_worker, setup_args=(matcher_conf,), load=read_pair_features)
+    for unit, result in executor.map_units(task, units, desc="match nn", unit="pair"):
+        store.put(...)                                    # the driver alone writes the stores
+
+* ``Task.setup(*setup_args)`` builds the per-worker function (it loads the model): it runs once per
+  worker, from the *config*, never from a pickled model. ``setup`` must be a module-level function.
+* ``Task.load(unit)`` runs on the driver just before the unit is submitted: it reads the unit's inputs
+  (image bytes, feature arrays) so that workers need no shared filesystem.
+* Results come back in unit order (a unit that finished early waits in a bounded buffer), so the
+  driver writes the stores in the same order whatever the number of workers; determinism of the
+  results themselves comes from the stages' per-image / per-pair / per-query seeds.
+* One tqdm bar per call, fed by completed units (its total counts items, e.g. images).
+
+:class:`LocalExecutor` runs everything in this process through the same ``setup``/``load`` path.
+The Ray executor lives in :mod:`semloc.executors_ray` (``pip install 'semloc[ray]'``). The executor
+never changes results, so its config is not part of any stage's cache key.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable, Iterable, Iterator, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Protocol
+
+from tqdm import tqdm
+
+from semloc.config import ConfigError, field
+from semloc.errors import SemlocError
+
+logger = logging.getLogger(__name__)
+
+EXECUTOR_KINDS = ("local", "ray")
+
+#: a worker function: the payload of one unit in, its result out
+WorkerFn = Callable[[Any], Any]
+
+
+class ExecutorError(SemlocError, RuntimeError):
+    """The executor cannot start, or a work unit failed after every retry (the message names the unit)."""
+
+
+@dataclass
+class ExecutorConfig:
+    """Where a stage's work units run. Not part of any cache key: it never changes results."""
+
+    kind: str = field("local", help="local (this process) | ray (a Ray cluster, see docs/scale.md)")
+    address: str | None = field(
+        None,
+        help="ray: 'local' starts a Ray instance for the run and stops it at the end; 'auto' or "
+        "'ray://HOST:PORT' connects to a running cluster; unset: use the Ray this process already "
+        "initialised (nothing else starts a cluster)",
+    )
+    num_workers: int = field(0, help="ray: worker actors per stage; 0 = cluster CPUs / num_cpus")
+    num_cpus: float = field(1.0, help="ray: CPUs reserved per worker actor (also its torch/OpenCV threads)")
+    max_retries: int = field(2, help="ray: retries of a work unit whose task failed or whose worker died")
+    chunk_size: int = field(0, help="items (images / pairs / queries) per work unit; 0 = the stage's default")
+    temp_dir: str = field(
+        "", help="ray address=local: Ray's session folder (default: <output>/ray; keep the path short)"
+    )
+    object_store_memory: int = field(0, help="ray address=local: object store size in bytes; 0 = Ray's default")
+
+    def __post_init__(self) -> None:
+        if self.kind not in EXECUTOR_KINDS:
+            raise ConfigError(f"executor.kind: must be one of {'|'.join(EXECUTOR_KINDS)}, got {self.kind!r}")
+        if self.address == "":
+            self.address = None
+        if self.address is not None and not (
+            self.address in ("local", "auto") or self.address.startswith("ray://") or ":" in self.address
+        ):
+            raise ConfigError(
+                f"executor.address: 'local', 'auto', 'ray://HOST:PORT' or HOST:PORT, got {self.address!r}"
+            )
+        if self.num_workers < 0:
+            raise ConfigError(f"executor.num_workers: must be >= 0, got {self.num_workers}")
+        if self.num_cpus <= 0:
+            raise ConfigError(f"executor.num_cpus: must be > 0, got {self.num_cpus}")
+        if self.max_retries < 0:
+            raise ConfigError(f"executor.max_retries: must be >= 0, got {self.max_retries}")
+        if self.chunk_size < 0:
+            raise ConfigError(f"executor.chunk_size: must be >= 0, got {self.chunk_size}")
+        if self.object_store_memory < 0:
+            raise ConfigError(f"executor.object_store_memory: must be >= 0, got {self.object_store_memory}")
+
+
+@dataclass(frozen=True)
+class WorkUnit:
+    """One independent piece of a stage: ``names`` identify it in progress and errors (image names,
+    ``"name0 name1"`` pairs, query names); ``items`` is what the task's ``load`` reads."""
+
+    index: int
+    names: tuple[str, ...]
+    items: tuple[Any, ...]
+
+    def describe(self, limit: int = 4) -> str:
+        shown = ", ".join(self.names[:limit])
+        more = f", … {len(self.names) - limit} more" if len(self.names) > limit else ""
+        return f"work unit {self.index} ({shown}{more})"
+
+
+@dataclass(frozen=True)
+class Task:
+    """What a stage hands to an executor (see the module docstring)."""
+
+    name: str
+    setup: Callable[..., WorkerFn]
+    setup_args: tuple[Any, ...] = ()
+    load: Callable[[WorkUnit], Any] = lambda unit: unit.items
+    #: a worker the driver already built (e.g. an extractor passed by the caller); local executor only
+    local_worker: WorkerFn | None = None
+
+
+def make_units(items: Sequence[Any], size: int, name: Callable[[Any], str] = str) -> list[WorkUnit]:
+    """``items`` cut into consecutive chunks of ``size`` (the last one shorter)."""
+    size = max(1, int(size))
+    return [
+        WorkUnit(i // size, tuple(name(x) for x in items[i : i + size]), tuple(items[i : i + size]))
+        for i in range(0, len(items), size)
+    ]
+
+
+def chunk_size(conf: ExecutorConfig | None, default: int) -> int:
+    """Items per work unit: ``conf.chunk_size`` if set, else the stage's ``default``."""
+    return conf.chunk_size if conf is not None and conf.chunk_size > 0 else default
+
+
+class Executor(Protocol):
+    """Runs a task's work units; yields ``(unit, result)`` in unit order."""
+
+    kind: str
+    conf: ExecutorConfig
+    #: whether workers run outside this process (no shared memory, maybe no shared filesystem)
+    remote: bool
+
+    def map_units(
+        self, task: Task, units: Sequence[WorkUnit], *, desc: str, unit: str = "item"
+    ) -> Iterator[tuple[WorkUnit, Any]]: ...
+
+    def close(self) -> None: ...
+
+
+def progress(units: Sequence[WorkUnit], desc: str, unit: str) -> tqdm:
+    """The one bar of a stage: total = items of all units, advanced as units complete."""
+    return tqdm(total=sum(len(u.names) for u in units), desc=desc, unit=unit, disable=None)
+
+
+class LocalExecutor:
+    """Everything in this process, one unit after the other (the default)."""
+
+    kind = "local"
+    remote = False
+
+    def __init__(self, conf: ExecutorConfig | None = None):
+        self.conf = conf or ExecutorConfig()
+
+    def map_units(
+        self, task: Task, units: Sequence[WorkUnit], *, desc: str, unit: str = "item"
+    ) -> Iterator[tuple[WorkUnit, Any]]:
+        units = list(units)
+        if not units:
+            return
+        worker = task.local_worker or task.setup(*task.setup_args)
+        with progress(units, desc, unit) as bar:
+            for u in units:
+                result = worker(task.load(u))
+                bar.update(len(u.names))
+                yield u, result
+
+    def close(self) -> None:
+        pass
+
+    def __enter__(self) -> LocalExecutor:
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()
+
+
+def build_executor(conf: ExecutorConfig | None, temp_dir: str | Path | None = None) -> Executor:
+    """The executor ``conf`` asks for. ``temp_dir`` is the default Ray session folder (the run's
+    output folder, e.g. ``<output>/ray``) used when ``conf.temp_dir`` is empty."""
+    conf = conf or ExecutorConfig()
+    if conf.kind == "local":
+        return LocalExecutor(conf)
+    try:
+        from semloc import executors_ray  # optional dependency: imported only when asked for
+    except ImportError as err:
+        raise ExecutorError(
+            f"executor.kind=ray needs Ray: pip install 'semloc[ray]' ({type(err).__name__}: {err})"
+        ) from None
+    return executors_ray.RayExecutor(conf, temp_dir=temp_dir)
+
+
+def as_executor(
+    executor: Executor | ExecutorConfig | None, temp_dir: str | Path | None = None
+) -> tuple[Executor, bool]:
+    """``(executor, owned)``: an executor given as itself, as a config or as None (local); ``owned``
+    says the caller built it here and must close it."""
+    if executor is None:
+        return LocalExecutor(), True
+    if isinstance(executor, ExecutorConfig):
+        return build_executor(executor, temp_dir), True
+    return executor, False
+
+
+def iter_results(pairs: Iterable[tuple[WorkUnit, Any]]) -> Iterator[tuple[str, Any]]:
+    """Flatten ``(unit, [result per item])`` into ``(name, result)`` in item order."""
+    for u, results in pairs:
+        yield from zip(u.names, results)

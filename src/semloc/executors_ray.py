@@ -1,0 +1,268 @@
+"""The Ray executor: a stage's work units on a pool of Ray actors (``pip install 'semloc[ray]'``).
+
+* One pool of ``num_workers`` actors per :meth:`RayExecutor.map_units` call (one stage); each actor
+  calls ``task.setup(*setup_args)`` once, so models are loaded once per worker, from the config.
+  The setup arguments are put in the object store once and shared by all actors.
+* The driver reads each unit's inputs (``task.load``) and passes them as task arguments: they travel
+  through Ray's object store, workers need no shared filesystem. Results come back to the driver,
+  which alone writes the stores.
+* At most two units are in flight per actor (one running, one transferring) and at most
+  ``4 × num_workers`` units are ahead of the next one to yield, so memory stays bounded.
+* A unit whose task raised, or whose actor died (killed, out of memory, node lost), is resubmitted,
+  up to ``max_retries`` times; a dead actor is replaced by a new one. Then :class:`ExecutorError`
+  names the unit's images / pairs / queries and the last error, in one line. Units yielded before
+  are untouched (the caller has written them).
+* ``address: local`` starts a Ray instance (``num_workers × num_cpus`` CPUs, the configured object
+  store, session files under ``temp_dir``) and :meth:`close` stops it; ``auto`` / ``ray://…`` connect
+  to a running cluster and :meth:`close` only disconnects; without an address, a Ray this process
+  initialised itself is used. Nothing else starts a cluster.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import sys
+import time
+from collections import deque
+from collections.abc import Iterator, Sequence
+from pathlib import Path
+from typing import Any
+
+import ray
+from ray.exceptions import GetTimeoutError, RayActorError, RayError, RayTaskError
+
+from semloc.executor import ExecutorConfig, ExecutorError, Task, WorkerFn, WorkUnit, progress
+
+logger = logging.getLogger(__name__)
+
+#: units in flight per actor (one running, one on its way)
+IN_FLIGHT_PER_WORKER = 2
+#: how many units may finish ahead of the next one to yield, per worker
+AHEAD_PER_WORKER = 4
+
+
+class _UnitWorker:
+    """The actor: builds the worker function once, then runs units."""
+
+    def __init__(self, setup: Any, setup_args: tuple, threads: int):
+        os.environ.setdefault("OMP_NUM_THREADS", str(threads))
+        self.fn: WorkerFn = setup(*setup_args)
+        if "torch" in sys.modules:  # a learned model: as many torch threads as reserved CPUs
+            sys.modules["torch"].set_num_threads(threads)
+        if "cv2" in sys.modules:
+            sys.modules["cv2"].setNumThreads(threads)
+
+    def pid(self) -> int:
+        return os.getpid()
+
+    def run(self, payload: Any) -> Any:
+        return self.fn(payload)
+
+
+def _one_line(err: BaseException) -> str:
+    """The root cause of a Ray error as ``Type: first line``."""
+    cause: BaseException = err
+    if isinstance(err, RayTaskError):
+        inner = getattr(err, "cause", None)
+        if isinstance(inner, BaseException):
+            cause = inner
+    if isinstance(cause, RayActorError):
+        return "the worker process died (killed, out of memory or its node was lost)"
+    text = str(cause).strip().splitlines()
+    return f"{type(cause).__name__}: {text[0] if text else ''}".rstrip(": ")
+
+
+class RayExecutor:
+    """Work units on Ray actors; see the module docstring."""
+
+    kind = "ray"
+    remote = True
+
+    def __init__(self, conf: ExecutorConfig, temp_dir: str | Path | None = None):
+        self.conf = conf
+        self._owns_ray = False
+        #: PIDs of the actors of the running map_units call (refs until resolved), for logs and tests
+        self._pid_refs: list[Any] = []
+        #: actors replaced because they died, over the executor's life
+        self.restarts = 0
+        #: unit attempts that failed (task error or worker death), over the executor's life
+        self.failed_attempts = 0
+        self.num_workers = 0
+        self._actor_cls = ray.remote(_UnitWorker)
+        self._started = False
+        self._temp_dir = temp_dir
+
+    def _start(self) -> None:
+        """Start or connect to Ray on first use (a run whose stages are all cached starts nothing)."""
+        if self._started:
+            return
+        if self.conf.address == "local":
+            tmp = Path(self.conf.temp_dir or self._temp_dir or "")
+            if not str(tmp) or str(tmp) == ".":
+                raise ExecutorError("executor.address=local: set executor.temp_dir (Ray's session folder)")
+            tmp = tmp.resolve()
+            tmp.mkdir(parents=True, exist_ok=True)
+            cpus = max(1, round(self.conf.num_workers * self.conf.num_cpus)) if self.conf.num_workers else None
+            kwargs: dict[str, Any] = {
+                "num_cpus": cpus,
+                "_temp_dir": str(tmp),
+                "include_dashboard": False,
+                "log_to_driver": False,
+            }
+            if self.conf.object_store_memory:
+                kwargs["object_store_memory"] = self.conf.object_store_memory
+            if ray.is_initialized():
+                raise ExecutorError("executor.address=local: Ray is already initialised in this process")
+            t0 = time.perf_counter()
+            ray.init(**kwargs)
+            self._owns_ray = True
+            logger.info(
+                "started a local Ray (%s CPUs, session files in %s) in %.1f s", cpus, tmp, time.perf_counter() - t0
+            )
+        elif self.conf.address:
+            if ray.is_initialized():
+                raise ExecutorError(f"executor.address={self.conf.address}: Ray is already initialised in this process")
+            ray.init(address=self.conf.address, log_to_driver=False)
+            self._owns_ray = True
+            logger.info("connected to the Ray cluster at %s", self.conf.address)
+        elif not ray.is_initialized():
+            raise ExecutorError(
+                "executor.kind=ray: no Ray in this process; set executor.address=local (start one for the run) "
+                "or auto / ray://HOST:PORT (connect to a running cluster)"
+            )
+        resources = ray.cluster_resources()
+        cluster_cpus = float(resources.get("CPU", 1.0))
+        self.num_workers = self.conf.num_workers or max(1, int(cluster_cpus // self.conf.num_cpus))
+        if self.num_workers * self.conf.num_cpus > cluster_cpus:
+            logger.warning(
+                "executor: %d workers × %g CPUs exceed the cluster's %g CPUs; some workers will wait",
+                self.num_workers,
+                self.conf.num_cpus,
+                cluster_cpus,
+            )
+        self._started = True
+
+    # -- pool ----------------------------------------------------------------------------------
+    def _new_actor(self, task: Task, args_ref: Any) -> Any:
+        threads = max(1, int(self.conf.num_cpus))
+        actor = self._actor_cls.options(num_cpus=self.conf.num_cpus, max_restarts=0, max_task_retries=0).remote(
+            task.setup, args_ref, threads
+        )
+        self._pid_refs.append(actor.pid.remote())
+        return actor
+
+    def worker_pids(self, timeout: float = 60.0) -> list[int]:
+        """Process ids of the current stage's actors (those started so far, including dead ones)."""
+        refs = list(self._pid_refs)
+        pids = []
+        for ref in refs:
+            try:
+                pids.append(int(ray.get(ref, timeout=timeout)))
+            except (RayError, GetTimeoutError):
+                continue
+        return pids
+
+    # -- the loop --------------------------------------------------------------------------------
+    def map_units(
+        self, task: Task, units: Sequence[WorkUnit], *, desc: str, unit: str = "item"
+    ) -> Iterator[tuple[WorkUnit, Any]]:
+        units = list(units)
+        if not units:
+            return
+        self._start()
+        args_ref = ray.put(tuple(task.setup_args))
+        self._pid_refs = []
+        pool = [self._new_actor(task, args_ref) for _ in range(min(self.num_workers, len(units)))]
+        load = [0] * len(pool)
+        attempts = [0] * len(units)
+        pending: deque[int] = deque(range(len(units)))
+        inflight: dict[Any, tuple[int, int, Any]] = {}  # ref -> (unit index, pool slot, actor)
+        finished: dict[int, Any] = {}
+        next_out = 0
+        ahead = AHEAD_PER_WORKER * len(pool)
+        t0 = time.perf_counter()
+        logger.info("%s: %d work units on %d Ray workers", task.name, len(units), len(pool))
+        try:
+            with progress(units, desc, unit) as bar:
+                while next_out < len(units):
+                    self._submit(task, units, pool, load, pending, inflight, next_out + ahead)
+                    if not inflight:  # cannot happen while units are outstanding; guard a tight loop
+                        raise ExecutorError(f"{task.name}: no work in flight but {len(units) - next_out} units left")
+                    ready, _ = ray.wait(list(inflight), num_returns=1)
+                    for ref in ready:
+                        idx, slot, actor = inflight.pop(ref)
+                        if pool[slot] is actor:
+                            load[slot] -= 1
+                        try:
+                            finished[idx] = ray.get(ref)
+                            bar.update(len(units[idx].names))
+                        except RayError as err:
+                            self._failed(task, units[idx], err, attempts, idx)
+                            if isinstance(err, RayActorError) or _actor_died(err):
+                                if pool[slot] is actor:  # replace it once, whatever else was in flight on it
+                                    ray.kill(actor, no_restart=True)
+                                    pool[slot] = self._new_actor(task, args_ref)
+                                    load[slot] = 0
+                                    self.restarts += 1
+                            pending.appendleft(idx)
+                    while next_out in finished:
+                        yield units[next_out], finished.pop(next_out)
+                        next_out += 1
+        finally:
+            for actor in pool:
+                ray.kill(actor, no_restart=True)
+        logger.info("%s: %d units in %.1f s on Ray", task.name, len(units), time.perf_counter() - t0)
+
+    def _submit(
+        self,
+        task: Task,
+        units: list[WorkUnit],
+        pool: list[Any],
+        load: list[int],
+        pending: deque[int],
+        inflight: dict[Any, tuple[int, int, Any]],
+        limit: int,
+    ) -> None:
+        while pending and pending[0] < limit:
+            slot = min(range(len(pool)), key=lambda s: load[s])
+            if load[slot] >= IN_FLIGHT_PER_WORKER:
+                return
+            idx = pending.popleft()
+            ref = pool[slot].run.remote(task.load(units[idx]))
+            inflight[ref] = (idx, slot, pool[slot])
+            load[slot] += 1
+
+    def _failed(self, task: Task, u: WorkUnit, err: RayError, attempts: list[int], idx: int) -> None:
+        attempts[idx] += 1
+        self.failed_attempts += 1
+        logger.debug("%s: %s failed:\n%s", task.name, u.describe(), err)
+        if attempts[idx] > self.conf.max_retries:
+            raise ExecutorError(
+                f"{task.name}: {u.describe()} failed {attempts[idx]} times "
+                f"(executor.max_retries={self.conf.max_retries}); last error: {_one_line(err)}"
+            ) from None
+        logger.warning(
+            "%s: %s failed (attempt %d of %d): %s; retrying",
+            task.name,
+            u.describe(),
+            attempts[idx],
+            self.conf.max_retries + 1,
+            _one_line(err),
+        )
+
+    # -- lifecycle -------------------------------------------------------------------------------
+    def close(self) -> None:
+        if self._owns_ray and ray.is_initialized():
+            ray.shutdown()
+            self._owns_ray = False
+
+    def __enter__(self) -> RayExecutor:
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()
+
+
+def _actor_died(err: RayError) -> bool:
+    return isinstance(err, RayTaskError) and isinstance(getattr(err, "cause", None), RayActorError)
