@@ -1,8 +1,9 @@
 """The Ray executor: a stage's work units on a pool of Ray actors (``pip install 'semloc[ray]'``).
 
-* One pool of ``num_workers`` actors per :meth:`RayExecutor.map_units` call (one stage); each actor
-  calls ``task.setup(*setup_args)`` once, so models are loaded once per worker, from the config.
-  The setup arguments are put in the object store once and shared by all actors.
+* One pool of ``num_workers`` actors (worker processes) for the executor's life (a pipeline run);
+  for each task (stage) every actor calls ``task.setup(*setup_args)`` once, on its first unit, so
+  models are loaded once per worker and stage, from the config. The setup arguments are put in the
+  object store once and shared by all actors.
 * The driver reads each unit's inputs (``task.load``) and passes them as task arguments: they travel
   through Ray's object store, workers need no shared filesystem. Results come back to the driver,
   which alone writes the stores.
@@ -43,20 +44,26 @@ AHEAD_PER_WORKER = 4
 
 
 class _UnitWorker:
-    """The actor: builds the worker function once, then runs units."""
+    """The actor: a worker process kept for the executor's life. The first unit of a task builds
+    the task's worker function (loads its model) from the setup arguments; later units reuse it."""
 
-    def __init__(self, setup: Any, setup_args: tuple, threads: int):
-        os.environ.setdefault("OMP_NUM_THREADS", str(threads))
-        self.fn: WorkerFn = setup(*setup_args)
-        if "torch" in sys.modules:  # a learned model: as many torch threads as reserved CPUs
-            sys.modules["torch"].set_num_threads(threads)
-        if "cv2" in sys.modules:
-            sys.modules["cv2"].setNumThreads(threads)
+    def __init__(self, threads: int):
+        self.threads = threads
+        self.task_key = ""
+        self.fn: WorkerFn | None = None
 
     def pid(self) -> int:
         return os.getpid()
 
-    def run(self, payload: Any) -> Any:
+    def run(self, task_key: str, setup: Any, args_box: list, payload: Any) -> Any:
+        if task_key != self.task_key or self.fn is None:
+            self.fn = None  # free the previous stage's model first
+            self.fn = setup(*ray.get(args_box[0]))
+            self.task_key = task_key
+            if "torch" in sys.modules:  # a learned model: as many torch threads as reserved CPUs
+                sys.modules["torch"].set_num_threads(self.threads)
+            if "cv2" in sys.modules:
+                sys.modules["cv2"].setNumThreads(self.threads)
         return self.fn(payload)
 
 
@@ -89,6 +96,8 @@ class RayExecutor:
         #: unit attempts that failed (task error or worker death), over the executor's life
         self.failed_attempts = 0
         self.num_workers = 0
+        self._pool: list[Any] = []
+        self._task_count = 0
         self._actor_cls = ray.remote(_UnitWorker)
         self._started = False
         self._temp_dir = temp_dir
@@ -144,19 +153,22 @@ class RayExecutor:
         self._started = True
 
     # -- pool ----------------------------------------------------------------------------------
-    def _new_actor(self, task: Task, args_ref: Any) -> Any:
+    def _new_actor(self) -> Any:
         threads = max(1, int(self.conf.num_cpus))
-        actor = self._actor_cls.options(num_cpus=self.conf.num_cpus, max_restarts=0, max_task_retries=0).remote(
-            task.setup, args_ref, threads
-        )
+        # Ray sets OMP_NUM_THREADS of an actor's process to its num_cpus; torch / OpenCV threads are
+        # set again when a task's worker function is built
+        actor = self._actor_cls.options(num_cpus=self.conf.num_cpus, max_restarts=0, max_task_retries=0).remote(threads)
         self._pid_refs.append(actor.pid.remote())
         return actor
 
+    def _ensure_pool(self) -> None:
+        while len(self._pool) < self.num_workers:
+            self._pool.append(self._new_actor())
+
     def worker_pids(self, timeout: float = 60.0) -> list[int]:
-        """Process ids of the current stage's actors (those started so far, including dead ones)."""
-        refs = list(self._pid_refs)
+        """Process ids of the worker actors started so far (dead ones included)."""
         pids = []
-        for ref in refs:
+        for ref in list(self._pid_refs):
             try:
                 pids.append(int(ray.get(ref, timeout=timeout)))
             except (RayError, GetTimeoutError):
@@ -171,9 +183,11 @@ class RayExecutor:
         if not units:
             return
         self._start()
-        args_ref = ray.put(tuple(task.setup_args))
-        self._pid_refs = []
-        pool = [self._new_actor(task, args_ref) for _ in range(min(self.num_workers, len(units)))]
+        self._ensure_pool()
+        self._task_count += 1
+        task_key = f"{task.name}-{self._task_count}"
+        args_box = [ray.put(tuple(task.setup_args))]  # boxed: resolved by the worker only when it builds
+        pool = self._pool
         load = [0] * len(pool)
         attempts = [0] * len(units)
         pending: deque[int] = deque(range(len(units)))
@@ -186,7 +200,14 @@ class RayExecutor:
         try:
             with progress(units, desc, unit) as bar:
                 while next_out < len(units):
-                    self._submit(task, units, pool, load, pending, inflight, next_out + ahead)
+                    while pending and pending[0] < next_out + ahead:
+                        slot = min(range(len(pool)), key=lambda s: load[s])
+                        if load[slot] >= IN_FLIGHT_PER_WORKER:
+                            break
+                        idx = pending.popleft()
+                        ref = pool[slot].run.remote(task_key, task.setup, args_box, task.load(units[idx]))
+                        inflight[ref] = (idx, slot, pool[slot])
+                        load[slot] += 1
                     if not inflight:  # cannot happen while units are outstanding; guard a tight loop
                         raise ExecutorError(f"{task.name}: no work in flight but {len(units) - next_out} units left")
                     ready, _ = ray.wait(list(inflight), num_returns=1)
@@ -199,39 +220,23 @@ class RayExecutor:
                             bar.update(len(units[idx].names))
                         except RayError as err:
                             self._failed(task, units[idx], err, attempts, idx)
-                            if isinstance(err, RayActorError) or _actor_died(err):
-                                if pool[slot] is actor:  # replace it once, whatever else was in flight on it
-                                    ray.kill(actor, no_restart=True)
-                                    pool[slot] = self._new_actor(task, args_ref)
-                                    load[slot] = 0
-                                    self.restarts += 1
+                            if (isinstance(err, RayActorError) or _actor_died(err)) and pool[slot] is actor:
+                                # replace it once, whatever else was in flight on it
+                                ray.kill(actor, no_restart=True)
+                                pool[slot] = self._new_actor()
+                                load[slot] = 0
+                                self.restarts += 1
                             pending.appendleft(idx)
                     while next_out in finished:
                         yield units[next_out], finished.pop(next_out)
                         next_out += 1
-        finally:
+        except BaseException:
+            # a failed or abandoned stage: stop what is still running (the pool is rebuilt on demand)
             for actor in pool:
                 ray.kill(actor, no_restart=True)
+            self._pool = []
+            raise
         logger.info("%s: %d units in %.1f s on Ray", task.name, len(units), time.perf_counter() - t0)
-
-    def _submit(
-        self,
-        task: Task,
-        units: list[WorkUnit],
-        pool: list[Any],
-        load: list[int],
-        pending: deque[int],
-        inflight: dict[Any, tuple[int, int, Any]],
-        limit: int,
-    ) -> None:
-        while pending and pending[0] < limit:
-            slot = min(range(len(pool)), key=lambda s: load[s])
-            if load[slot] >= IN_FLIGHT_PER_WORKER:
-                return
-            idx = pending.popleft()
-            ref = pool[slot].run.remote(task.load(units[idx]))
-            inflight[ref] = (idx, slot, pool[slot])
-            load[slot] += 1
 
     def _failed(self, task: Task, u: WorkUnit, err: RayError, attempts: list[int], idx: int) -> None:
         attempts[idx] += 1
@@ -253,6 +258,10 @@ class RayExecutor:
 
     # -- lifecycle -------------------------------------------------------------------------------
     def close(self) -> None:
+        if self._pool and ray.is_initialized():
+            for actor in self._pool:
+                ray.kill(actor, no_restart=True)
+        self._pool = []
         if self._owns_ray and ray.is_initialized():
             ray.shutdown()
             self._owns_ray = False

@@ -7,7 +7,7 @@ import json
 import logging
 from pathlib import Path
 
-from semloc.cli.common import add_config_args, build_config, config_help
+from semloc.cli.common import add_config_args, add_executor_args, build_config, config_help, executor_config
 from semloc.retrieval.config import RetrievalConfig
 
 logger = logging.getLogger(__name__)
@@ -34,6 +34,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--recall-distance", type=float, default=5.0, help="recall: metres to count as a good reference")
     p.add_argument("--recall-angle", type=float, default=20.0, help="recall: degrees to count as a good reference")
     add_config_args(p)
+    add_executor_args(p)
     p.set_defaults(func=run)
 
 
@@ -59,7 +60,7 @@ def run(args: argparse.Namespace) -> int:
         refs, queries, images = _names(args.refs), _names(args.queries), args.images
     else:
         raise FileNotFoundError("give --dataset, or both --refs and --queries")
-    pairs = retrieve(args.features, refs, queries, conf, args.output, images=images)
+    pairs = retrieve(args.features, refs, queries, conf, args.output, images=images, executor=executor_config(args))
     print(f"pairs: {pairs}")
     if ds is not None and any(q.pose is not None for q in ds.queries):
         rec = recall_by_condition(pairs, ds.queries, ds.references, args.recall_distance, args.recall_angle)

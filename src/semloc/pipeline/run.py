@@ -125,7 +125,9 @@ def _mapping(
     return {"model": model, "stats": out / "stats.json"}
 
 
-def _query_pairs(dataset: LocalizationDataset, conf: PipelineConfig, features: Path, out: Path) -> dict[str, Path]:
+def _query_pairs(
+    dataset: LocalizationDataset, conf: PipelineConfig, features: Path, out: Path, executor: Executor | None = None
+) -> dict[str, Path]:
     from semloc.pairs import pairs_exhaustive, query_pairs_from_poses
 
     qp = conf.query_pairs
@@ -134,7 +136,13 @@ def _query_pairs(dataset: LocalizationDataset, conf: PipelineConfig, features: P
         from semloc.retrieval import retrieve
 
         path = retrieve(
-            features, [r.name for r in refs], [q.name for q in queries], conf.retrieval, out, images=dataset.image_dir
+            features,
+            [r.name for r in refs],
+            [q.name for q in queries],
+            conf.retrieval,
+            out,
+            images=dataset.image_dir,
+            executor=executor,
         )
     elif qp.method == "poses":
         path = query_pairs_from_poses(queries, refs, out / "pairs-query.txt", conf.retrieval.num_loc, qp.max_angle)
@@ -227,7 +235,9 @@ def _run_stages(
     model = run_stage(stages["mapping"], lambda d: _mapping(dataset, conf, ref_feats, ref_matches, ref_pairs, d))[
         "model"
     ]
-    query_pairs = run_stage(stages["query_pairs"], lambda d: _query_pairs(dataset, conf, features, d))["pairs"]
+    query_pairs = run_stage(stages["query_pairs"], lambda d: _query_pairs(dataset, conf, features, d, executor))[
+        "pairs"
+    ]
     query_matches = run_stage(
         stages["query_matches"], lambda d: _match(query_pairs, query_feats, ref_feats, conf, d, executor)
     )["matches"]

@@ -27,6 +27,7 @@ from tqdm import tqdm
 
 from semloc.config import config_hash, to_dict
 from semloc.errors import SemlocError
+from semloc.executor import Executor, ExecutorConfig, Task, WorkUnit, as_executor, chunk_size, make_units
 from semloc.io.atomic import atomic_path, atomic_write_text
 from semloc.io.h5 import H5Store
 from semloc.io.pairs import write_pairs
@@ -238,6 +239,57 @@ def _checkpoint_fingerprint(path: str) -> dict:
     return {"path": str(p.resolve()), "size": p.stat().st_size, "mtime": int(p.stat().st_mtime)}
 
 
+# -- work units (executor) -------------------------------------------------------------------------
+
+#: images per work unit of global description when the executor config does not say
+DESCRIBE_CHUNK = 16
+
+
+class AggregateWorker:
+    """Runs on a worker: local descriptors of a chunk of images in, their global descriptors out."""
+
+    def __init__(self, describe: Callable[[np.ndarray], np.ndarray]):
+        self.describe = describe
+
+    def __call__(self, payload: list[np.ndarray]) -> list[np.ndarray]:
+        return [self.describe(desc).astype(np.float32) for desc in payload]
+
+
+def make_aggregate_worker(method: str, centroids: np.ndarray, alpha: float, conf: RetrievalConfig) -> AggregateWorker:
+    """Worker setup: the VLAD / NetVLAD aggregation built once per worker from the vocabulary."""
+    identity: Callable = lambda desc: desc  # the driver ships the local descriptors themselves
+    if method == "vlad":
+        return AggregateWorker(_vlad_describer(identity, centroids, conf))  # type: ignore[arg-type]
+    return AggregateWorker(_netvlad_describer(identity, centroids, alpha, conf))  # type: ignore[arg-type]
+
+
+def aggregate_with_executor(
+    names: list[str],
+    read: LocalDescriptors,
+    task_args: tuple,
+    output: Path,
+    attrs: dict,
+    executor: Executor,
+    desc: str,
+) -> Path:
+    """:func:`compute_global_descriptors` for VLAD / NetVLAD in work units of images: the driver
+    reads each image's local descriptors and ships them; workers aggregate; the driver stores."""
+
+    def load(unit: WorkUnit) -> list[np.ndarray]:
+        return [read(name) for name in unit.names]
+
+    with H5Store(output, attrs=attrs) as store:
+        todo = [n for n in names if n not in store]
+        if len(todo) < len(names):
+            logger.info("%s: %d of %d images already done", output.name, len(names) - len(todo), len(names))
+        task = Task("global descriptors", setup=make_aggregate_worker, setup_args=task_args, load=load)
+        units = make_units(todo, chunk_size(executor.conf, DESCRIBE_CHUNK))
+        for unit, results in executor.map_units(task, units, desc=desc, unit="img"):
+            for name, vec in zip(unit.names, results):
+                store.put(name, {GLOBAL_KEY: vec})
+    return output
+
+
 # -- storage -------------------------------------------------------------------------------------
 
 
@@ -304,11 +356,14 @@ def retrieve(
     conf: RetrievalConfig,
     output_dir: Path,
     images: Path | None = None,
+    executor: Executor | ExecutorConfig | None = None,
 ) -> Path:
     """Retrieve the ``conf.num_loc`` most similar references of every query; returns the pairs file.
 
     ``features`` is an hloc-layout local features file holding every reference and query image.
-    ``images`` (the image folder) is only needed by image-input checkpoints.
+    ``images`` (the image folder) is only needed by image-input checkpoints. ``executor`` (default:
+    this process) computes VLAD / NetVLAD descriptors in chunks of images (queries and references);
+    the vocabulary, checkpoint descriptors, PCA and the top-k search run here.
     """
     features, output_dir = Path(features), Path(output_dir)
     ref_names, query_names = list(ref_names), list(query_names)
@@ -339,13 +394,24 @@ def retrieve(
     global_path = output_dir / f"global-{conf.method}-{desc_key}.h5"
     all_names = list(dict.fromkeys(ref_names + query_names))
     with LocalDescriptors(features, conf) as read:
-        if conf.method == "vlad":
-            describe = _vlad_describer(read, centroids, conf)
-        elif conf.method == "netvlad":
-            describe = _netvlad_describer(read, centroids, alpha, conf)
+        if conf.method in ("vlad", "netvlad"):
+            executor_, owned = as_executor(executor, output_dir / "ray")
+            try:
+                with single_torch_thread(conf.method == "netvlad" and conf.device == "cpu"):
+                    aggregate_with_executor(
+                        all_names,
+                        read,
+                        (conf.method, centroids, alpha, conf),
+                        global_path,
+                        attrs,
+                        executor_,
+                        desc=f"global {conf.method}",
+                    )
+            finally:
+                if owned:
+                    executor_.close()
         else:
             describe = _checkpoint_describer(read, conf, images)
-        with single_torch_thread(conf.method == "netvlad" and conf.device == "cpu"):
             compute_global_descriptors(all_names, describe, global_path, attrs, desc=f"global {conf.method}")
     if conf.pca_dim > 0:
         global_path = _apply_pca(global_path, ref_names, all_names, conf, output_dir, attrs)
