@@ -219,7 +219,12 @@ class RayExecutor:
                             finished[idx] = ray.get(ref)
                             bar.update(len(units[idx].names))
                         except RayError as err:
-                            self._failed(task, units[idx], err, attempts, idx)
+                            if not self._failed(task, units[idx], err, attempts, idx):
+                                yield from self._drain(units, inflight, finished, next_out, idx)
+                                raise ExecutorError(
+                                    f"{task.name}: {units[idx].describe()} failed {attempts[idx]} times "
+                                    f"(executor.max_retries={self.conf.max_retries}); last error: {_one_line(err)}"
+                                ) from None
                             if (isinstance(err, RayActorError) or _actor_died(err)) and pool[slot] is actor:
                                 # replace it once, whatever else was in flight on it
                                 ray.kill(actor, no_restart=True)
@@ -238,15 +243,13 @@ class RayExecutor:
             raise
         logger.info("%s: %d units in %.1f s on Ray", task.name, len(units), time.perf_counter() - t0)
 
-    def _failed(self, task: Task, u: WorkUnit, err: RayError, attempts: list[int], idx: int) -> None:
+    def _failed(self, task: Task, u: WorkUnit, err: RayError, attempts: list[int], idx: int) -> bool:
+        """Count a failed attempt; whether the unit may be retried."""
         attempts[idx] += 1
         self.failed_attempts += 1
         logger.debug("%s: %s failed:\n%s", task.name, u.describe(), err)
         if attempts[idx] > self.conf.max_retries:
-            raise ExecutorError(
-                f"{task.name}: {u.describe()} failed {attempts[idx]} times "
-                f"(executor.max_retries={self.conf.max_retries}); last error: {_one_line(err)}"
-            ) from None
+            return False
         logger.warning(
             "%s: %s failed (attempt %d of %d): %s; retrying",
             task.name,
@@ -255,6 +258,30 @@ class RayExecutor:
             self.conf.max_retries + 1,
             _one_line(err),
         )
+        return True
+
+    @staticmethod
+    def _drain(
+        units: list[WorkUnit],
+        inflight: dict[Any, tuple[int, int, Any]],
+        finished: dict[int, Any],
+        next_out: int,
+        stop: int,
+    ) -> Iterator[tuple[WorkUnit, Any]]:
+        """Before giving up at unit ``stop``: wait for the units before it that are still running and
+        yield every finished one in order up to it, so the caller commits all the work that was done."""
+        before = [ref for ref, (i, _, _) in inflight.items() if i < stop]
+        if before:
+            ray.wait(before, num_returns=len(before))
+        for ref in before:
+            i, _, _ = inflight.pop(ref)
+            try:
+                finished[i] = ray.get(ref)
+            except RayError:
+                continue
+        while next_out < stop and next_out in finished:
+            yield units[next_out], finished.pop(next_out)
+            next_out += 1
 
     # -- lifecycle -------------------------------------------------------------------------------
     def close(self) -> None:
