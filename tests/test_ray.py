@@ -18,7 +18,7 @@ import pytest
 
 from semloc.config import ConfigError, replace
 from semloc.executor import ExecutorConfig, ExecutorError, LocalExecutor, Task, make_units
-from semloc.io.h5 import H5Store, list_entries
+from semloc.io.h5 import H5Store, list_entries, names_to_pair
 from semloc.pipeline.config import PipelineConfig
 
 ray = pytest.importorskip("ray")
@@ -283,8 +283,8 @@ def test_failing_unit_is_retried_then_named(ray_cluster, sift_features, tmp_path
     assert len(retries) == 2
     # committed work is intact: the pairs before the failing one, readable and as a local run made them
     written = set(list_entries(out))
-    assert {f"{a}/{b}" for a, b in pairs[:9]} <= written
-    assert f"{refs[9]}/{bad}" not in written
+    assert {names_to_pair(a, b) for a, b in pairs[:9]} <= written
+    assert names_to_pair(refs[9], bad) not in written
     local = h5_contents(tmp_path / "local.h5")
     remote = h5_contents(out)
     for key in local:
