@@ -17,6 +17,7 @@ from __future__ import annotations
 import argparse
 import logging
 import platform
+import resource
 import shutil
 import time
 from pathlib import Path
@@ -68,7 +69,17 @@ def main(argv: list[str] | None = None) -> int:
     t0 = time.perf_counter()
     local = run_pipeline(dataset, conf, args.output / "local")
     local_total = time.perf_counter() - t0
+    local_rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
+    peaks: dict[str, str] = {}
+
+    class _Peaks(logging.Handler):  # the executor logs its workers' peak memory after each stage
+        def emit(self, record: logging.LogRecord) -> None:
+            msg = record.getMessage()
+            if "peak memory" in msg:
+                peaks[msg.split(":")[0]] = msg.rsplit("peak memory ", 1)[1]
+
+    logging.getLogger("semloc.executors_ray").addHandler(_Peaks())
     t0 = time.perf_counter()
     ray.init(
         num_cpus=args.workers,
@@ -115,6 +126,8 @@ def main(argv: list[str] | None = None) -> int:
         st: _same_store(local.stages[st].outputs[out], remote.stages[st].outputs[out])
         for st, out in (("features", "features"), ("reference_matches", "matches"), ("query_matches", "matches"))
     }
+    print(f"local run's peak memory (this process): {local_rss:.0f} MiB")
+    print("Ray workers' peak memory per stage: " + ", ".join(f"{k} {v}" for k, v in peaks.items()))
     print(f"\nidentical: poses {same_poses}, " + ", ".join(f"{k} {v}" for k, v in same.items()))
     return 0
 

@@ -57,7 +57,7 @@ class ExecutorConfig:
         "'ray://HOST:PORT' connects to a running cluster; unset: use the Ray this process already "
         "initialised (nothing else starts a cluster)",
     )
-    num_workers: int = field(0, help="ray: worker actors per stage; 0 = cluster CPUs / num_cpus")
+    num_workers: int = field(0, help="ray: worker actors (processes) of the run; 0 = cluster CPUs / num_cpus")
     num_cpus: float = field(1.0, help="ray: CPUs reserved per worker actor (also its torch/OpenCV threads)")
     max_retries: int = field(2, help="ray: retries of a work unit whose task failed or whose worker died")
     chunk_size: int = field(0, help="items (images / pairs / queries) per work unit; 0 = the stage's default")

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import logging
 import os
+import resource
 import sys
 import time
 from collections import deque
@@ -54,6 +55,10 @@ class _UnitWorker:
 
     def pid(self) -> int:
         return os.getpid()
+
+    def peak_rss_mb(self) -> float:
+        """Peak resident memory of this worker process so far (MiB)."""
+        return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
     def run(self, task_key: str, setup: Any, args_box: list, payload: Any) -> Any:
         if task_key != self.task_key or self.fn is None:
@@ -95,6 +100,8 @@ class RayExecutor:
         self.restarts = 0
         #: unit attempts that failed (task error or worker death), over the executor's life
         self.failed_attempts = 0
+        #: the largest peak resident memory of a worker process seen after a stage (MiB)
+        self.worker_peak_rss_mb = 0.0
         self.num_workers = 0
         self._pool: list[Any] = []
         self._task_count = 0
@@ -241,7 +248,23 @@ class RayExecutor:
                 ray.kill(actor, no_restart=True)
             self._pool = []
             raise
-        logger.info("%s: %d units in %.1f s on Ray", task.name, len(units), time.perf_counter() - t0)
+        peak = self._peak_rss_mb(pool)
+        self.worker_peak_rss_mb = max(self.worker_peak_rss_mb, peak)
+        logger.info(
+            "%s: %d units in %.1f s on Ray; workers' peak memory %.0f MiB",
+            task.name,
+            len(units),
+            time.perf_counter() - t0,
+            peak,
+        )
+
+    @staticmethod
+    def _peak_rss_mb(pool: list[Any]) -> float:
+        """The largest peak resident memory among the workers (0 if none answers within 30 s)."""
+        try:
+            return max(ray.get([a.peak_rss_mb.remote() for a in pool], timeout=30), default=0.0)
+        except (RayError, GetTimeoutError):
+            return 0.0
 
     def _failed(self, task: Task, u: WorkUnit, err: RayError, attempts: list[int], idx: int) -> bool:
         """Count a failed attempt; whether the unit may be retried."""

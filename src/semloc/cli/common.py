@@ -43,7 +43,9 @@ def add_executor_args(parser: argparse.ArgumentParser) -> None:
         metavar="ADDR",
         help="ray: 'local' starts a Ray for this run and stops it; 'auto' or ray://HOST:PORT joins a running cluster",
     )
-    g.add_argument("--num-workers", type=int, metavar="N", help="ray: worker actors per stage (default: one per CPU)")
+    g.add_argument(
+        "--num-workers", type=int, metavar="N", help="ray: worker actors (default: cluster CPUs / executor.num_cpus)"
+    )
     g.add_argument("--max-retries", type=int, metavar="N", help="ray: retries of a failed work unit (default 2)")
     g.add_argument("--ray-temp-dir", metavar="DIR", help="ray, address local: Ray's session folder")
 

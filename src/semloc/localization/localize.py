@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import json
 import logging
+import shutil
 import tempfile
 import time
 import zlib
@@ -312,9 +313,13 @@ def make_localize_worker(
     the worker has no access to the driver's filesystem)."""
     if isinstance(source, dict):
         folder = Path(tempfile.mkdtemp(prefix="semloc-model-"))
-        for name, data in source.items():
-            (folder / name).write_bytes(data)
-        source = str(folder)
+        try:
+            for name, data in source.items():
+                (folder / name).write_bytes(data)
+            model = ReferenceModel(folder)  # read into memory: the copy is not needed afterwards
+        finally:
+            shutil.rmtree(folder, ignore_errors=True)
+        return LocalizeWorker(model, conf, seed, point_weights)
     return LocalizeWorker(ReferenceModel(source), conf, seed, point_weights)
 
 
