@@ -8,7 +8,9 @@ Both runs start from empty output folders under OUTPUT (default outputs/ray-over
 images are generated (or reused) under OUTPUT/benchmark-tiny. Ray is started once before the Ray run
 (its start-up time is reported on its own line) with 2 CPUs, a 200 MB object store and its session
 files under OUTPUT/ray-session; the pipeline then uses it (``executor.kind=ray``, no address) with
-one CPU (one torch thread) per worker. The local run uses ``--local-threads`` torch threads.
+one CPU (one torch thread) per worker. The local run uses ``--local-threads`` torch threads (default 1,
+as each worker: then results must be identical, and the ideal Ray time of a distributed stage is
+the local time ÷ workers; overhead = Ray − ideal).
 Prints a markdown table for docs/benchmarks.md and whether poses, features and matches are identical.
 """
 
@@ -48,7 +50,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--output", type=Path, default=Path("outputs/ray-overhead"))
     parser.add_argument("--set", dest="overrides", action="append", default=None, metavar="KEY=VALUE")
     parser.add_argument("--workers", type=int, default=2, help="Ray workers (one CPU each)")
-    parser.add_argument("--local-threads", type=int, default=2, help="torch threads of the local run")
+    parser.add_argument(
+        "--local-threads", type=int, default=1, help="torch threads of the local run (1: same as each worker)"
+    )
     args = parser.parse_args(argv)
     logging.basicConfig(
         level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s", datefmt="%H:%M:%S"
@@ -107,20 +111,17 @@ def main(argv: list[str] | None = None) -> int:
         f"date {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}; config synth-tiny + {' '.join(overrides)}"
     )
     print(f"local: {args.local_threads} torch threads; Ray: {args.workers} workers × 1 CPU\n")
-    print("| stage | local s | Ray s | Ray − local s | overhead share of Ray time |")
-    print("|---|---:|---:|---:|---:|")
+    ideal_note = "local ÷ workers" if args.local_threads == 1 else "local (threads differ: no ideal)"
+    print(f"| stage | local s | Ray s | ideal Ray s ({ideal_note}) | Ray − ideal s | overhead share of Ray time |")
+    print("|---|---:|---:|---:|---:|---:|")
     for st in STAGES:
         a, b = ls.get(st, 0.0), rs.get(st, 0.0)
-        share = (b - a) / b if b > 0 else 0.0
-        print(
-            f"| {st}{' (on the driver, both)' if st == 'mapping' else ''} | {a:.1f} | {b:.1f} | {b - a:+.1f} | {share:.0%} |"
-        )
-    print(f"| Ray start (ray.init, 2 CPUs) | – | {ray_start:.1f} | {ray_start:+.1f} | – |")
-    share = (ray_total + ray_start - local_total) / (ray_total + ray_start)
-    print(
-        f"| total (pipeline + Ray start) | {local_total:.1f} | {ray_total + ray_start:.1f} | "
-        f"{ray_total + ray_start - local_total:+.1f} | {share:.0%} |"
-    )
+        ideal = a if (st == "mapping" or args.local_threads != 1) else a / args.workers
+        share = (b - ideal) / b if b > 0 else 0.0
+        where = " (on the driver, both)" if st == "mapping" else ""
+        print(f"| {st}{where} | {a:.1f} | {b:.1f} | {ideal:.1f} | {b - ideal:+.1f} | {share:.0%} |")
+    print(f"| Ray start (ray.init, 2 CPUs) | – | {ray_start:.1f} | 0 | {ray_start:+.1f} | – |")
+    print(f"| total (pipeline + Ray start) | {local_total:.1f} | {ray_total + ray_start:.1f} | | | |")
     same_poses = local.poses.read_text() == remote.poses.read_text()
     same = {
         st: _same_store(local.stages[st].outputs[out], remote.stages[st].outputs[out])

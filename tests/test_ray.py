@@ -306,3 +306,45 @@ def test_local_executor_runs_units_in_order_with_one_setup():
 def _counting_setup(calls: list):
     calls.append("setup")
     return lambda payload: payload
+
+
+@pytest.mark.slow
+def test_cli_address_local_starts_and_stops_its_own_ray(tiny_benchmark, tmp_path):
+    """``semloc extract --executor-kind ray --executor-address local`` in a fresh process: Ray's session
+    files go to --ray-temp-dir, the features equal a local extraction, and no Ray process of that
+    session is left when the command returns."""
+    import subprocess
+    import sys
+
+    images = tiny_benchmark / "images"
+    names = sorted(p.relative_to(images).as_posix() for p in images.rglob("*.png"))[:12]
+    (tmp_path / "names.txt").write_text("\n".join(names) + "\n")
+    session = tmp_path / "rt"
+    common = ["--images", str(images), "--names", str(tmp_path / "names.txt"), "--preset", "sift"]
+    common += ["--set", "max_keypoints=256", "--set", "resize_max=320"]
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "RAY_USAGE_STATS_ENABLED": "0"}
+    cli = [sys.executable, "-m", "semloc.cli", "-q", "extract"]
+    subprocess.run(cli + common + ["--output", str(tmp_path / "local.h5")], env=env, check=True, timeout=300)
+    ray_flags = ["--executor-kind", "ray", "--executor-address", "local", "--num-workers", "2"]
+    proc = subprocess.run(
+        cli + common + ["--output", str(tmp_path / "ray.h5")] + ray_flags + ["--ray-temp-dir", str(session)],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert_same_store(tmp_path / "local.h5", tmp_path / "ray.h5")
+    assert any(session.glob("session_*")), "Ray's session files are not under --ray-temp-dir"
+    left: list[str] = ["?"]
+    deadline = time.time() + 20  # Ray's processes exit within moments of ray.shutdown()
+    while left and time.time() < deadline:
+        left = []
+        for cmdline in Path("/proc").glob("[0-9]*/cmdline"):
+            try:
+                if str(session) in cmdline.read_bytes().decode(errors="replace"):
+                    left.append(cmdline.parent.name)
+            except OSError:
+                continue
+        time.sleep(0.5)
+    assert not left, f"Ray processes of the session still running: {left}"
