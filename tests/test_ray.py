@@ -336,13 +336,18 @@ def test_cli_address_local_starts_and_stops_its_own_ray(tiny_benchmark, tmp_path
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert_same_store(tmp_path / "local.h5", tmp_path / "ray.h5")
     assert any(session.glob("session_*")), "Ray's session files are not under --ray-temp-dir"
+    from semloc.executors_ray import temp_link
+
+    link = temp_link(session.resolve())
+    assert not link.exists() and not link.is_symlink(), "the short link to the session folder was not removed"
     left: list[str] = ["?"]
     deadline = time.time() + 20  # Ray's processes exit within moments of ray.shutdown()
     while left and time.time() < deadline:
         left = []
         for cmdline in Path("/proc").glob("[0-9]*/cmdline"):
             try:
-                if str(session) in cmdline.read_bytes().decode(errors="replace"):
+                text = cmdline.read_bytes().decode(errors="replace")
+                if str(session) in text or str(link) in text:
                     left.append(cmdline.parent.name)
             except OSError:
                 continue

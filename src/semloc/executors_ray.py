@@ -21,10 +21,12 @@
 
 from __future__ import annotations
 
+import hashlib
 import logging
 import os
 import resource
 import sys
+import tempfile
 import time
 from collections import deque
 from collections.abc import Iterator, Sequence
@@ -42,6 +44,9 @@ logger = logging.getLogger(__name__)
 IN_FLIGHT_PER_WORKER = 2
 #: how many units may finish ahead of the next one to yield, per worker
 AHEAD_PER_WORKER = 4
+#: longest Ray temp folder used as is: Ray adds ~60 bytes (session_<date>_<pid>/sockets/plasma_store)
+#: and Linux limits Unix socket paths to 107 bytes
+MAX_TEMP_DIR_CHARS = 40
 
 
 class _UnitWorker:
@@ -70,6 +75,11 @@ class _UnitWorker:
             if "cv2" in sys.modules:
                 sys.modules["cv2"].setNumThreads(self.threads)
         return self.fn(payload)
+
+
+def temp_link(folder: Path) -> Path:
+    """The short link semloc makes to a Ray temp folder whose path is too long (see RayExecutor)."""
+    return Path(tempfile.gettempdir()) / f"semloc-ray-{hashlib.sha1(str(folder).encode()).hexdigest()[:10]}"
 
 
 def _one_line(err: BaseException) -> str:
@@ -108,6 +118,7 @@ class RayExecutor:
         self._actor_cls = ray.remote(_UnitWorker)
         self._started = False
         self._temp_dir = temp_dir
+        self._link: Path | None = None
 
     def _start(self) -> None:
         """Start or connect to Ray on first use (a run whose stages are all cached starts nothing)."""
@@ -119,6 +130,7 @@ class RayExecutor:
                 raise ExecutorError("executor.address=local: set executor.temp_dir (Ray's session folder)")
             tmp = tmp.resolve()
             tmp.mkdir(parents=True, exist_ok=True)
+            tmp = self._short_path(tmp)
             cpus = max(1, round(self.conf.num_workers * self.conf.num_cpus)) if self.conf.num_workers else None
             kwargs: dict[str, Any] = {
                 "num_cpus": cpus,
@@ -158,6 +170,22 @@ class RayExecutor:
                 cluster_cpus,
             )
         self._started = True
+
+    def _short_path(self, folder: Path) -> Path:
+        """``folder``, or a short link to it in the system temp folder when its path is too long for
+        the Unix sockets Ray creates inside it (107 bytes with Ray's session and socket names)."""
+        if len(str(folder)) <= MAX_TEMP_DIR_CHARS:
+            return folder
+        link = temp_link(folder)
+        if link.is_symlink() and Path(os.readlink(link)) == folder:
+            pass
+        elif link.exists() or link.is_symlink():
+            raise ExecutorError(f"executor.temp_dir: {link} exists and is not a link to {folder}; remove it")
+        else:
+            link.symlink_to(folder, target_is_directory=True)
+            self._link = link
+        logger.info("Ray's session folder %s is reached through %s (Unix socket paths are limited)", folder, link)
+        return link
 
     # -- pool ----------------------------------------------------------------------------------
     def _new_actor(self) -> Any:
@@ -315,6 +343,9 @@ class RayExecutor:
         if self._owns_ray and ray.is_initialized():
             ray.shutdown()
             self._owns_ray = False
+        if self._link is not None:
+            self._link.unlink(missing_ok=True)
+            self._link = None
 
     def __enter__(self) -> RayExecutor:
         return self
