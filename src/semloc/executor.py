@@ -61,9 +61,7 @@ class ExecutorConfig:
     num_cpus: float = field(1.0, help="ray: CPUs reserved per worker actor (also its torch/OpenCV threads)")
     max_retries: int = field(2, help="ray: retries of a work unit whose task failed or whose worker died")
     chunk_size: int = field(0, help="items (images / pairs / queries) per work unit; 0 = the stage's default")
-    temp_dir: str = field(
-        "", help="ray address=local: Ray's session folder (default: <output>/ray; keep the path short)"
-    )
+    temp_dir: str = field("", help="ray address=local: Ray's session folder (default: <output>/ray)")
     object_store_memory: int = field(0, help="ray address=local: object store size in bytes; 0 = Ray's default")
 
     def __post_init__(self) -> None:
