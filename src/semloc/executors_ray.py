@@ -143,7 +143,11 @@ class RayExecutor:
             if ray.is_initialized():
                 raise ExecutorError("executor.address=local: Ray is already initialised in this process")
             t0 = time.perf_counter()
-            ray.init(**kwargs)
+            try:
+                ray.init(**kwargs)
+            except Exception as err:  # Ray raises bare Exceptions for a node that does not come up
+                ray.shutdown()
+                raise ExecutorError(f"executor.address=local: Ray did not start in {tmp}: {_one_line(err)}") from err
             self._owns_ray = True
             logger.info(
                 "started a local Ray (%s CPUs, session files in %s) in %.1f s", cpus, tmp, time.perf_counter() - t0
@@ -151,7 +155,12 @@ class RayExecutor:
         elif self.conf.address:
             if ray.is_initialized():
                 raise ExecutorError(f"executor.address={self.conf.address}: Ray is already initialised in this process")
-            ray.init(address=self.conf.address, log_to_driver=False)
+            try:
+                ray.init(address=self.conf.address, log_to_driver=False)
+            except Exception as err:  # ConnectionError, or Ray's bare Exceptions
+                raise ExecutorError(
+                    f"executor.address={self.conf.address}: cannot connect to the Ray cluster: {_one_line(err)}"
+                ) from err
             self._owns_ray = True
             logger.info("connected to the Ray cluster at %s", self.conf.address)
         elif not ray.is_initialized():
