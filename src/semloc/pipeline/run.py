@@ -16,6 +16,7 @@ from typing import Any
 from semloc.config import config_hash, save_yaml, to_dict
 from semloc.datasets.base import LocalizationDataset, reader_for
 from semloc.evaluation.evaluate import evaluate
+from semloc.executor import build_executor
 from semloc.io.atomic import atomic_path, atomic_write_text
 from semloc.io.poses import read_submission
 from semloc.pipeline.config import PipelineConfig
@@ -123,16 +124,23 @@ def run_pipeline(
     output_dir = Path(output_dir)
     table = STAGES if table is None else tuple(table)
     stages = plan_stages(conf, dataset, output_dir, table)
-    run_dir = (
-        output_dir / "runs" / config_hash({"config": to_dict(conf), "stages": {n: s.hash for n, s in stages.items()}})
-    )
+    # where work units run changes no result: the executor is in neither the stage keys nor the run's
+    identity = {k: v for k, v in to_dict(conf).items() if k != "executor"}
+    run_dir = output_dir / "runs" / config_hash({"config": identity, "stages": {n: s.hash for n, s in stages.items()}})
     save_yaml(conf, run_dir / "config.yaml")
 
-    for stage in stages.values():
-        spec = stage.spec
-        assert spec is not None
-        inputs = {arg: stages[ref.split(".")[0]].outputs[ref.split(".", 1)[1]] for arg, ref in stage.inputs.items()}
-        run_stage(stage, lambda d, spec=spec, inputs=inputs: spec.fn(StageRun(spec, dataset, conf, d, inputs)))
+    executor = build_executor(conf.executor, output_dir / "ray")
+    try:
+        for stage in stages.values():
+            spec = stage.spec
+            assert spec is not None
+            inputs = {arg: stages[ref.split(".")[0]].outputs[ref.split(".", 1)[1]] for arg, ref in stage.inputs.items()}
+            run_stage(
+                stage,
+                lambda d, spec=spec, inputs=inputs: spec.fn(StageRun(spec, dataset, conf, d, inputs, executor)),
+            )
+    finally:
+        executor.close()
     if "localization" not in stages:
         raise StageTableError("the stage table has no localization stage")
     loc = stages["localization"].outputs
