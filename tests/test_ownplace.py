@@ -476,7 +476,7 @@ def test_localize_bad_inputs(fast_map, tmp_path):
     assert proc.returncode == 2 and "ERROR semloc: --intrinsics: not valid JSON" in proc.stderr
 
 
-def test_map_build_bad_inputs_cli(tmp_path):
+def test_map_build_bad_inputs_cli(tmp_path, caplog):
     proc = cli_subprocess(
         "map", "build", "--images", LUND_IMAGES, "--colmap", tmp_path / "nope", "--output", tmp_path / "m"
     )
@@ -487,8 +487,10 @@ def test_map_build_bad_inputs_cli(tmp_path):
     lines = poses.read_text().splitlines()
     lines[2] = lines[2].rsplit(" ", 1)[0] + " nan"
     poses.write_text("\n".join(lines) + "\n")
-    proc = cli_subprocess("map", "build", "--images", LUND_IMAGES, "--poses", poses, "--output", tmp_path / "m")
-    assert proc.returncode == 2 and f"{poses}:3: pose: non-finite value" in proc.stderr.strip().splitlines()[-1]
+    with caplog.at_level(logging.ERROR, logger="semloc"):
+        assert cli("map", "build", "--images", LUND_IMAGES, "--poses", poses, "--output", tmp_path / "m") == 2
+    errors = [r.getMessage() for r in caplog.records if r.levelno == logging.ERROR]
+    assert len(errors) == 1 and errors[0].startswith(f"{poses}:3: pose: non-finite value") and "\n" not in errors[0]
     assert not (tmp_path / "m").exists() and not list(tmp_path.glob(".m.*"))
 
 

@@ -17,7 +17,7 @@ import numpy as np
 
 from semloc.datasets.base import ImageRecord, LocalizationDataset
 from semloc.datasets.common import DatasetFormatError
-from semloc.geometry import Camera, Pose
+from semloc.geometry import Camera, Pose, xyzw_to_wxyz
 from semloc.io.images import ImageReadError, image_size
 
 logger = logging.getLogger(__name__)
@@ -105,9 +105,13 @@ def read_colmap_model(model: str | Path) -> tuple[dict[str, Camera], dict[str, P
     for image in sorted(rec.images.values(), key=lambda im: im.name):
         if not image.has_pose:
             continue
-        pose = Pose.from_pycolmap(image.cam_from_world())
-        if not (np.all(np.isfinite(pose.R)) and np.all(np.isfinite(pose.t))):
+        rigid = image.cam_from_world()
+        q = xyzw_to_wxyz(np.asarray(rigid.rotation.quat, np.float64))
+        t = np.asarray(rigid.translation, np.float64)
+        if not (np.all(np.isfinite(q)) and np.all(np.isfinite(t))) or np.linalg.norm(q) < 1e-8:
             raise DatasetFormatError(f"{model / ('images.' + fmt)}: image {image.name!r} has a non-finite pose")
+        # text models print quaternions to ~6 digits: normalise (pycolmap keeps |q| != 1, a non-orthonormal R)
+        pose = Pose.from_qt(q / np.linalg.norm(q), t)
         cameras[image.name] = camera_from_pycolmap(rec.cameras[image.camera_id])
         poses[image.name] = pose
     if not poses:
