@@ -692,7 +692,7 @@ def test_tiny_benchmark_map_matches_semloc_run(tiny_pipeline_run, tmp_path):
     assert metrics["recall"] == result.metrics["recall"]
     for n in ours:
         dt, dr = pose_error(ours[n], theirs[n])
-        assert dt < 1e-3 and dr < 1e-2, n
+        assert dt < 1e-6 and dr < 1e-4, n  # measured: 2e-13 m, 0 deg (the same computation)
 
 
 def _similarity(src: np.ndarray, dst: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
