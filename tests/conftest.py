@@ -106,7 +106,10 @@ def tiny_benchmark(tmp_path_factory) -> Path:
     """The rendered ``tiny`` benchmark (semloc.synth), generated once per test session; returns its root."""
     from semloc.synth import generate_benchmark
 
-    root = tmp_path_factory.mktemp("synth-tiny")
+    # SEMLOC_TEST_TINY=DIR keeps the rendered benchmark between sessions (generation resumes and
+    # re-renders whatever does not match the config); the tests only read it
+    keep = os.environ.get("SEMLOC_TEST_TINY")
+    root = Path(keep) if keep else tmp_path_factory.mktemp("synth-tiny")
     generate_benchmark("tiny", root, seed=0)
     return root
 
@@ -129,3 +132,14 @@ def tiny_pipeline_run(tiny_benchmark, tmp_path_factory) -> dict:
     conf = replace(pipeline_preset("synth-tiny"), TINY_RUN_OVERRIDES)
     result = run_pipeline(dataset, conf, tmp_path_factory.mktemp("tiny-run"))
     return {"result": result, "dataset": dataset, "conf": conf, "root": tiny_benchmark, "overrides": TINY_RUN_OVERRIDES}
+
+
+#: session fixtures that render the benchmark or run whole pipelines: a test using one is slow
+HEAVY_FIXTURES = {"tiny_benchmark", "tiny_pipeline_run", "killed_experiment"}
+
+
+def pytest_collection_modifyitems(config, items) -> None:
+    """The fast lane (``-m "not slow"``) leaves out every test that needs the rendered benchmark."""
+    for item in items:
+        if HEAVY_FIXTURES & set(getattr(item, "fixturenames", ())):
+            item.add_marker(pytest.mark.slow)

@@ -14,6 +14,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import math
 import types
 import typing
 from pathlib import Path
@@ -28,6 +29,42 @@ T = TypeVar("T")
 
 class ConfigError(SemlocError, ValueError):
     """A configuration key or value is invalid; the message names the offending key."""
+
+
+class FieldValueError(ConfigError):
+    """A field of a config dataclass holds a meaningless value. Raised by ``__post_init__`` checks
+    (see :func:`check_number`) with the field's own name; :func:`from_dict` prefixes the dotted path
+    of the section, so the message names the full key (``localization.ransac_max_error: ...``)."""
+
+    def __init__(self, key: str, message: str):
+        self.key = key
+        self.message = message
+        super().__init__(f"{key}: {message}")
+
+
+def check_number(
+    value: float,
+    key: str,
+    *,
+    minimum: float | None = None,
+    maximum: float | None = None,
+    exclusive_minimum: bool = False,
+    exclusive_maximum: bool = False,
+    allowed: tuple[float, ...] = (),
+) -> None:
+    """Raise :class:`FieldValueError` unless ``value`` is finite and within the bounds (or one of
+    ``allowed``, e.g. ``-1`` meaning "all"). For ``__post_init__`` checks of config dataclasses."""
+    if value in allowed:
+        return
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise FieldValueError(key, f"expected a number, got {value!r}")
+    if not math.isfinite(value):
+        raise FieldValueError(key, f"must be a finite number, got {value!r}")
+    special = f" (or {', '.join(repr(a) for a in allowed)})" if allowed else ""
+    if minimum is not None and (value < minimum or (exclusive_minimum and value == minimum)):
+        raise FieldValueError(key, f"must be {'>' if exclusive_minimum else '>='} {minimum}{special}, got {value!r}")
+    if maximum is not None and (value > maximum or (exclusive_maximum and value == maximum)):
+        raise FieldValueError(key, f"must be {'<' if exclusive_maximum else '<='} {maximum}{special}, got {value!r}")
 
 
 def _is_dataclass_type(tp: Any) -> bool:
@@ -106,14 +143,19 @@ def _coerce(value: Any, tp: Any, key: str) -> Any:
     if tp is float:
         if isinstance(value, bool):
             raise ConfigError(f"{key}: expected a number, got {value!r}")
+        number: float | None = None
         if isinstance(value, (int, float)):
-            return float(value)
-        if isinstance(value, str):
+            number = float(value)
+        elif isinstance(value, str):
             try:
-                return float(value)
+                number = float(value)
             except ValueError:
                 pass
-        raise ConfigError(f"{key}: expected a number, got {value!r}")
+        if number is None:
+            raise ConfigError(f"{key}: expected a number, got {value!r}")
+        if not math.isfinite(number):  # no config number means anything as nan or inf
+            raise ConfigError(f"{key}: expected a finite number, got {value!r}")
+        return number
     if tp is str:
         if isinstance(value, (str, int, float)) and not isinstance(value, bool):
             return str(value)
@@ -125,9 +167,27 @@ def _coerce(value: Any, tp: Any, key: str) -> Any:
     return value
 
 
+#: named presets per config class: ``{"preset": NAME, ...}`` in a dict for that class expands to
+#: the preset's values, the other keys of the dict overriding them (one preset system for the
+#: CLI's ``--preset`` and the pipeline YAMLs)
+PRESET_TABLES: dict[type, dict[str, dict[str, Any]]] = {}
+
+
+def register_presets(cls: type, table: dict[str, dict[str, Any]]) -> None:
+    """Make ``table`` the named presets of config class ``cls`` (see :data:`PRESET_TABLES`)."""
+    PRESET_TABLES[cls] = table
+
+
 def from_dict(cls: type[T], data: dict | None, prefix: str = "") -> T:
-    """Build dataclass ``cls`` from a (possibly partial) nested dict; unknown keys are errors."""
+    """Build dataclass ``cls`` from a (possibly partial) nested dict; unknown keys are errors.
+
+    A ``preset`` key names one of the class's registered presets (:func:`register_presets`)."""
     data = dict(data or {})
+    if "preset" in data and cls in PRESET_TABLES:
+        name, table = data.pop("preset"), PRESET_TABLES[cls]
+        if name not in table:
+            raise ConfigError(f"{prefix}preset: unknown preset {name!r}; available: {', '.join(sorted(table))}")
+        data = deep_merge(table[name], data)
     hints = get_type_hints(cls)
     fields = {f.name: f for f in dataclasses.fields(cls) if f.init}
     unknown = sorted(set(data) - set(fields))
@@ -141,6 +201,10 @@ def from_dict(cls: type[T], data: dict | None, prefix: str = "") -> T:
         kwargs[name] = _coerce(value, hints[name], prefix + name)
     try:
         return cls(**kwargs)
+    except FieldValueError as err:  # a __post_init__ check: name the full dotted key
+        raise ConfigError(f"{prefix}{err.key}: {err.message}") from err
+    except ConfigError:
+        raise
     except (TypeError, ValueError) as err:
         raise ConfigError(f"{prefix.rstrip('.') or cls.__name__}: {err}") from err
 
@@ -303,3 +367,37 @@ def config_help(cls: type, title: str = "config keys") -> str:
     for key, tname, default, help_ in rows:
         lines.append(f"  {key:<{width}}  {tname:<10} default {default:<14} {help_}")
     return "\n".join(lines)
+
+
+class ConfigView:
+    """Read-only view of a config dataclass that allows only the named fields.
+
+    A plug-in gets its config through one, so a field it reads but did not declare (and that would
+    then be missing from its cache key) fails at once instead of silently serving stale results.
+    """
+
+    __slots__ = ("_conf", "_allowed")
+
+    def __init__(self, conf: Any, allowed: tuple[str, ...] | set[str]):
+        if isinstance(conf, ConfigView):
+            conf = conf.unwrap()
+        object.__setattr__(self, "_conf", conf)
+        object.__setattr__(self, "_allowed", frozenset(allowed))
+
+    def __getattr__(self, name: str) -> Any:
+        if name.startswith("__"):
+            raise AttributeError(name)
+        if name not in self._allowed and any(f.name == name for f in dataclasses.fields(self._conf)):
+            raise AttributeError(
+                f"config field {name!r} is read but not declared by this plug-in (add it to its `uses`)"
+            )
+        return getattr(self._conf, name)
+
+    def __setattr__(self, name: str, value: Any) -> None:
+        raise AttributeError("a plug-in's config is read-only")
+
+    def unwrap(self) -> Any:
+        return self._conf
+
+    def __repr__(self) -> str:
+        return f"ConfigView({self._conf!r})"

@@ -27,12 +27,14 @@ from __future__ import annotations
 
 import logging
 import re
+from collections.abc import Mapping
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
-from semloc.datasets.base import ImageRecord, LocalizationDataset
-from semloc.datasets.common import DatasetFormatError, first_existing
+from semloc.datasets.base import DATASETS, DatasetReader, ImageRecord, LocalizationDataset
+from semloc.datasets.common import DatasetFormatError, finite_values, first_existing
 from semloc.geometry import Camera, Pose
 from semloc.io.poses import (
     RelocalizationEntry,
@@ -74,6 +76,9 @@ def read_calibration(path: str | Path) -> Camera:
         width, height = int(lines[1][0]), int(lines[1][1])
     except ValueError as err:
         raise DatasetFormatError(f"{path}: cannot parse calibration numbers ({err})") from None
+    finite_values([fx, fy, cx, cy], f"{path}:1", "fx fy cx cy")
+    if width <= 0 or height <= 0:
+        raise DatasetFormatError(f"{path}:2: image size {width}x{height} must be positive")
     return Camera.pinhole(fx, fy, cx, cy, width, height)
 
 
@@ -130,6 +135,7 @@ def read_stereo_extrinsics(path: str | Path) -> Pose:
         T = np.loadtxt(path, dtype=np.float64)
     except ValueError as err:
         raise DatasetFormatError(f"{path}: cannot parse the 4x4 stereo transform ({err})") from None
+    finite_values(np.ravel(T), str(path), "stereo transform")
     if T.shape != (4, 4) or not np.allclose(T[3], [0, 0, 0, 1], atol=1e-6):
         raise DatasetFormatError(f"{path}: expected a 4x4 rigid transform, got shape {T.shape}")
     return Pose.from_matrix(T)
@@ -245,3 +251,27 @@ def relative_submission(dataset: LocalizationDataset, estimates: dict[str, Pose]
             logger.warning("%s: %d of %d queries have no estimate", rel_path, missing, len(info["pairs"]))
         written.append(write_relocalization(output_dir / Path(rel_path).name, entries))
     return written
+
+
+@DATASETS.register("fourseasons")
+class FourSeasonsReader(DatasetReader):
+    """reference/poses.txt (4Seasons)"""
+
+    kind = "fourseasons"
+    default_preset = "4seasons"
+    detect_order = 30
+
+    @classmethod
+    def detect(cls, root: Path) -> bool:
+        return is_fourseasons(root)
+
+    def load(self, root: Path, **options: Any) -> LocalizationDataset:
+        return load_fourseasons(root, **options)
+
+    def write_submissions(
+        self, dataset: LocalizationDataset, estimates: Mapping[str, Pose], output_dir: Path, name_style: str = "full"
+    ) -> list[Path]:
+        written = super().write_submissions(dataset, estimates, output_dir, name_style)
+        if dataset.meta.get("relocalization"):  # the relocalization task's relative-pose files
+            written += relative_submission(dataset, dict(estimates), output_dir / "4seasons")
+        return written

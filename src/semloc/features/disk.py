@@ -28,9 +28,12 @@ def _load_disk(weights: str) -> torch.nn.Module:
 
 @EXTRACTORS.register("disk")
 class DISK(Extractor):
+    uses = ("nms_radius",)
     name = "disk"
     family = "disk"
     descriptor_dim = 128
+    #: under 17 px the U-Net bottleneck has one element and instance norm fails (ValueError)
+    min_side = 17
 
     def __init__(self, conf: ExtractorConfig):
         super().__init__(conf)
