@@ -476,13 +476,24 @@ def test_localize_bad_inputs(fast_map, tmp_path):
     assert proc.returncode == 2 and "ERROR semloc: --intrinsics: not valid JSON" in proc.stderr
 
 
-def test_map_build_bad_inputs_cli(tmp_path, caplog):
+@pytest.mark.slow  # a fresh interpreter imports torch: 5-90 s on the loaded shared machine
+def test_map_build_error_is_one_stderr_line(tmp_path):
     proc = cli_subprocess(
         "map", "build", "--images", LUND_IMAGES, "--colmap", tmp_path / "nope", "--output", tmp_path / "m"
     )
     assert proc.returncode == 2
     last = proc.stderr.strip().splitlines()[-1]
     assert last.split(" ", 1)[1].startswith("ERROR semloc:") and "COLMAP model folder not found" in last
+
+
+def test_map_build_bad_inputs_cli(tmp_path, caplog):
+    with caplog.at_level(logging.ERROR, logger="semloc"):
+        assert (
+            cli("map", "build", "--images", LUND_IMAGES, "--colmap", tmp_path / "nope", "--output", tmp_path / "m") == 2
+        )
+    errors = [r.getMessage() for r in caplog.records if r.levelno == logging.ERROR]
+    assert errors == [f"COLMAP model folder not found: {tmp_path / 'nope'}"]
+    caplog.clear()
     poses = write_submission(tmp_path / "p.txt", gt_poses())
     lines = poses.read_text().splitlines()
     lines[2] = lines[2].rsplit(" ", 1)[0] + " nan"
@@ -749,3 +760,27 @@ def test_sfm_map_without_poses(tmp_path, lund_cache, capsys):
     assert res.success
     centre = s * rot @ np.array(res.center) + t
     assert np.linalg.norm(centre - gt["DSC_0005.JPG"].center) < 0.05 * spacing
+
+
+def test_build_cache_is_shared_across_subsets_and_dropped_when_a_photo_changes(tmp_path, caplog):
+    from semloc.features.extract import read_features
+    from semloc.io.h5 import list_entries
+    from semloc.map.build import _cached_stores, map_config
+
+    photos, work = tmp_path / "photos", tmp_path / "cache"
+    photos.mkdir()
+    for name in NAMES[:3]:
+        shutil.copy(LUND_IMAGES / name, photos / name)
+    conf = map_config("default", [*FAST[:5], "features.max_keypoints=256"])
+    feats, matches = _cached_stores(photos, NAMES[:2], conf, work)
+    first = read_features(feats, NAMES[0]).keypoints
+    feats2, matches2 = _cached_stores(photos, NAMES[1:3], conf, work)
+    assert (feats2, matches2) == (feats, matches)
+    assert sorted(list_entries(feats)) == NAMES[:3]  # one file; each photo extracted once
+    assert np.array_equal(read_features(feats, NAMES[0]).keypoints, first)
+    shutil.copy(LUND_IMAGES / NAMES[5], photos / NAMES[0])  # another photo under the same name
+    with caplog.at_level(logging.WARNING):
+        feats3, _ = _cached_stores(photos, NAMES[:2], conf, work)
+    assert "changed since their features were cached" in caplog.text and NAMES[0] in caplog.text
+    assert sorted(list_entries(feats3)) == NAMES[:2]
+    assert not np.array_equal(read_features(feats3, NAMES[0]).keypoints, first)

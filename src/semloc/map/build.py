@@ -29,7 +29,7 @@ from semloc.features.base import extractor_key
 from semloc.features.extract import extract
 from semloc.geometry import Pose
 from semloc.io.atomic import atomic_write_text
-from semloc.io.h5 import H5Store, read_attrs, read_entry
+from semloc.io.h5 import H5Store, read_attrs, read_entry, remove_store
 from semloc.io.poses import write_submission
 from semloc.map.store import (
     CONFIG,
@@ -53,7 +53,7 @@ from semloc.matching.match import match
 from semloc.pairs import make_pairs, pairs_exhaustive
 from semloc.pipeline.config import PipelineConfig
 from semloc.pipeline.presets import build_pipeline_config
-from semloc.pipeline.stages import DatasetFingerprint
+from semloc.pipeline.stages import DatasetFingerprint, file_stamp
 from semloc.retrieval import RetrievalConfig, retrieve
 
 logger = logging.getLogger(__name__)
@@ -157,6 +157,38 @@ def _retrieval_meta(global_dir: Path) -> dict[str, Any]:
     return meta
 
 
+def _cached_stores(image_dir: Path, names: list[str], conf: PipelineConfig, work: Path) -> tuple[Path, Path]:
+    """(features file holding ``names``, matches file) in the build's work or ``--cache`` folder.
+
+    Both files are keyed by the semloc version, the image folder and the extractor / matcher identity,
+    not by which photos a build uses, so builds over subsets or supersets of a folder share them (each
+    entry is computed once). A sidecar records every photo's size and mtime when its features were
+    made; if a photo changed since, both files are discarded and rebuilt (features and the matches
+    made from them would be stale).
+    """
+    feats_key = _key(__version__, str(image_dir.resolve()), extractor_key(conf.features))
+    features = work / f"features-{feats_key}.h5"
+    matches = work / f"matches-{_key(feats_key, matcher_key(conf.matching))}.h5"
+    stamps_path = work / f"features-{feats_key}.stamps.json"
+    stamps: dict[str, Any] = json.loads(stamps_path.read_text()) if stamps_path.exists() else {}
+    current = {n: (file_stamp(image_dir / n) or [None])[1:] for n in names}
+    changed = sorted(n for n in names if n in stamps and stamps[n] != current[n])
+    if changed or (features.exists() and not stamps_path.exists()):
+        logger.warning(
+            "%s: %d photo(s) changed since their features were cached (first: %s); discarding the cache",
+            work,
+            len(changed),
+            changed[0] if changed else "?",
+        )
+        remove_store(features)
+        remove_store(matches)
+        stamps = {}
+    extract(image_dir, conf.features, features, names=names, strict=True)
+    stamps.update(current)
+    atomic_write_text(stamps_path, json.dumps(stamps, indent=0, sort_keys=True) + "\n")
+    return features, matches
+
+
 def build_map(
     images: str | Path,
     source: MapSource | LocalizationDataset,
@@ -198,18 +230,17 @@ def build_map(
     work = Path(cache_dir) if cache_dir is not None else staging / ".work"
     work.mkdir(parents=True, exist_ok=True)
     try:
-        # the pipeline's cache identity (semloc.pipeline.stages): the stage's resolved plug-in config,
-        # the semloc version and the fingerprint of what it reads (image sizes + mtimes, poses)
-        fingerprint = DatasetFingerprint(dataset)
-        feats_key = _key(__version__, fingerprint.part("images"), extractor_key(conf.features))
-        feats_all = extract(image_dir, conf.features, work / f"features-{feats_key}.h5", names=names, strict=True)
+        feats_all, matches_path = _cached_stores(image_dir, names, conf, work)
         map_features = _copy_features(feats_all, names, staging / FEATURES)
+        # pairs depend on the references themselves (names, cameras, poses: semloc.pipeline.stages)
         pairs_key = _key(
-            __version__, fingerprint.part("references"), to_dict(conf.reference_pairs), conf.mapping.method
+            __version__,
+            DatasetFingerprint(dataset).part("references"),
+            to_dict(conf.reference_pairs),
+            conf.mapping.method,
         )
         pairs = _reference_pairs(refs, conf, map_features, work / f"pairs-{pairs_key}")
-        matches_key = _key(feats_key, pairs_key, matcher_key(conf.matching))
-        matches = match(pairs, feats_all, conf.matching, work / f"matches-{matches_key}.h5")
+        matches = match(pairs, feats_all, conf.matching, matches_path)
         mapping_dir = staging / ".mapping"
         model_dir = build_model(
             refs, image_dir, map_features, matches, pairs, conf.mapping, mapping_dir, seed=conf.mapping.seed
