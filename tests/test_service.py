@@ -34,6 +34,8 @@ LUND = Path(__file__).parent / "data" / "lund_door"
 HOLD_OUT = "DSC_0006.JPG"
 PHOTO = LUND / "images" / HOLD_OUT
 UPLOAD_LIMIT_MB = 1
+#: the test map's settings on top of the default preset (ALIKED-n16 + LightGlue)
+MAP_OVERRIDES = ["features.max_keypoints=1024", "reference_pairs.num_pairs=5", "retrieval.num_loc=4"]
 SRC = str(Path(__file__).resolve().parents[1] / "src")
 
 pytestmark = pytest.mark.slow
@@ -51,7 +53,9 @@ def lund_dataset():
 
 @pytest.fixture(scope="session")
 def lund_map(tmp_path_factory, lund_dataset) -> Path:
-    """A map (default preset) built once from the 11 Lund door photos other than HOLD_OUT.
+    """A map built once from the 11 Lund door photos other than HOLD_OUT: the default preset with
+    MAP_OVERRIDES (fewer keypoints and pairs keep it within minutes on 2 cores; the held-out photo still
+    localizes ~5x inside the tolerances).
 
     SEMLOC_SERVICE_TEST_MAP may name a map this fixture built before (to iterate on the service
     tests without rebuilding it: the build takes minutes on 2 cores)."""
@@ -66,7 +70,7 @@ def lund_map(tmp_path_factory, lund_dataset) -> Path:
     refs = [r for r in lund_dataset.references if r.name != HOLD_OUT]
     assert len(refs) == 11
     out = tmp_path_factory.mktemp("service-map") / f"lund-without-{Path(HOLD_OUT).stem}"
-    return build_map(LUND / "images", replace(lund_dataset, references=refs), out)
+    return build_map(LUND / "images", replace(lund_dataset, references=refs), out, overrides=MAP_OVERRIDES)
 
 
 @pytest.fixture(scope="session")
@@ -442,7 +446,10 @@ def test_web_page_shows_the_pose_of_the_api(server, api_record, hold_out_intrins
         f"--user-data-dir={tmp_path / 'chromium-profile'}",
     ):
         opts.add_argument(arg)
-    driver = webdriver.Chrome(service=Service(CHROMEDRIVER), options=opts)
+    browser_tmp = tmp_path / "browser-tmp"
+    browser_tmp.mkdir()
+    service = Service(CHROMEDRIVER, env={**os.environ, "TMPDIR": str(browser_tmp)})
+    driver = webdriver.Chrome(service=service, options=opts)
     try:
         driver.get(server.base + "/")
         WebDriverWait(driver, 60).until(lambda d: d.find_element(By.ID, "map-summary").text not in ("", "loading"))

@@ -28,7 +28,9 @@ from semloc.errors import SemlocError
 
 #: the multipart field that carries the photo
 IMAGE_FIELD = "image"
-#: the largest non-file form field (the intrinsics JSON)
+#: the text fields read (others are skipped, counted against the body limit only)
+TEXT_FIELDS = ("intrinsics", "name")
+#: the largest text form field (the intrinsics JSON)
 MAX_FIELD_BYTES = 64 * 1024
 #: room for the multipart boundaries and part headers on top of the image size limit
 MULTIPART_OVERHEAD = MAX_FIELD_BYTES + 16 * 1024
@@ -57,6 +59,7 @@ class Upload:
     filename: str = ""
     content_type: str = ""
     fields: dict[str, str] = field(default_factory=dict)
+    skipped: list[str] = field(default_factory=list)  # names of the form fields not read
 
 
 def safe_name(filename: str, fallback: str = "upload") -> str:
@@ -95,6 +98,7 @@ class _FormCollector:
         self._headers = {}
         self._name = ""
         self._part_bytes = 0
+        self._buffer = None
 
     def on_header_field(self, data: bytes, start: int, end: int) -> None:
         self._header_field += data[start:end]
@@ -124,8 +128,10 @@ class _FormCollector:
             self._file = open(path, "xb")  # noqa: SIM115 - closed in on_part_end / close()
         elif self._name in self.upload.fields:
             self._fail(422, f"more than one '{self._name}' field in the form")
-        else:
+        elif self._name in TEXT_FIELDS:
             self._buffer = bytearray()
+        else:
+            self.upload.skipped.append(self._name)
 
     def on_part_data(self, data: bytes, start: int, end: int) -> None:
         if self.error is not None:
@@ -224,7 +230,8 @@ async def read_multipart(
         collector.close()
     upload = collector.upload
     if collector.error is None and upload.image_path is None:
-        collector.error = UploadError(422, f"missing form field '{IMAGE_FIELD}' (the photo file)")
+        got = f"; got field(s) {', '.join(repr(n) for n in upload.skipped)}" if upload.skipped else ""
+        collector.error = UploadError(422, f"missing form field '{IMAGE_FIELD}' (the photo file){got}")
     if collector.error is None and upload.image_bytes == 0:
         collector.error = UploadError(422, f"the '{IMAGE_FIELD}' file is empty")
     if collector.error is not None:
