@@ -17,6 +17,7 @@ import signal
 import socket
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 from collections.abc import Iterator
@@ -200,7 +201,7 @@ def api_record(server, hold_out_intrinsics) -> dict:
     return res.json()
 
 
-def test_localize_held_out_photo_over_http(api_record, lund_dataset):
+def test_localize_held_out_photo_over_http(api_record, lund_dataset, hold_out_intrinsics):
     from semloc.geometry import Pose, pose_error
 
     rec = api_record
@@ -440,16 +441,20 @@ def test_web_page_shows_the_pose_of_the_api(server, api_record, hold_out_intrins
         "--disable-gpu",
         "--disable-dev-shm-usage",
         "--window-size=1500,1100",
-        # offline: every request but loopback goes to a dead proxy
+        # offline: every request goes to a dead proxy, except loopback (bypassed implicitly by Chromium)
         "--proxy-server=127.0.0.1:9",
-        "--proxy-bypass-list=<-loopback>",
-        f"--user-data-dir={tmp_path / 'chromium-profile'}",
     ):
         opts.add_argument(arg)
-    browser_tmp = tmp_path / "browser-tmp"
-    browser_tmp.mkdir()
+    # the browser's profile and temp files in a short-named folder of its own (Chromium's socket paths
+    # must stay under ~100 characters, too short for pytest's tmp_path), removed afterwards
+    browser_tmp = Path(tempfile.mkdtemp(prefix="semloc-chromium-"))
+    opts.add_argument(f"--user-data-dir={browser_tmp / 'profile'}")
     service = Service(CHROMEDRIVER, env={**os.environ, "TMPDIR": str(browser_tmp)})
-    driver = webdriver.Chrome(service=service, options=opts)
+    try:
+        driver = webdriver.Chrome(service=service, options=opts)
+    except BaseException:
+        shutil.rmtree(browser_tmp, ignore_errors=True)
+        raise
     try:
         driver.get(server.base + "/")
         WebDriverWait(driver, 60).until(lambda d: d.find_element(By.ID, "map-summary").text not in ("", "loading"))
@@ -487,4 +492,5 @@ def test_web_page_shows_the_pose_of_the_api(server, api_record, hold_out_intrins
         assert shot.stat().st_size > 10_000
     finally:
         driver.quit()
+        shutil.rmtree(browser_tmp, ignore_errors=True)
     _assert_healthy(server)

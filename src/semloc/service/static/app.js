@@ -179,7 +179,8 @@ function showRecord(rec) {
   setField("matches", String(rec.num_matches ?? "–"), rec.num_matches);
   const cam = rec.camera || {};
   const src = rec.camera_source ? ` (from ${rec.camera_source})` : "";
-  setField("camera", cam.model ? `${cam.model} ${cam.width}×${cam.height} [${fmtVec(cam.params, 1)}]${src}` : "–", cam);
+  const params = (cam.params || []).map((p) => String(Number(Number(p).toPrecision(6)))).join(", ");
+  setField("camera", cam.model ? `${cam.model} ${cam.width}×${cam.height} [${params}]${src}` : "–", cam);
   setField("reason", rec.reason || "–");
   const t = rec.timings || {};
   setField("timings", Object.entries(t).map(([k, v]) => `${k} ${(Number(v) * 1000).toFixed(0)} ms`).join(", ") || "–", t);
