@@ -71,18 +71,20 @@ def _env(threads: int) -> dict[str, str]:
     return env
 
 
-def lund_case(out: Path) -> Case:
+def lund_case(out: Path, prebuilt: Path | None = None) -> Case:
     from semloc.datasets.colmap import load_colmap
     from semloc.map import build_map
 
-    map_dir = out / "map-lund-door"
+    map_dir = prebuilt or out / "map-lund-door"
     if not (map_dir / "manifest.json").exists():
         ds = load_colmap(LUND / "images", LUND / "colmap")
         refs = [r for r in ds.references if r.name != LUND_QUERY]
         t0 = time.perf_counter()
         build_map(LUND / "images", replace(ds, references=refs), map_dir, overwrite=True)
         logger.info("Lund door map built in %.1f s", time.perf_counter() - t0)
-    return Case("Lund door (11 refs)", map_dir, [LUND / "images" / LUND_QUERY], [None])
+    manifest = json.loads((map_dir / "manifest.json").read_text())
+    label = f"Lund door ({manifest['num_images']} refs, {manifest['features']['max_keypoints']} kp)"
+    return Case(label, map_dir, [LUND / "images" / LUND_QUERY], [None])
 
 
 def small_case(out: Path, small_dir: Path | None, num_queries: int) -> Case:
@@ -191,6 +193,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--output", type=Path, default=Path("outputs/latency"))
     parser.add_argument("--skip-small", action="store_true", help="only the Lund door map")
+    parser.add_argument("--lund-map", type=Path, help="an existing Lund door map without DSC_0006.JPG (else built)")
     parser.add_argument("--small-dir", type=Path, help="an already generated small benchmark")
     parser.add_argument("--small-queries", type=int, default=5)
     parser.add_argument("--cli-runs", type=int, default=5)
@@ -202,7 +205,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     args.output.mkdir(parents=True, exist_ok=True)
 
-    cases = [lund_case(args.output)]
+    cases = [lund_case(args.output, args.lund_map)]
     if not args.skip_small:
         cases.append(small_case(args.output, args.small_dir, args.small_queries))
     rows: list[Row] = []
