@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import logging
 import signal
+import time
 from pathlib import Path
 from types import FrameType
 
@@ -52,7 +53,9 @@ def run(args: argparse.Namespace) -> int:
     # the app's lifespan then takes this loaded map instead of loading it again
     from semloc.map import Map
 
+    t0 = time.perf_counter()
     the_map = Map.load(args.map_path)
+    logger.info("map %s and its models loaded in %.1f s", args.map_path, time.perf_counter() - t0)
     app = create_app(
         args.map_path,
         loader=lambda _path: the_map,

@@ -180,7 +180,7 @@ def create_app(
             t0 = time.perf_counter()
             the_map = await run_in_threadpool(load, map_path)
             logger.info(
-                "map %s loaded in %.1f s (torch threads per localization: %d)",
+                "map %s ready in %.1f s (torch threads per localization: %d)",
                 map_path,
                 time.perf_counter() - t0,
                 threads,
