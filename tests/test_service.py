@@ -494,3 +494,12 @@ def test_web_page_shows_the_pose_of_the_api(server, api_record, hold_out_intrins
         driver.quit()
         shutil.rmtree(browser_tmp, ignore_errors=True)
     _assert_healthy(server)
+
+
+def test_serve_refuses_a_folder_that_is_not_a_map(tmp_path):
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": SRC}
+    cmd = [sys.executable, "-m", "semloc.cli", "serve", "--map", str(tmp_path), "--port", str(_free_port())]
+    proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 2, proc.stderr[-2000:]
+    errors = [line for line in proc.stderr.splitlines() if "ERROR semloc:" in line]
+    assert len(errors) == 1 and "not a semloc map" in errors[0] and "Traceback" not in proc.stderr, proc.stderr
