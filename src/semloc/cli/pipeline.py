@@ -7,8 +7,11 @@ import logging
 from pathlib import Path
 
 from semloc.cli.common import add_config_args, config_help
+from semloc.datasets import dataset_kinds
 from semloc.pipeline.config import PipelineConfig
-from semloc.pipeline.presets import build_pipeline_config, demo_dataset
+from semloc.pipeline.presets import build_pipeline_config
+from semloc.pipeline.stages import describe_stages
+from semloc.synth import demo_dataset
 
 logger = logging.getLogger(__name__)
 
@@ -29,12 +32,13 @@ def register(sub: argparse._SubParsersAction) -> None:
             "The defaults listed below are the built-in ones; the default preset (always applied first) "
             "and --config change some of them (see docs/pipeline.md)."
         ),
-        epilog=config_help(PipelineConfig),
+        epilog=describe_stages() + "\n\n" + config_help(PipelineConfig),
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("--dataset", type=Path, required=True, help="dataset folder (benchmark, Aachen or 4Seasons)")
-    p.add_argument("--kind", default="auto", help="dataset kind: auto | synth | aachen | fourseasons")
+    p.add_argument("--kind", default="auto", help=f"dataset kind: {' | '.join(dataset_kinds())}")
     p.add_argument("--output", type=Path, required=True, help="output folder (shared by runs: stages are cached)")
+    _add_corrupt_arg(p)
     add_config_args(p)
     p.set_defaults(func=run_command)
 
@@ -61,8 +65,25 @@ def register(sub: argparse._SubParsersAction) -> None:
         "with and without it; optional comma-separated variants (none, <query|reference|both>-<drop|weight>), "
         "default none,query-drop,reference-drop,both-drop,query-weight. Written to OUTPUT/compare-filtering",
     )
+    _add_corrupt_arg(d)
     add_config_args(d)
     d.set_defaults(func=demo_command)
+
+
+def _add_corrupt_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--on-corrupt",
+        choices=["recompute", "stop"],
+        default="recompute",
+        help="a corrupt cached output file: move it to FILE.corrupt-<UTC time> and recompute its stage "
+        "(default), or stop with an error naming it",
+    )
+
+
+def _apply_corrupt_policy(args: argparse.Namespace) -> None:
+    from semloc.pipeline.stages import set_corrupt_policy
+
+    set_corrupt_policy(getattr(args, "on_corrupt", "recompute"))
 
 
 def _report(result) -> None:
@@ -84,6 +105,7 @@ def run_command(args: argparse.Namespace) -> int:
     from semloc.pipeline.run import run_pipeline
 
     conf = build_pipeline_config(args.config, args.overrides)
+    _apply_corrupt_policy(args)
     dataset = load_dataset(args.dataset, args.kind)
     result = run_pipeline(dataset, conf, args.output)
     _report(result)
@@ -94,6 +116,7 @@ def demo_command(args: argparse.Namespace) -> int:
     from semloc.pipeline.run import run_pipeline
 
     variants = _filtering_variants(args.compare_filtering) if args.compare_filtering else []
+    _apply_corrupt_policy(args)
     dataset = demo_dataset(args.preset, args.output / f"benchmark-{args.preset}")
     conf = build_pipeline_config(
         args.config, args.overrides, base=f"synth-{'small' if args.preset == 'full' else args.preset}"
@@ -101,7 +124,7 @@ def demo_command(args: argparse.Namespace) -> int:
     result = run_pipeline(dataset, conf, args.output / "run")
     _report(result)
     if variants:
-        from semloc.semantics.compare import compare_filtering, format_comparison
+        from semloc.experiments.compare_filtering import compare_filtering, format_comparison
 
         # the same stage cache as the demo run: the unfiltered variant and the features are reused
         results = compare_filtering(
@@ -115,7 +138,7 @@ def demo_command(args: argparse.Namespace) -> int:
 def _filtering_variants(text: str) -> list[str]:
     """The ``--compare-filtering`` variants, checked before any work starts."""
     from semloc.errors import SemlocError
-    from semloc.semantics.compare import parse_variants
+    from semloc.experiments.compare_filtering import parse_variants
 
     try:
         return parse_variants(text)

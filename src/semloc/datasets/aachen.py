@@ -22,12 +22,20 @@ from __future__ import annotations
 import logging
 from dataclasses import dataclass, field
 from pathlib import Path, PurePosixPath
+from typing import Any
 
 import numpy as np
 
-from semloc.datasets.base import ImageRecord, LocalizationDataset
-from semloc.datasets.common import DatasetFormatError, first_existing, read_intrinsics_list
+from semloc.datasets.base import DATASETS, DatasetReader, ImageRecord, LocalizationDataset
+from semloc.datasets.common import (
+    DatasetFormatError,
+    finite_values,
+    first_existing,
+    read_intrinsics_list,
+    unit_quaternion,
+)
 from semloc.geometry import Camera, Pose, qvec_to_rotmat
+from semloc.io.names import check_name
 
 logger = logging.getLogger(__name__)
 
@@ -98,7 +106,7 @@ def read_nvm(path: str | Path, read_points: bool = False) -> NvmModel:
         n = int(values[6]) if len(values) >= 7 else -1
         if n < 0 or len(values) != 7 + 4 * n:
             raise DatasetFormatError(f"{path}:{lineno}: point line needs 'x y z r g b n' + 4 values per measurement")
-        xyz[i], rgb[i] = values[:3], values[3:6]
+        xyz[i], rgb[i] = finite_values(values[:3], f"{path}:{lineno}", "point xyz"), values[3:6]
         m = np.array(values[7:], np.float64).reshape(n, 4)
         if n and (m[:, 0].max() >= num_cameras or m[:, 0].min() < 0):
             raise DatasetFormatError(f"{path}:{lineno}: measurement refers to a camera index out of range")
@@ -120,11 +128,12 @@ def _nvm_camera(fields: list[str], path: Path, lineno: int) -> NvmCamera:
         f, *rest = (float(v) for v in fields[1:10])
     except ValueError as err:
         raise DatasetFormatError(f"{path}:{lineno}: cannot parse camera ({err})") from None
-    q, c, radial = np.array(rest[:4]), np.array(rest[4:7]), rest[7]
-    if np.linalg.norm(q) < 1e-8:
-        raise DatasetFormatError(f"{path}:{lineno}: zero quaternion")
+    where = f"{path}:{lineno}"
+    name = check_name(fields[0], where)
+    finite_values([f, *rest[:8]], where, f"camera {name}: f qw qx qy qz cx cy cz radial")
+    q, c, radial = unit_quaternion(rest[:4], where, f"camera {name}: quaternion"), np.array(rest[4:7]), rest[7]
     R = qvec_to_rotmat(q)
-    return NvmCamera(fields[0], f, Pose.from_center(R, c), radial)
+    return NvmCamera(name, f, Pose.from_center(R, c), radial)
 
 
 def detect_version(root: Path) -> str:
@@ -164,6 +173,9 @@ def _references_v11(root: Path) -> list[ImageRecord]:
         cam = rec.cameras[img.camera_id]
         camera = Camera(cam.model.name, cam.width, cam.height, np.asarray(cam.params))
         pose = Pose.from_pycolmap(img.cam_from_world()) if img.has_pose else None
+        if pose is not None:
+            finite_values([*pose.R.ravel(), *pose.t], f"{path} (image {img.name})", "pose")
+        finite_values(camera.params, f"{path} (camera {img.camera_id})", "camera parameters")
         refs.append(ImageRecord(img.name, camera, pose, _sequence(img.name), "reference"))
     return refs
 
@@ -217,3 +229,19 @@ def load_aachen(root: str | Path, version: str = "auto") -> LocalizationDataset:
 
 def is_aachen(root: Path) -> bool:
     return (root / MODEL_V11).is_dir() or (root / NVM_V10).exists()
+
+
+@DATASETS.register("aachen")
+class AachenReader(DatasetReader):
+    """3D-models/aachen_v_1_1/ or 3D-models/aachen_cvpr2018_db.nvm (Aachen Day-Night)"""
+
+    kind = "aachen"
+    default_preset = "aachen"
+    detect_order = 20
+
+    @classmethod
+    def detect(cls, root: Path) -> bool:
+        return is_aachen(root)
+
+    def load(self, root: Path, **options: Any) -> LocalizationDataset:
+        return load_aachen(root, **options)

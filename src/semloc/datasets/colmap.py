@@ -12,12 +12,13 @@ from __future__ import annotations
 import logging
 import math
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
-from semloc.datasets.base import ImageRecord, LocalizationDataset
+from semloc.datasets.base import DATASETS, DatasetReader, ImageRecord, LocalizationDataset
 from semloc.datasets.common import DatasetFormatError
-from semloc.geometry import Camera, Pose
+from semloc.geometry import Camera, Pose, xyzw_to_wxyz
 from semloc.io.images import ImageReadError, image_size
 
 logger = logging.getLogger(__name__)
@@ -105,9 +106,13 @@ def read_colmap_model(model: str | Path) -> tuple[dict[str, Camera], dict[str, P
     for image in sorted(rec.images.values(), key=lambda im: im.name):
         if not image.has_pose:
             continue
-        pose = Pose.from_pycolmap(image.cam_from_world())
-        if not (np.all(np.isfinite(pose.R)) and np.all(np.isfinite(pose.t))):
+        rigid = image.cam_from_world()
+        q = xyzw_to_wxyz(np.asarray(rigid.rotation.quat, np.float64))
+        t = np.asarray(rigid.translation, np.float64)
+        if not (np.all(np.isfinite(q)) and np.all(np.isfinite(t))) or np.linalg.norm(q) < 1e-8:
             raise DatasetFormatError(f"{model / ('images.' + fmt)}: image {image.name!r} has a non-finite pose")
+        # text models print quaternions to ~6 digits: normalise (pycolmap keeps |q| != 1, a non-orthonormal R)
+        pose = Pose.from_qt(q / np.linalg.norm(q), t)
         cameras[image.name] = camera_from_pycolmap(rec.cameras[image.camera_id])
         poses[image.name] = pose
     if not poses:
@@ -151,3 +156,33 @@ def load_colmap(images: str | Path, model: str | Path, name: str = "") -> Locali
             "camera_sources": {r.name: "colmap" for r in records},
         },
     )
+
+
+#: where a dataset folder keeps its COLMAP model, in the order they are looked for
+MODEL_FOLDERS = ("sparse/0", "sparse", "model")
+
+
+def _model_in(root: Path) -> Path | None:
+    for sub in MODEL_FOLDERS:
+        if any((root / sub / f"cameras.{ext}").is_file() for ext in ("bin", "txt")):
+            return root / sub
+    return None
+
+
+@DATASETS.register("colmap")
+class ColmapReader(DatasetReader):
+    """images/ and a COLMAP model in sparse/0/, sparse/ or model/ (every registered image a reference)"""
+
+    kind = "colmap"
+    default_preset = "default"
+    detect_order = 40
+
+    @classmethod
+    def detect(cls, root: Path) -> bool:
+        return (root / "images").is_dir() and _model_in(root) is not None
+
+    def load(self, root: Path, **options: Any) -> LocalizationDataset:
+        model = options.pop("model", None) or _model_in(root)
+        if model is None:
+            raise DatasetFormatError(f"{root}: no COLMAP model in {', '.join(MODEL_FOLDERS)}")
+        return load_colmap(options.pop("images", root / "images"), model, **options)

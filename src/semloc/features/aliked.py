@@ -40,9 +40,12 @@ def _load_aliked(variant: str) -> torch.nn.Module:
 
 @EXTRACTORS.register("aliked")
 class ALIKED(Extractor):
+    uses = ("nms_radius",)
     name = "aliked"
     family = "aliked"
     descriptor_dim = 128
+    #: a 1-px side fails inside ALIKED (IndexError in its keypoint decoding); 2 px gives no keypoints
+    min_side = 2
 
     def __init__(self, conf: ExtractorConfig):
         super().__init__(conf)

@@ -15,26 +15,32 @@ from typing import Any, ClassVar
 import cv2
 import numpy as np
 
-from semloc.config import field
+from semloc.config import ConfigView, check_number, field
+from semloc.io.features import Features
 from semloc.registry import Registry
 
+#: extractor plug-ins: one module per model in this package (``semloc.features.<name>``), found by the
+#: registry itself (see :mod:`semloc.registry`); third-party ones under the entry-point group below
 EXTRACTORS: Registry = Registry(
     "extractor",
-    modules=[
-        "semloc.features.sift",
-        "semloc.features.aliked",
-        "semloc.features.disk",
-        "semloc.features.xfeat",
-        "semloc.features.superpoint",
-    ],
-    hints={
-        "sift": "semloc.features.sift",
-        "aliked": "semloc.features.aliked",
-        "disk": "semloc.features.disk",
-        "xfeat": "semloc.features.xfeat",
-        "superpoint": "semloc.features.superpoint",
-    },
+    package="semloc.features",
+    entry_points="semloc.extractors",
+    skip=("base", "extract", "presets", "torchutils"),
 )
+
+#: ExtractorConfig fields every extractor is subject to (applied by :class:`Extractor` and the store)
+SHARED_FIELDS = (
+    "model",
+    "max_keypoints",
+    "detection_threshold",
+    "resize_max",
+    "resize_force",
+    "grayscale",
+    "remove_borders",
+    "as_half",
+)
+#: fields that change where a model runs, not what it computes: readable by every model, never in cache keys
+RUNTIME_FIELDS = ("device",)
 
 
 @dataclass
@@ -53,34 +59,20 @@ class ExtractorConfig:
     remove_borders: int = field(4, help="drop keypoints closer than this to the border (resized px)")
     as_half: bool = field(True, help="store descriptors as float16")
     device: str = field("cpu", help="torch device")
+    max_pixels: int = field(
+        100_000_000,
+        help="images with more pixels (width x height) are refused as a per-image failure before decoding",
+    )
     options: dict[str, Any] = field({}, help="model-specific options")
 
-
-@dataclass
-class Features:
-    keypoints: np.ndarray  # (N, 2) float32, original-image pixels
-    scores: np.ndarray  # (N,) float32
-    descriptors: np.ndarray  # (N, D) float32
-    image_size: tuple[int, int]  # (width, height) of the original image
-
     def __post_init__(self) -> None:
-        self.keypoints = np.asarray(self.keypoints, np.float32).reshape(-1, 2)
-        self.scores = np.asarray(self.scores, np.float32).reshape(-1)
-        self.descriptors = np.asarray(self.descriptors, np.float32)
-        if self.descriptors.ndim == 1:
-            self.descriptors = self.descriptors.reshape(len(self.keypoints), -1)
-        n = len(self.keypoints)
-        if len(self.scores) != n or len(self.descriptors) != n:
-            raise ValueError(
-                f"inconsistent features: {n} keypoints, {len(self.scores)} scores, {len(self.descriptors)} descriptors"
-            )
-        self.image_size = (int(self.image_size[0]), int(self.image_size[1]))
-
-    def __len__(self) -> int:
-        return len(self.keypoints)
-
-    def subset(self, index: np.ndarray) -> Features:
-        return Features(self.keypoints[index], self.scores[index], self.descriptors[index], self.image_size)
+        # 0 is refused: it used to mean "all" silently; -1 is the documented "all"
+        check_number(self.max_keypoints, "max_keypoints", minimum=1, allowed=(-1,))
+        check_number(self.detection_threshold, "detection_threshold", minimum=0)
+        check_number(self.nms_radius, "nms_radius", minimum=0)
+        check_number(self.resize_max, "resize_max", minimum=0)
+        check_number(self.remove_borders, "remove_borders", minimum=0)
+        check_number(self.max_pixels, "max_pixels", minimum=1)
 
 
 def resize_scale(width: int, height: int, resize_max: int, resize_force: bool) -> float:
@@ -101,12 +93,17 @@ class Extractor(abc.ABC):
     """
 
     name: ClassVar[str] = ""
+    #: the ExtractorConfig fields this model reads besides :data:`SHARED_FIELDS`; they, and only
+    #: they, enter the cache key (:func:`extractor_key`), and reading any other field is an error
+    uses: ClassVar[tuple[str, ...]] = ()
     descriptor_dim: ClassVar[int] = 0
     #: descriptor family a matcher must be built for (e.g. "aliked", "disk", "sift", "superpoint")
     family: ClassVar[str] = ""
+    #: smallest side (pixels, after resizing) the model can run on; smaller images get no keypoints
+    min_side: ClassVar[int] = 1
 
     def __init__(self, conf: ExtractorConfig):
-        self.conf = conf
+        self.conf: ExtractorConfig = ConfigView(conf, SHARED_FIELDS + RUNTIME_FIELDS + ("variant",) + self.uses)  # type: ignore[assignment]
 
     def info(self) -> dict[str, Any]:
         """What a matcher needs to know about these features (stored in the features file)."""
@@ -115,8 +112,16 @@ class Extractor(abc.ABC):
             "family": self.family,
             "variant": self.conf.variant,
             "descriptor_dim": self.descriptor_dim,
-            "conf": dataclasses.asdict(self.conf),
+            "conf": dataclasses.asdict(self.conf.unwrap()),  # type: ignore[attr-defined]
         }
+
+    def too_small(self, width: int, height: int) -> str | None:
+        """Why an image of this size gets no keypoints (too small for the model), or None."""
+        scale = resize_scale(width, height, self.conf.resize_max, self.conf.resize_force)
+        new_w, new_h = max(1, round(width * scale)), max(1, round(height * scale))
+        if min(new_w, new_h) >= self.min_side:
+            return None
+        return f"{width}x{height} px ({new_w}x{new_h} as extracted) is smaller than the {self.min_side} px {self.name} needs"
 
     def __call__(self, image: np.ndarray) -> Features:
         h, w = image.shape[:2]
@@ -129,6 +134,9 @@ class Extractor(abc.ABC):
             resized = cv2.resize(image, (new_w, new_h), interpolation=interp)
         else:
             new_w, new_h, resized = w, h, image
+        if self.too_small(w, h):
+            empty = np.zeros((0, 2), np.float32)
+            return Features(empty, np.zeros(0, np.float32), np.zeros((0, self.descriptor_dim), np.float32), (w, h))
         kpts, scores, desc = self._extract(np.ascontiguousarray(resized, dtype=np.float32))
         kpts = np.asarray(kpts, np.float32).reshape(-1, 2)
         scores = np.asarray(scores, np.float32).reshape(-1)
@@ -161,3 +169,10 @@ class Extractor(abc.ABC):
 def build_extractor(conf: ExtractorConfig) -> Extractor:
     cls = EXTRACTORS.get(conf.model)
     return cls(conf)
+
+
+def extractor_key(conf: ExtractorConfig) -> dict[str, Any]:
+    """What identifies the features ``conf`` makes: the shared fields, the variant and the fields the
+    model in use declares (:attr:`Extractor.uses`) — not the knobs of other models, not the device."""
+    cls = EXTRACTORS.get(conf.model)
+    return {f: getattr(conf, f) for f in (*SHARED_FIELDS, "variant", *cls.uses)}
