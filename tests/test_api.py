@@ -34,7 +34,8 @@ def test_api_example_localizes_the_tiny_benchmark(tiny_benchmark, tmp_path):
     table = proc.stdout
     assert "day" in table and "night" in table
     assert (tmp_path / "out" / "localization" / "poses.txt").exists()
-    # the recall table's "all" row at the loosest threshold: SIFT localizes most day queries
+    # the day row at (5 m, 10°) (columns: condition, queries, three thresholds, medians): SIFT at
+    # 320 px localizes most day queries coarsely
     day = [line for line in table.splitlines() if line.startswith("| day")][0]
-    loosest = float(day.strip("|").split("|")[-1].strip().split()[0].rstrip("%"))
-    assert loosest >= 50.0, table
+    coarse = float(day.strip("|").split("|")[4])
+    assert coarse >= 50.0, table

@@ -31,7 +31,7 @@ import time
 from collections import deque
 from collections.abc import Iterator, Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import ray
 from ray.exceptions import GetTimeoutError, RayActorError, RayError, RayTaskError
@@ -202,7 +202,7 @@ class RayExecutor:
         # Ray sets OMP_NUM_THREADS of an actor's process to its num_cpus; torch / OpenCV threads are
         # set again when a task's worker function is built
         actor = self._actor_cls.options(num_cpus=self.conf.num_cpus, max_restarts=0, max_task_retries=0).remote(threads)
-        self._pid_refs.append(actor.pid.remote())
+        self._pid_refs.append(cast(Any, actor).pid.remote())
         return actor
 
     def _ensure_pool(self) -> None:

@@ -32,6 +32,7 @@ EXTRACTORS: Registry = Registry(
 #: ExtractorConfig fields every extractor is subject to (applied by :class:`Extractor` and the store)
 SHARED_FIELDS = (
     "model",
+    "max_pixels",
     "max_keypoints",
     "detection_threshold",
     "resize_max",
@@ -101,7 +102,8 @@ class Extractor(abc.ABC):
     #: the ExtractorConfig fields this model reads besides :data:`SHARED_FIELDS`; they, and only
     #: they, enter the cache key (:func:`extractor_key`), and reading any other field is an error
     uses: ClassVar[tuple[str, ...]] = ()
-    descriptor_dim: ClassVar[int] = 0
+    #: descriptor width (a class constant, or set per instance when it depends on the variant)
+    descriptor_dim: int = 0
     #: descriptor family a matcher must be built for (e.g. "aliked", "disk", "sift", "superpoint")
     family: ClassVar[str] = ""
     #: smallest side (pixels, after resizing) the model can run on; smaller images get no keypoints

@@ -6,6 +6,7 @@ import logging
 import time
 from collections.abc import Callable, Iterable
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -50,9 +51,10 @@ class ExtractWorker:
     def __init__(self, extractor: Extractor):
         self.extractor = extractor
 
-    def __call__(self, payload: list[tuple[str, bytes | np.ndarray | str]]) -> list[tuple]:
-        out = []
-        max_pixels = int(getattr(getattr(self.extractor, "conf", None), "max_pixels", DEFAULT_MAX_PIXELS))
+    def __call__(self, payload: list[tuple[str, bytes | np.ndarray | str]]) -> list[tuple[Any, ...]]:
+        out: list[tuple[Any, ...]] = []
+        conf = getattr(self.extractor, "conf", None)  # wrappers of an extractor may have none
+        max_pixels = int(conf.max_pixels) if conf is not None else DEFAULT_MAX_PIXELS
         for name, data in payload:
             if isinstance(data, str):  # the driver could not read the file
                 out.append((name, None, data, 0.0, ""))

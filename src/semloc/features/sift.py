@@ -69,7 +69,7 @@ class SIFT(Extractor):
     def __init__(self, conf: ExtractorConfig):
         super().__init__(conf)
         nfeatures = conf.max_keypoints if conf.max_keypoints > 0 else 0
-        self._sift = cv2.SIFT_create(nfeatures=nfeatures, **_opencv_kwargs(conf.options))
+        self._sift = cv2.SIFT.create(nfeatures=nfeatures, **_opencv_kwargs(conf.options))
         self.root = bool(conf.options.get("root", True))
 
     def _extract(self, image: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -23,6 +23,7 @@ from __future__ import annotations
 import logging
 from collections.abc import Mapping
 from pathlib import Path
+from typing import cast
 
 import numpy as np
 import torch
@@ -121,7 +122,9 @@ def fold_batchnorm(net: SuperPointNet) -> SuperPointNet:
     )
     state = {k: v.detach().clone() for k, v in net.state_dict().items() if not k.startswith("bn.")}
     if net.bn is not None:
-        for name, bn in net.bn.items():
+        for name, module in net.bn.items():
+            bn = cast(nn.BatchNorm2d, module)
+            assert bn.running_var is not None and bn.running_mean is not None
             scale = bn.weight.detach() / torch.sqrt(bn.running_var + bn.eps)
             state[f"{name}.weight"] = state[f"{name}.weight"] * scale[:, None, None, None]
             state[f"{name}.bias"] = (state[f"{name}.bias"] - bn.running_mean) * scale + bn.bias.detach()
@@ -208,11 +211,12 @@ def expected_keys(descriptor: bool = True) -> list[str]:
 def _unwrap_state_dict(obj: object, path: Path) -> Mapping[str, torch.Tensor]:
     """Accept a bare state dict or one nested under ``state_dict``/``model``/``model_state_dict``."""
     if isinstance(obj, Mapping):
+        found: Mapping = obj
         for key in ("state_dict", "model_state_dict", "model"):
-            if key in obj and isinstance(obj[key], Mapping):
-                obj = obj[key]
+            if key in found and isinstance(found[key], Mapping):
+                found = found[key]
                 break
-        tensors = {str(k).removeprefix("module."): v for k, v in obj.items() if isinstance(v, torch.Tensor)}
+        tensors = {str(k).removeprefix("module."): v for k, v in found.items() if isinstance(v, torch.Tensor)}
         if tensors:
             return tensors
     raise CheckpointError(f"{path}: not a SuperPoint checkpoint (no state dict of tensors found)")

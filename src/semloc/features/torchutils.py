@@ -79,8 +79,8 @@ def keep_float32(model: torch.nn.Module, class_names: tuple[str, ...], device_ty
     count = 0
     for module in model.modules():
         if type(module).__name__ in class_names and not getattr(module, "_semloc_float32", False):
-            module.forward = _float32_forward(module.forward, device_type)  # type: ignore[method-assign]
-            module._semloc_float32 = True
+            vars(module)["forward"] = _float32_forward(module.forward, device_type)
+            vars(module)["_semloc_float32"] = True
             count += 1
     return count
 

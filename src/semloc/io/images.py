@@ -52,7 +52,8 @@ def _is_16bit_colour(img: Image.Image) -> bool:
     """True for a 16-bit-per-channel RGB(A) file (PIL would decode it to 8 bits)."""
     if img.mode not in ("RGB", "RGBA"):
         return False
-    return any(";16" in str(getattr(tile, "args", "")) for tile in (img.tile or []))
+    tiles = getattr(img, "tile", None) or []  # set by the decoders; not in PIL's type stubs
+    return any(";16" in str(getattr(tile, "args", "")) for tile in tiles)
 
 
 def _read_unchanged(data: bytes) -> np.ndarray:

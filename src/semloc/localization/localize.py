@@ -355,7 +355,7 @@ def localize_query_progressive(
             continue
         est = _solve(corr, keypoints, weights, model, camera, conf, qseed, point_weights)
         num_pnp, solved_at = num_pnp + 1, len(matched)
-        if passes_early_stop(est, len(corr), conf):
+        if est is not None and passes_early_stop(est, len(corr), conf):
             stop = "early"
             stop_reason = (
                 f"{est.num_inliers} inliers ({est.num_inliers / len(corr):.2f} of {len(corr)}) after "

@@ -85,7 +85,9 @@ def _residuals(R: np.ndarray, t: np.ndarray, rays: np.ndarray, points3D: np.ndar
     return np.where(z > 1e-9, err, np.inf)
 
 
-def _pnp(rays: np.ndarray, points3D: np.ndarray, flags: int, guess: tuple[np.ndarray, np.ndarray] | None = None):
+def _pnp(
+    rays: np.ndarray, points3D: np.ndarray, flags: int, guess: tuple[np.ndarray, np.ndarray] | None = None
+) -> tuple[np.ndarray, np.ndarray] | None:
     """OpenCV PnP with identity intrinsics on normalised coordinates → (R, t) or None."""
     K = np.eye(3)
     obj = np.ascontiguousarray(points3D, np.float64).reshape(-1, 1, 3)
@@ -135,7 +137,9 @@ def weighted_ransac(
     rays = camera.cam_from_img(np.ascontiguousarray(points2D, np.float64))
     thresh = conf.ransac_max_error / camera.mean_focal_length()
     rng = np.random.default_rng(seed)
-    best_score, best_mask, best_Rt = -1.0, None, None
+    best_score = -1.0
+    best_mask: np.ndarray | None = None
+    best_Rt: tuple[np.ndarray, np.ndarray] | None = None
     trials = conf.ransac_max_trials
     k = 0
     while k < trials:
@@ -163,7 +167,7 @@ def weighted_ransac(
         trials = _num_trials(
             float(prob[mask].sum()), conf.ransac_confidence, conf.ransac_min_trials, conf.ransac_max_trials
         )
-    if best_mask is None or best_mask.sum() < SAMPLE_SIZE:
+    if best_mask is None or best_Rt is None or best_mask.sum() < SAMPLE_SIZE:
         return None
     pose = Pose(*best_Rt)
     ret = pycolmap.refine_absolute_pose(

@@ -32,7 +32,7 @@ from __future__ import annotations
 import logging
 from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 import torch
@@ -67,7 +67,7 @@ def conv_mlp(channels: Sequence[int]) -> nn.Sequential:
         if i < len(channels) - 1:
             layers.append(nn.BatchNorm1d(channels[i]))
             layers.append(nn.ReLU())
-    nn.init.constant_(layers[-1].bias, 0.0)
+    nn.init.constant_(cast(Any, layers[-1]).bias, 0.0)
     return nn.Sequential(*layers)
 
 
@@ -148,6 +148,8 @@ class AttentionalGNN(nn.Module):
 
 class SuperGlueNet(nn.Module):
     """The SuperGlue network (state-dict keys in the public checkpoint format)."""
+
+    bin_score: nn.Parameter  # registered in __init__
 
     def __init__(
         self,

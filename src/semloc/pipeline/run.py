@@ -8,7 +8,7 @@ import json
 import logging
 import shutil
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -16,7 +16,7 @@ from typing import Any
 from semloc.config import config_hash, save_yaml, to_dict
 from semloc.datasets.base import LocalizationDataset, reader_for
 from semloc.evaluation.evaluate import evaluate
-from semloc.executor import build_executor
+from semloc.executor import Executor, build_executor
 from semloc.io.atomic import atomic_path, atomic_write_text
 from semloc.io.poses import read_submission
 from semloc.pipeline.config import PipelineConfig
@@ -109,6 +109,17 @@ def _write_submissions(dataset: LocalizationDataset, conf: PipelineConfig, poses
     return reader_for(dataset).write_submissions(dataset, read_submission(poses), run_dir, conf.submission_names)
 
 
+def _stage_fn(
+    spec: StageSpec, dataset: LocalizationDataset, conf: PipelineConfig, inputs: dict[str, Path], executor: Executor
+) -> Callable[[Path], dict[str, Path]]:
+    """The stage's function bound to everything but its folder (what :func:`run_stage` calls)."""
+
+    def run(folder: Path) -> dict[str, Path]:
+        return spec.fn(StageRun(spec, dataset, conf, folder, inputs, executor))
+
+    return run
+
+
 def run_pipeline(
     dataset: LocalizationDataset,
     conf: PipelineConfig,
@@ -135,10 +146,7 @@ def run_pipeline(
             spec = stage.spec
             assert spec is not None
             inputs = {arg: stages[ref.split(".")[0]].outputs[ref.split(".", 1)[1]] for arg, ref in stage.inputs.items()}
-            run_stage(
-                stage,
-                lambda d, spec=spec, inputs=inputs: spec.fn(StageRun(spec, dataset, conf, d, inputs, executor)),
-            )
+            run_stage(stage, _stage_fn(spec, dataset, conf, inputs, executor))
     finally:
         executor.close()
     if "localization" not in stages:
