@@ -58,7 +58,7 @@ class XFeat(Extractor):
             ("xfeat", str(self.device)), _load_xfeat
         )
         self.xfeat.to(self.device)
-        self.xfeat.dev = self.device  # XFeat moves its inputs to .dev
+        vars(self.xfeat)["dev"] = self.device  # XFeat moves its inputs to .dev (a plain attribute)
 
     def _detect(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """XFeat's sparse detection on a 1×C×H×W tensor with H, W multiples of 32."""
