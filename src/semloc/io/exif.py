@@ -123,7 +123,7 @@ def focal_from_exif(info: ExifInfo, width: int, height: int) -> tuple[float, str
 
 def centred_camera(focal: float, width: int, height: int) -> Camera:
     """SIMPLE_RADIAL camera with principal point at the centre and no distortion (COLMAP convention)."""
-    return Camera("SIMPLE_RADIAL", width, height, [float(focal), width / 2.0, height / 2.0, 0.0])
+    return Camera("SIMPLE_RADIAL", width, height, np.array([float(focal), width / 2.0, height / 2.0, 0.0]))
 
 
 def default_camera(width: int, height: int) -> Camera:

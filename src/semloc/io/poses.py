@@ -262,10 +262,11 @@ def write_relocalization(path: str | Path, entries: Iterable[RelocalizationEntry
 
 # -- ground truth --------------------------------------------------------------------------------
 
-PoseFormat = Literal["auto", "submission", "fourseasons", "relocalization", "colmap"]
+DetectedPoseFormat = Literal["submission", "fourseasons", "relocalization", "colmap"]
+PoseFormat = Literal["auto", DetectedPoseFormat]
 
 
-def detect_pose_format(path: str | Path) -> str:
+def detect_pose_format(path: str | Path) -> DetectedPoseFormat:
     """Guess a pose file's format from its first entry (a folder is a COLMAP model)."""
     path = Path(path)
     if path.is_dir():

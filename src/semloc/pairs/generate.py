@@ -104,7 +104,7 @@ def query_pairs_from_poses(
 def frustum_samples(record: ImageRecord, near: float, far: float, grid: tuple[int, int] = (8, 6), depths: int = 6):
     """World points filling the view frustum of ``record`` between ``near`` and ``far`` metres: a
     pixel grid back-projected at geometrically spaced depths (G×3)."""
-    cam, pose = record.camera, record.pose
+    cam, pose = record.camera, _pose(record)
     K_inv = np.linalg.inv(cam.K())
     u = (np.arange(grid[0]) + 0.5) * cam.width / grid[0] - 0.5
     v = (np.arange(grid[1]) + 0.5) * cam.height / grid[1] - 0.5
@@ -122,7 +122,7 @@ def frustum_overlap(records: Sequence[ImageRecord], near: float = 1.0, far: floa
     samples = [frustum_samples(r, near, far) for r in records]
     seen = np.zeros((n, n))
     for j, rec in enumerate(records):
-        cam, pose, K = rec.camera, rec.pose, rec.camera.K()
+        cam, pose, K = rec.camera, _pose(rec), rec.camera.K()
         for i in range(n):
             if i == j:
                 continue
