@@ -158,7 +158,7 @@ def parse_intrinsics(data: dict[str, Any] | Camera, width: int, height: int, whe
             raise IntrinsicsError(f"{where}: params, width and height must be numbers") from None
         if not all(math.isfinite(v) for v in values) or values[0] <= 0:
             raise IntrinsicsError(f"{where}.params: non-finite or non-positive focal length in {values}")
-        cam = Camera(model, w, h, values)
+        cam = Camera(model, w, h, np.array(values))
     if (cam.width, cam.height) != (width, height):
         raise IntrinsicsError(
             f"{where}: camera is {cam.width}x{cam.height} but the photo is {width}x{height} (EXIF orientation applied)"

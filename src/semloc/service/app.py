@@ -434,7 +434,7 @@ def _set_threads(threads: int) -> None:
 def _mount_docs(app: FastAPI) -> None:
     """Swagger UI at /docs from the swagger-ui-bundle-v2 package (no CDN); a plain page without it."""
     try:
-        from swagger_ui_bundle import swagger_ui_path
+        from swagger_ui_bundle import swagger_ui_path  # type: ignore[import-untyped]  # ships no py.typed/stubs
     except ImportError:
         swagger_ui_path = None
 
