@@ -17,6 +17,7 @@ import signal
 import socket
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 from collections.abc import Iterator
@@ -34,6 +35,8 @@ LUND = Path(__file__).parent / "data" / "lund_door"
 HOLD_OUT = "DSC_0006.JPG"
 PHOTO = LUND / "images" / HOLD_OUT
 UPLOAD_LIMIT_MB = 1
+#: the test map's settings on top of the default preset (ALIKED-n16 + LightGlue)
+MAP_OVERRIDES = ["features.max_keypoints=1024", "reference_pairs.num_pairs=5", "retrieval.num_loc=4"]
 SRC = str(Path(__file__).resolve().parents[1] / "src")
 
 pytestmark = pytest.mark.slow
@@ -51,7 +54,9 @@ def lund_dataset():
 
 @pytest.fixture(scope="session")
 def lund_map(tmp_path_factory, lund_dataset) -> Path:
-    """A map (default preset) built once from the 11 Lund door photos other than HOLD_OUT.
+    """A map built once from the 11 Lund door photos other than HOLD_OUT: the default preset with
+    MAP_OVERRIDES (fewer keypoints and pairs keep it within minutes on 2 cores; the held-out photo still
+    localizes ~5x inside the tolerances).
 
     SEMLOC_SERVICE_TEST_MAP may name a map this fixture built before (to iterate on the service
     tests without rebuilding it: the build takes minutes on 2 cores)."""
@@ -66,7 +71,7 @@ def lund_map(tmp_path_factory, lund_dataset) -> Path:
     refs = [r for r in lund_dataset.references if r.name != HOLD_OUT]
     assert len(refs) == 11
     out = tmp_path_factory.mktemp("service-map") / f"lund-without-{Path(HOLD_OUT).stem}"
-    return build_map(LUND / "images", replace(lund_dataset, references=refs), out)
+    return build_map(LUND / "images", replace(lund_dataset, references=refs), out, overrides=MAP_OVERRIDES)
 
 
 @pytest.fixture(scope="session")
@@ -196,7 +201,7 @@ def api_record(server, hold_out_intrinsics) -> dict:
     return res.json()
 
 
-def test_localize_held_out_photo_over_http(api_record, lund_dataset):
+def test_localize_held_out_photo_over_http(api_record, lund_dataset, hold_out_intrinsics):
     from semloc.geometry import Pose, pose_error
 
     rec = api_record
@@ -436,13 +441,20 @@ def test_web_page_shows_the_pose_of_the_api(server, api_record, hold_out_intrins
         "--disable-gpu",
         "--disable-dev-shm-usage",
         "--window-size=1500,1100",
-        # offline: every request but loopback goes to a dead proxy
+        # offline: every request goes to a dead proxy, except loopback (bypassed implicitly by Chromium)
         "--proxy-server=127.0.0.1:9",
-        "--proxy-bypass-list=<-loopback>",
-        f"--user-data-dir={tmp_path / 'chromium-profile'}",
     ):
         opts.add_argument(arg)
-    driver = webdriver.Chrome(service=Service(CHROMEDRIVER), options=opts)
+    # the browser's profile and temp files in a short-named folder of its own (Chromium's socket paths
+    # must stay under ~100 characters, too short for pytest's tmp_path), removed afterwards
+    browser_tmp = Path(tempfile.mkdtemp(prefix="semloc-chromium-"))
+    opts.add_argument(f"--user-data-dir={browser_tmp / 'profile'}")
+    service = Service(CHROMEDRIVER, env={**os.environ, "TMPDIR": str(browser_tmp)})
+    try:
+        driver = webdriver.Chrome(service=service, options=opts)
+    except BaseException:
+        shutil.rmtree(browser_tmp, ignore_errors=True)
+        raise
     try:
         driver.get(server.base + "/")
         WebDriverWait(driver, 60).until(lambda d: d.find_element(By.ID, "map-summary").text not in ("", "loading"))
@@ -480,4 +492,14 @@ def test_web_page_shows_the_pose_of_the_api(server, api_record, hold_out_intrins
         assert shot.stat().st_size > 10_000
     finally:
         driver.quit()
+        shutil.rmtree(browser_tmp, ignore_errors=True)
     _assert_healthy(server)
+
+
+def test_serve_refuses_a_folder_that_is_not_a_map(tmp_path):
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": SRC}
+    cmd = [sys.executable, "-m", "semloc.cli", "serve", "--map", str(tmp_path), "--port", str(_free_port())]
+    proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 2, proc.stderr[-2000:]
+    errors = [line for line in proc.stderr.splitlines() if "ERROR semloc:" in line]
+    assert len(errors) == 1 and "not a semloc map" in errors[0] and "Traceback" not in proc.stderr, proc.stderr

@@ -6,7 +6,7 @@ import argparse
 import logging
 from pathlib import Path
 
-from semloc.cli.common import add_config_args, config_help
+from semloc.cli.common import add_config_args, add_executor_args, config_help, executor_overrides
 from semloc.datasets import dataset_kinds
 from semloc.pipeline.config import PipelineConfig
 from semloc.pipeline.presets import build_pipeline_config
@@ -40,6 +40,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--output", type=Path, required=True, help="output folder (shared by runs: stages are cached)")
     _add_corrupt_arg(p)
     add_config_args(p)
+    add_executor_args(p)
     p.set_defaults(func=run_command)
 
     d = sub.add_parser(
@@ -67,6 +68,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     _add_corrupt_arg(d)
     add_config_args(d)
+    add_executor_args(d)
     d.set_defaults(func=demo_command)
 
 
@@ -104,7 +106,7 @@ def run_command(args: argparse.Namespace) -> int:
     from semloc.datasets import load_dataset
     from semloc.pipeline.run import run_pipeline
 
-    conf = build_pipeline_config(args.config, args.overrides)
+    conf = build_pipeline_config(args.config, args.overrides + executor_overrides(args))
     _apply_corrupt_policy(args)
     dataset = load_dataset(args.dataset, args.kind)
     result = run_pipeline(dataset, conf, args.output)
@@ -119,7 +121,9 @@ def demo_command(args: argparse.Namespace) -> int:
     _apply_corrupt_policy(args)
     dataset = demo_dataset(args.preset, args.output / f"benchmark-{args.preset}")
     conf = build_pipeline_config(
-        args.config, args.overrides, base=f"synth-{'small' if args.preset == 'full' else args.preset}"
+        args.config,
+        args.overrides + executor_overrides(args),
+        base=f"synth-{'small' if args.preset == 'full' else args.preset}",
     )
     result = run_pipeline(dataset, conf, args.output / "run")
     _report(result)

@@ -24,10 +24,12 @@ from __future__ import annotations
 
 import json
 import logging
+import shutil
+import tempfile
 import time
 import zlib
 from collections import defaultdict
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -35,6 +37,16 @@ import numpy as np
 from tqdm import tqdm
 
 from semloc.datasets.base import ImageRecord
+from semloc.executor import (
+    Executor,
+    ExecutorConfig,
+    LocalExecutor,
+    Task,
+    WorkUnit,
+    as_executor,
+    chunk_size,
+    make_units,
+)
 from semloc.geometry import Pose
 from semloc.io.atomic import atomic_write_text
 from semloc.io.h5 import read_attrs, read_entry, read_matches
@@ -54,6 +66,12 @@ SUMMARY_FILE = "summary.json"
 
 #: ``match_fn(query, reference) -> (K, 2)`` int matches (query keypoint index, reference keypoint index)
 MatchFn = Callable[[str, str], np.ndarray]
+
+#: queries per work unit when the executor config does not say
+LOCALIZE_CHUNK = 4
+
+#: a query's matches to its retrieved references, read by the driver: reference name → M×2 (query, ref) indices
+PairMatches = dict[str, np.ndarray]
 
 
 @dataclass
@@ -121,7 +139,10 @@ def matches_file_reader(matches: str | Path) -> MatchFn:
     return read
 
 
-def _to_match_fn(matches: str | Path | MatchFn) -> MatchFn:
+def _to_match_fn(matches: str | Path | MatchFn | PairMatches) -> MatchFn:
+    if isinstance(matches, dict):  # already read by the driver (a worker's input)
+        pair_matches = matches
+        return lambda query, reference: pair_matches.get(reference, np.zeros((0, 2), np.int64))
     return matches if callable(matches) else matches_file_reader(matches)
 
 
@@ -188,7 +209,13 @@ def covisibility_clusters(references: Sequence[str], model: ReferenceModel) -> l
     return [[references[i] for i in g] for g in ordered]
 
 
-def _query_inputs(features: Path, name: str, want_weights: bool) -> tuple[np.ndarray, np.ndarray | None]:
+#: a query's keypoints (and keypoint weights), read by the driver
+QueryFeatures = tuple[np.ndarray, np.ndarray | None]
+
+
+def _query_inputs(features: Path | QueryFeatures, name: str, want_weights: bool) -> QueryFeatures:
+    if isinstance(features, tuple):
+        return features
     entry = read_entry(features, name)
     weights = entry.get("weights") if want_weights else None
     return entry["keypoints"].astype(np.float64), (None if weights is None else weights.astype(np.float64))
@@ -268,11 +295,13 @@ def _finish(
 def _prepare(
     query: ImageRecord,
     model: ReferenceModel,
-    features: str | Path,
+    features: str | Path | QueryFeatures,
     conf: LocalizationConfig,
     point_weights: dict[int, float] | None,
 ) -> tuple[np.ndarray, np.ndarray | None]:
-    keypoints, weights = _query_inputs(Path(features), query.name, conf.weighted)
+    keypoints, weights = _query_inputs(
+        features if isinstance(features, tuple) else Path(features), query.name, conf.weighted
+    )
     if conf.weighted and weights is None:
         if not point_weights:
             logger.warning("%s: no 'weights' in the features file; weighted RANSAC uses uniform weights", query.name)
@@ -326,7 +355,7 @@ def localize_query_progressive(
             continue
         est = _solve(corr, keypoints, weights, model, camera, conf, qseed, point_weights)
         num_pnp, solved_at = num_pnp + 1, len(matched)
-        if passes_early_stop(est, len(corr), conf):
+        if est is not None and passes_early_stop(est, len(corr), conf):
             stop = "early"
             stop_reason = (
                 f"{est.num_inliers} inliers ({est.num_inliers / len(corr):.2f} of {len(corr)}) after "
@@ -366,8 +395,8 @@ def _localize_query(
     query: ImageRecord,
     retrieved: Sequence[str],
     model: ReferenceModel,
-    features: str | Path,
-    matches: str | Path | MatchFn,
+    features: str | Path | QueryFeatures,
+    matches: str | Path | MatchFn | PairMatches,
     conf: LocalizationConfig,
     seed: int,
     point_weights: dict[int, float] | None = None,
@@ -414,8 +443,8 @@ def localize_query(
     query: ImageRecord,
     retrieved: Sequence[str],
     model: ReferenceModel,
-    features: str | Path,
-    matches: str | Path | MatchFn,
+    features: str | Path | QueryFeatures,
+    matches: str | Path | MatchFn | PairMatches,
     conf: LocalizationConfig,
     seed: int,
     point_weights: dict[int, float] | None = None,
@@ -424,6 +453,107 @@ def localize_query(
     with ``conf.progressive``); never raises for a query without matches or with a degenerate
     (e.g. planar) configuration — that is a fallback. ``matches``: a matches file or a :data:`MatchFn`."""
     return _localize_query(query, retrieved, model, features, matches, conf, seed, point_weights)[0]
+
+
+def read_query_inputs(
+    query: str, retrieved: Sequence[str], features: Path, matches: Path, want_weights: bool
+) -> tuple[QueryFeatures, PairMatches]:
+    """What a worker needs from the files to localize ``query``: its keypoints (and weights) and its
+    matches to each retrieved reference that has any."""
+    pair_matches: PairMatches = {}
+    for ref in dict.fromkeys(retrieved):
+        try:
+            pair_matches[ref] = read_matches(matches, query, ref)[0]
+        except KeyError:
+            continue
+    return _query_inputs(features, query, want_weights), pair_matches
+
+
+#: the reference model for a worker: its folder (same filesystem) or its files' bytes (shipped)
+ModelSource = str | dict[str, bytes]
+
+
+def model_source(model: Path, remote: bool) -> ModelSource:
+    """The model folder's path, or for workers without the driver's filesystem its files' contents."""
+    if not remote:
+        return str(model)
+    return {p.name: p.read_bytes() for p in sorted(model.iterdir()) if p.is_file()}
+
+
+class LocalizeWorker:
+    """Runs on a worker: ``[(query, retrieved, QueryFeatures, PairMatches)]`` in, ``[(QueryResult,
+    QueryInliers)]`` out."""
+
+    def __init__(self, model: ReferenceModel, conf: LocalizationConfig, seed: int, point_weights: dict[int, float]):
+        self.model, self.conf, self.seed, self.point_weights = model, conf, seed, point_weights
+
+    def __call__(
+        self, payload: list[tuple[ImageRecord, list[str], QueryFeatures, PairMatches]]
+    ) -> list[tuple[QueryResult, QueryInliers]]:
+        return [
+            _localize_query(q, retrieved, self.model, feats, matches, self.conf, self.seed, self.point_weights)
+            for q, retrieved, feats, matches in payload
+        ]
+
+
+def make_localize_worker(
+    source: ModelSource, conf: LocalizationConfig, seed: int, point_weights: dict[int, float]
+) -> LocalizeWorker:
+    """Worker setup: the reference model is opened once per worker (from its shipped files when
+    the worker has no access to the driver's filesystem)."""
+    if isinstance(source, dict):
+        folder = Path(tempfile.mkdtemp(prefix="semloc-model-"))
+        try:
+            for name, data in source.items():
+                (folder / name).write_bytes(data)
+            model = ReferenceModel(folder)  # read into memory: the copy is not needed afterwards
+        finally:
+            shutil.rmtree(folder, ignore_errors=True)
+        return LocalizeWorker(model, conf, seed, point_weights)
+    return LocalizeWorker(ReferenceModel(source), conf, seed, point_weights)
+
+
+def _localize_all(
+    todo: Sequence[ImageRecord],
+    retrieval: dict[str, list[str]],
+    ref_model: ReferenceModel,
+    model: Path,
+    features: Path,
+    matches: str | Path | None,
+    source: str | Path | MatchFn,
+    conf: LocalizationConfig,
+    seed: int,
+    point_weights: dict[int, float],
+    executor: Executor,
+) -> Iterator[tuple[QueryResult, QueryInliers]]:
+    """Every query of ``todo`` localized, in order: through ``executor`` in work units of queries
+    whose inputs the driver reads (from the matches file), or here with an on-demand ``source``."""
+    if callable(source) or matches is None:
+        for query in tqdm(todo, desc="localize", unit="query", disable=None):
+            yield _localize_query(
+                query, retrieval.get(query.name, []), ref_model, features, source, conf, seed, point_weights
+            )
+        return
+    matches_path = Path(matches)
+
+    def load_unit(unit: WorkUnit) -> list[tuple[ImageRecord, list[str], QueryFeatures, PairMatches]]:
+        out = []
+        for query in unit.items:
+            retrieved = retrieval.get(query.name, [])
+            feats, pair_matches = read_query_inputs(query.name, retrieved, features, matches_path, conf.weighted)
+            out.append((query, retrieved, feats, pair_matches))
+        return out
+
+    task = Task(
+        "localize",
+        setup=make_localize_worker,
+        setup_args=(model_source(model, executor.remote), conf, seed, point_weights),
+        load=load_unit,
+        local_worker=LocalizeWorker(ref_model, conf, seed, point_weights),
+    )
+    units = make_units(list(todo), chunk_size(executor.conf, LOCALIZE_CHUNK), name=lambda q: q.name)
+    for _, results in executor.map_units(task, units, desc="localize", unit="query"):
+        yield from results
 
 
 def read_log(path: str | Path) -> dict[str, QueryResult]:
@@ -462,6 +592,7 @@ def localize(
     seed: int = 0,
     match_fn: MatchFn | None = None,
     precision: str = "",
+    executor: Executor | ExecutorConfig | None = None,
 ) -> Path:
     """Localize every query; returns the poses file (``<output>/poses.txt``). Queries already in
     ``<output>/log.jsonl`` are not redone.
@@ -500,16 +631,32 @@ def localize(
         if path.exists() and path.stat().st_size and not path.read_bytes().endswith(b"\n"):
             with open(path, "a") as fh:  # a killed run left half a line: end it, the readers skip it
                 fh.write("\n")
-    with open(log_path, "a") as log, open(inliers_path, "a") as inl:
-        for query in tqdm(todo, desc="localize", unit="query", disable=None):
-            res, inliers = _localize_query(
-                query, retrieval.get(query.name, []), ref_model, features, source, conf, seed, point_weights
-            )
-            res.precision = precision
-            write_inliers(inl, inliers)  # before the log line: a logged query always has its inliers
-            log.write(json.dumps(asdict(res)) + "\n")
-            log.flush()
-            done[res.name] = res
+    executor_, owned = as_executor(executor, output / "ray")
+    if match_fn is not None and executor_.remote:
+        logger.info("on-demand matching runs in this process: localization is not distributed")
+    try:
+        with open(log_path, "a") as log, open(inliers_path, "a") as inl:
+            for res, inliers in _localize_all(
+                todo,
+                retrieval,
+                ref_model,
+                Path(model),
+                Path(features),
+                matches,
+                source,
+                conf,
+                seed,
+                point_weights,
+                executor_ if match_fn is None else LocalExecutor(),
+            ):
+                res.precision = precision
+                write_inliers(inl, inliers)  # before the log line: a logged query always has its inliers
+                log.write(json.dumps(asdict(res)) + "\n")
+                log.flush()
+                done[res.name] = res
+    finally:
+        if owned:
+            executor_.close()
     results = [done[n] for n in sorted(names)]
     write_submission(poses_path, {r.name: r.pose for r in results}, name_style="full")
     fallbacks = [r.name for r in results if r.fallback]

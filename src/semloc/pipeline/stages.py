@@ -40,6 +40,7 @@ from semloc import __version__
 from semloc.config import config_hash, from_dict, to_dict
 from semloc.datasets.base import ImageRecord, LocalizationDataset
 from semloc.errors import SemlocError
+from semloc.executor import Executor
 from semloc.features.base import extractor_key
 from semloc.features.extract import extract
 from semloc.io.atomic import atomic_write_text
@@ -155,6 +156,8 @@ class StageRun:
     conf: PipelineConfig
     dir: Path
     inputs: dict[str, Path]
+    #: where the stage's work units run (local or Ray); never part of a key
+    executor: Executor | None = None
 
     def input(self, name: str) -> Path:
         return self.inputs[name]
@@ -393,7 +396,12 @@ def _features(run: StageRun) -> dict[str, Path]:
         transform = MaskImages(run.input("masks"), sem.mask_groups, _side_names(ds, sem.mask_side))
     try:
         path = extract(
-            ds.image_dir, run.conf.features, run.dir / "features.h5", names=_all_names(ds), image_transform=transform
+            ds.image_dir,
+            run.conf.features,
+            run.dir / "features.h5",
+            names=_all_names(ds),
+            image_transform=transform,
+            executor=run.executor,
         )
     finally:
         if transform is not None:
@@ -420,6 +428,7 @@ def _match(run: StageRun) -> dict[str, Path]:
         run.conf.matching,
         run.dir / "matches.h5",
         features_ref=run.input("features_ref"),
+        executor=run.executor,
     )
     return {"matches": matches}
 
@@ -434,6 +443,7 @@ def _match_references(run: StageRun) -> dict[str, Path]:
         run.dir / "matches.h5",
         features_ref=run.input("features_ref"),
         geometry=pose_geometry(run.dataset.references),
+        executor=run.executor,
     )
     return {"matches": matches}
 
@@ -443,6 +453,8 @@ def _uses_geometry(conf: PipelineConfig) -> bool:
 
 
 def _mapping(run: StageRun) -> dict[str, Path]:
+    if run.executor is not None and run.executor.remote:
+        logger.info("mapping runs on this node: COLMAP triangulation / SfM is not distributed")
     conf, ds = run.conf, run.dataset
     model = build_model(
         ds.references,
@@ -469,6 +481,7 @@ def _query_pairs(run: StageRun) -> dict[str, Path]:
             conf.retrieval,
             run.dir,
             images=ds.image_dir,
+            executor=run.executor,
         )
     elif qp.method == "poses":
         path = query_pairs_from_poses(queries, refs, run.dir / "pairs-query.txt", conf.retrieval.num_loc, qp.max_angle)
@@ -506,6 +519,7 @@ def _localization(run: StageRun) -> dict[str, Path]:
         loc_conf,
         run.dir,
         seed=run.conf.seed,
+        executor=run.executor,
     )
     return {"poses": poses, **outputs}
 
