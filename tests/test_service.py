@@ -441,8 +441,9 @@ def test_web_page_shows_the_pose_of_the_api(server, api_record, hold_out_intrins
         "--disable-gpu",
         "--disable-dev-shm-usage",
         "--window-size=1500,1100",
-        # offline: every request goes to a dead proxy, except loopback (bypassed implicitly by Chromium)
+        # offline: every request goes to a dead proxy, except the service on loopback
         "--proxy-server=127.0.0.1:9",
+        "--proxy-bypass-list=127.0.0.1;localhost;[::1]",
     ):
         opts.add_argument(arg)
     # the browser's profile and temp files in a short-named folder of its own (Chromium's socket paths
