@@ -5,6 +5,9 @@ from __future__ import annotations
 import os
 
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+# one thread per test process (set before torch loads): results that are compared bit for bit (Ray
+# workers against the local run, reruns against first runs) then use the same float reductions
+os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 # torchvision (through torch's triton import) segfaults when first imported after an EGL context
 # exists; load it before any fixture renders the synthetic benchmark
