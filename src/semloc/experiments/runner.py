@@ -219,10 +219,10 @@ def record_from_run_dir(folder: str | Path, dataset: str | None = None) -> RunRe
     from semloc.config import read_yaml
 
     conf = read_yaml(conf_path) if conf_path.exists() else {}
+    image_dir = summary.get("image_dir")
     features_marker = Path(summary["stages"]["features"]["dir"]) / "stage.json"
-    image_dir = (
-        json.loads(features_marker.read_text())["key"]["dataset"]["image_dir"] if features_marker.exists() else None
-    )
+    if image_dir is None and features_marker.exists():  # a run written by semloc 0.1.0
+        image_dir = json.loads(features_marker.read_text())["key"].get("dataset", {}).get("image_dir")
     ds = None
     if dataset:
         from semloc.datasets import load_dataset

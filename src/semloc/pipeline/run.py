@@ -160,6 +160,7 @@ def run_pipeline(
     model_stats = stages["mapping"].outputs.get("stats") if "mapping" in stages else None
     summary = {
         "dataset": dataset.name,
+        "image_dir": str(Path(dataset.image_dir).resolve()),
         "seed": conf.seed,
         "config_hash": run_dir.name,
         "poses": str(poses),
