@@ -51,6 +51,7 @@ class Counting:
 
     def __init__(self, conf: ExtractorConfig):
         self.inner = build_extractor(conf)
+        self.conf = self.inner.conf
         self.calls = 0
 
     def info(self):
