@@ -124,8 +124,13 @@ def make_units(items: Sequence[Any], size: int, name: Callable[[Any], str] = str
 
 
 def chunk_size(conf: ExecutorConfig | None, default: int) -> int:
-    """Items per work unit: ``conf.chunk_size`` if set, else the stage's ``default``."""
-    return conf.chunk_size if conf is not None and conf.chunk_size > 0 else default
+    """Items per work unit: ``conf.chunk_size`` if set; else, in this process, one item at a time (each
+    is stored as soon as it is done: a kill loses at most the item in flight); else the stage's ``default``."""
+    if conf is not None and conf.chunk_size > 0:
+        return conf.chunk_size
+    if conf is None or conf.kind == "local":
+        return 1
+    return default
 
 
 class Executor(Protocol):
