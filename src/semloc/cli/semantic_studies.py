@@ -25,14 +25,10 @@ def register(ssub: argparse._SubParsersAction) -> None:
     register_sweep(ssub)
 
 
-def register_compare(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser(
-        "compare",
-        help="recall table with and without dynamic-keypoint filtering (query / reference / both, drop / weight)",
-        description="Run the pipeline once per filtering variant and print recall and dynamic-inlier counts.",
-    )
+def _pipeline_args(p: argparse.ArgumentParser, output_help: str, set_example: str) -> None:
+    """The arguments of a study that runs the pipeline: dataset, output, kind, config, --set, cache."""
     p.add_argument("--dataset", type=Path, required=True, help="dataset folder")
-    p.add_argument("--output", type=Path, required=True, help="output folder (stage cache shared by the variants)")
+    p.add_argument("--output", type=Path, required=True, help=output_help)
     p.add_argument("--kind", default="auto", help=f"dataset kind: {' | '.join(dataset_kinds())}")
     p.add_argument("--config", help="pipeline YAML config or preset name (see `semloc run --help`)")
     p.add_argument(
@@ -41,9 +37,18 @@ def register_compare(sub: argparse._SubParsersAction) -> None:
         action="append",
         default=[],
         metavar="KEY=VALUE",
-        help="override a pipeline key, e.g. --set semantics.segmentation.provider=labels",
+        help=f"override a pipeline key, e.g. --set {set_example}",
     )
     p.add_argument("--pipeline-output", type=Path, help="stage cache of the pipeline (default OUTPUT/pipeline)")
+
+
+def register_compare(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "compare",
+        help="recall table with and without dynamic-keypoint filtering (query / reference / both, drop / weight)",
+        description="Run the pipeline once per filtering variant and print recall and dynamic-inlier counts.",
+    )
+    _pipeline_args(p, "output folder (stage cache shared by the variants)", "semantics.segmentation.provider=labels")
     p.add_argument(
         "--variants",
         default=",".join(DEFAULT_VARIANTS),
@@ -107,19 +112,7 @@ def register_sweep(sub: argparse._SubParsersAction) -> None:
         epilog=config_help(SweepConfig, "sweep keys (--sweep KEY=VALUE)"),
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    p.add_argument("--dataset", type=Path, required=True, help="dataset folder")
-    p.add_argument("--output", type=Path, required=True, help="output folder")
-    p.add_argument("--kind", default="auto", help=f"dataset kind: {' | '.join(dataset_kinds())}")
-    p.add_argument("--config", help="pipeline YAML config or preset name (see `semloc run --help`)")
-    p.add_argument(
-        "--set",
-        dest="overrides",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="override a pipeline key, e.g. --set features.max_keypoints=1024",
-    )
-    p.add_argument("--pipeline-output", type=Path, help="stage cache of the pipeline (default OUTPUT/pipeline)")
+    _pipeline_args(p, "output folder", "features.max_keypoints=1024")
     p.add_argument(
         "--sweep",
         dest="sweep_overrides",
