@@ -90,7 +90,7 @@ def lund_case(out: Path, prebuilt: Path | None = None) -> Case:
 def small_case(out: Path, small_dir: Path | None, num_queries: int) -> Case:
     from semloc.map import build_map
     from semloc.map.api import camera_dict
-    from semloc.pipeline.presets import demo_dataset
+    from semloc.synth import demo_dataset
 
     dataset = demo_dataset("small", small_dir or out / "benchmark-small")
     map_dir = out / "map-small"

@@ -130,8 +130,9 @@ def main(argv: list[str] | None = None) -> int:
 
     policy = apply_thread_policy(args.threads)
 
-    from semloc.pipeline.presets import build_pipeline_config, demo_dataset
+    from semloc.pipeline.presets import build_pipeline_config
     from semloc.pipeline.run import run_pipeline
+    from semloc.synth import demo_dataset
 
     dataset = demo_dataset(args.preset, args.benchmark or args.output / f"benchmark-{args.preset}")
     base = "synth-tiny" if args.preset == "tiny" else "synth-small"

@@ -61,8 +61,9 @@ def main(argv: list[str] | None = None) -> int:
     import ray
     import torch
 
-    from semloc.pipeline.presets import build_pipeline_config, demo_dataset
+    from semloc.pipeline.presets import build_pipeline_config
     from semloc.pipeline.run import run_pipeline
+    from semloc.synth import demo_dataset
 
     overrides = DEFAULT_OVERRIDES if args.overrides is None else args.overrides
     dataset = demo_dataset("tiny", args.output / "benchmark-tiny")

@@ -58,7 +58,7 @@ def _row_from_result(path: Path, n_q: int, n_r: int) -> dict:
 
 def _load_dataset(preset: str, benchmark: Path):
     from semloc.datasets.synth import load_synth_dataset
-    from semloc.pipeline.presets import demo_dataset
+    from semloc.synth import demo_dataset
 
     if (benchmark / "dataset.json").exists():
         return load_synth_dataset(benchmark)

@@ -104,16 +104,33 @@ def killed_experiment(tmp_path_factory, tiny_benchmark) -> dict:
     }
 
 
+def _session_root(tmp_path_factory) -> Path:
+    """A folder every process of this test session sees: with ``pytest -n N`` (pytest-xdist) the
+    parent of the workers' own temp folders, else the session's temp folder."""
+    base = tmp_path_factory.getbasetemp()
+    return base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base
+
+
 @pytest.fixture(scope="session")
 def tiny_benchmark(tmp_path_factory) -> Path:
-    """The rendered ``tiny`` benchmark (semloc.synth), generated once per test session; returns its root."""
+    """The rendered ``tiny`` benchmark (semloc.synth), generated once per test session (once for all
+    xdist workers: the first renders it while the others wait); returns its root."""
+    import fcntl
+
     from semloc.synth import generate_benchmark
 
     # SEMLOC_TEST_TINY=DIR keeps the rendered benchmark between sessions (generation resumes and
     # re-renders whatever does not match the config); the tests only read it
     keep = os.environ.get("SEMLOC_TEST_TINY")
-    root = Path(keep) if keep else tmp_path_factory.mktemp("synth-tiny")
-    generate_benchmark("tiny", root, seed=0)
+    root = Path(keep) if keep else _session_root(tmp_path_factory) / "synth-tiny"
+    root.mkdir(parents=True, exist_ok=True)
+    with open(root.parent / f".{root.name}.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)  # blocking: a second worker waits for the first's rendering
+        done = root / ".rendered-by-this-session"
+        session = str(_session_root(tmp_path_factory))
+        if not done.exists() or done.read_text() != session:
+            generate_benchmark("tiny", root, seed=0)
+            done.write_text(session)
     return root
 
 
@@ -141,8 +158,38 @@ def tiny_pipeline_run(tiny_benchmark, tmp_path_factory) -> dict:
 HEAVY_FIXTURES = {"tiny_benchmark", "tiny_pipeline_run", "killed_experiment"}
 
 
+#: ``pytest -n N``: the modules that share a costly session fixture run on one worker, so it is
+#: computed once (each xdist worker has its own session fixtures); every other module is its own unit
+XDIST_GROUPS = {
+    "tiny_pipeline_run": ("tests/test_pipeline.py", "tests/test_ownplace.py", "tests/test_speed.py"),
+    "killed_experiment": ("tests/test_experiments.py", "tests/test_report.py"),
+}
+_GROUP_OF = {module: group for group, modules in XDIST_GROUPS.items() for module in modules}
+
+
 def pytest_collection_modifyitems(config, items) -> None:
-    """The fast lane (``-m "not slow"``) leaves out every test that needs the rendered benchmark."""
+    """The fast lane (``-m "not slow"``) leaves out every test that needs the rendered benchmark;
+    a module that uses a grouped session fixture must be in its group (else it would be recomputed)."""
     for item in items:
-        if HEAVY_FIXTURES & set(getattr(item, "fixturenames", ())):
+        used = set(getattr(item, "fixturenames", ()))
+        if HEAVY_FIXTURES & used:
             item.add_marker(pytest.mark.slow)
+        module = item.nodeid.split("::", 1)[0]
+        for fixture, modules in XDIST_GROUPS.items():
+            if fixture in used and module not in modules:
+                raise pytest.UsageError(
+                    f"{module} uses {fixture}: add it to XDIST_GROUPS[{fixture!r}] in tests/conftest.py"
+                )
+
+
+@pytest.hookimpl(optionalhook=True)
+def pytest_xdist_make_scheduler(config, log):
+    """Whole modules go to one worker (as ``--dist loadscope``), the modules of a group together."""
+    from xdist.scheduler import LoadScopeScheduling
+
+    class GroupedModules(LoadScopeScheduling):
+        def _split_scope(self, nodeid: str) -> str:
+            module = nodeid.split("::", 1)[0]
+            return _GROUP_OF.get(module, module)
+
+    return GroupedModules(config, log)

@@ -145,3 +145,45 @@ def test_cli_evaluate(example, tmp_path, capsys):
 def test_bad_thresholds_rejected():
     with pytest.raises(ValueError, match="thresholds"):
         EvaluationConfig(thresholds=[[0.0, 2.0]])
+
+
+def test_threshold_type_parses_labels_and_applies():
+    from semloc.evaluation import Threshold
+
+    assert Threshold.parse([0.25, 2]) == Threshold(0.25, 2.0) == (0.25, 2.0)
+    assert Threshold.parse([0.1, 0]) == Threshold.parse([0.1, None]) == Threshold.parse([0.1]) == Threshold(0.1)
+    assert Threshold(0.25, 2.0).label == "0.25m,2deg" and Threshold(0.1).label == "0.1m"
+    assert Threshold(0.1).as_list() == [0.1, 0.0]
+    assert Threshold(0.5, 5).passes(0.5, 5.0) and not Threshold(0.5, 5).passes(0.5, 5.01)
+    assert Threshold(0.1).passes(0.05, 170.0)  # translation only
+    assert not Threshold(5, 10).passes(float("inf"), 0.0) and not Threshold(5, 10).passes(0.0, float("nan"))
+    for bad in ([], [None, 2], [0, 2], [-1, 2], [1, 2, 3]):
+        with pytest.raises(ValueError, match="threshold"):
+            Threshold.parse(bad)
+
+
+def test_metrics_dataclass_round_trips_through_json(example, tmp_path):
+    from semloc.evaluation import Metrics, Threshold
+
+    est, gt, conditions = example
+    m = evaluate(est, gt, conditions, EvaluationConfig.aachen(), tmp_path)
+    assert isinstance(m, Metrics)
+    assert m.conditions == ["day", "night", "all"]
+    assert m.recall_at(Threshold(0.5, 5.0), "day") == pytest.approx(3 / 4)
+    assert m.recall_at("5m,10deg") == m.recall_at(2) == pytest.approx(4 / 6)
+    with pytest.raises(KeyError, match="dusk"):
+        m.recall_at(0, "dusk")
+    # the file the evaluation wrote loads back as the same record (it also holds the config)
+    back = Metrics.load(tmp_path / "metrics.json")
+    assert back.config is not None and back.config["thresholds"] == EvaluationConfig.aachen().thresholds
+    assert {k: v for k, v in back.items() if k != "config"} == json.loads(json.dumps(dict(m)))
+    m.save(tmp_path / "again.json")
+    again = Metrics.load(tmp_path / "again.json")
+    assert again == m and again.config is None and "config" not in again
+    assert m.without_queries().queries == [] and len(m.queries) == 6
+    # a 0.1.0 metrics dict (no translation_error, no files) reads the same
+    old = {k: v for k, v in json.loads((tmp_path / "metrics.json").read_text()).items() if k not in ("files",)}
+    old.pop("translation_error")
+    assert Metrics.from_dict(old).recall == m.recall
+    with pytest.raises(ValueError, match="broken.json: not a Metrics record: missing recall"):
+        Metrics.from_dict({k: v for k, v in old.items() if k != "recall"}, source="broken.json")

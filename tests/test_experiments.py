@@ -64,6 +64,27 @@ def test_record_roundtrip_and_thresholds(tmp_path):
     assert back.recall("day") == [100.0, 0.0]  # 0.2 m fails the translation-only 0.1 m threshold
 
 
+def test_analysis_is_a_record_that_round_trips_through_analysis_json(tmp_path):
+    from semloc.evaluation import Threshold
+    from semloc.experiments.analysis import Analysis, analyze, write_analysis
+
+    thresholds = [Threshold(0.25, 2.0), Threshold(5.0)]
+
+    def record(cid: str, seed: int, errors: list[float]) -> RunRecord:
+        queries = [QueryOutcome(f"{c}{i}.png", c, e, 1.0) for i, e in enumerate(errors) for c in ("day", "night")]
+        return RunRecord(cid, cid, seed, {"k": cid}, {"k": cid}, thresholds, queries)
+
+    records = [record("good", s, [0.1, 0.2, 0.3]) for s in (0, 1)] + [record("bad", s, [0.1, 9.0, 9.0]) for s in (0, 1)]
+    analysis = analyze(records, n_resamples=50)
+    assert isinstance(analysis, Analysis) and analysis.winner == "good"
+    assert analysis.threshold_list() == thresholds and analysis.threshold_labels == ["0.25m,2deg", "5m"]
+    analysis.experiment = "toy"
+    path, _ = write_analysis(tmp_path, analysis, "toy")
+    back = Analysis.load(path)
+    assert back == json.loads(path.read_text()) and back.winner == analysis.winner and back.experiment == "toy"
+    assert back.configs["good"]["recall"] == analysis.configs["good"]["recall"]
+
+
 def test_sweep_reuses_features_resumes_after_kill_and_ranks(killed_experiment):
     k = killed_experiment
     folder, resumed = k["folder"], k["resumed"]

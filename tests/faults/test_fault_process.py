@@ -122,3 +122,7 @@ def test_colmap_output_only_with_verbose_and_nothing_in_the_temp_folder(mini_ben
     assert COLMAP_LINE.search(v_err), v_err[-3000:]
     assert sorted(p.name for p in empty_tmp.iterdir()) == []
     assert not list(Path(tmp_path / "q").rglob(".*.log.*"))
+    # the quiet run kept COLMAP's log, at INFO level, in the mapping stage's folder
+    logs = list(Path(tmp_path / "q").rglob("colmap.log"))
+    assert len(logs) == 1 and logs[0].parent.parent.name == "mapping", logs
+    assert len(COLMAP_LINE.findall(logs[0].read_text())) >= 3

@@ -56,7 +56,7 @@ def _finish(exp: ExperimentConfig, folder: Path, records: list) -> None:
         bootstrap_seed=exp.bootstrap.seed,
         ranking=exp.ranking,
     )
-    analysis["experiment"] = exp.name
+    analysis.experiment = exp.name
     write_analysis(folder, analysis, exp.name)
     write_combined_submission(folder, analysis, records)
     print(summary_markdown(analysis, exp.name))

@@ -13,10 +13,14 @@ from semloc.evaluation.evaluate import (
     read_conditions,
     threshold_label,
 )
+from semloc.evaluation.metrics import Metrics
+from semloc.evaluation.thresholds import Threshold
 
 __all__ = [
     "EVALUATION_PRESETS",
     "EvaluationConfig",
+    "Metrics",
+    "Threshold",
     "evaluate",
     "format_recall_table",
     "read_conditions",

@@ -21,6 +21,8 @@ from typing import Any
 import numpy as np
 
 from semloc.config import field, to_dict
+from semloc.evaluation.metrics import ALL, Metrics
+from semloc.evaluation.thresholds import Threshold, parse_thresholds
 from semloc.geometry import Pose, pose_error
 from semloc.io.atomic import atomic_write_text
 
@@ -28,7 +30,6 @@ logger = logging.getLogger(__name__)
 
 AACHEN_THRESHOLDS = [[0.25, 2.0], [0.5, 5.0], [5.0, 10.0]]
 FOURSEASONS_THRESHOLDS = [[0.10, 0.0], [0.20, 0.0], [0.50, 0.0]]
-ALL = "all"
 _ROW_KEYS = ("name", "condition", "estimated", "t_err", "r_err")
 
 
@@ -46,8 +47,12 @@ class EvaluationConfig:
 
     def __post_init__(self) -> None:
         for th in self.thresholds:
-            if len(th) != 2 or th[0] <= 0:
+            if len(th) != 2:
                 raise ValueError(f"thresholds: each entry must be [metres > 0, degrees], got {th}")
+            try:
+                Threshold.parse(th)
+            except (TypeError, ValueError) as err:
+                raise ValueError(f"thresholds: {err}") from None
         if self.translation_error not in ("center", "translation"):
             raise ValueError(f"translation_error: {self.translation_error!r} is not center or translation")
 
@@ -68,10 +73,9 @@ class EvaluationConfig:
 EVALUATION_PRESETS = {"aachen": EvaluationConfig.aachen, "4seasons": EvaluationConfig.fourseasons}
 
 
-def threshold_label(th: list[float] | tuple[float, float]) -> str:
-    """``0.25m,2deg`` or ``0.1m`` (translation only)."""
-    m, deg = float(th[0]), float(th[1])
-    return f"{m:g}m,{deg:g}deg" if deg > 0 else f"{m:g}m"
+def threshold_label(th: Threshold | list[float] | tuple[float, float]) -> str:
+    """``0.25m,2deg`` or ``0.1m`` (translation only): :attr:`Threshold.label`."""
+    return Threshold.parse(th).label
 
 
 def query_errors(estimate: Pose, truth: Pose, translation_error: str = "center") -> tuple[float, float]:
@@ -107,13 +111,13 @@ def align_names(estimates: Mapping[str, Any], gt_names: list[str], match_basenam
     return mapping
 
 
-def _recalls(t: np.ndarray, r: np.ndarray, thresholds: list[list[float]]) -> dict[str, float]:
+def _recalls(t: np.ndarray, r: np.ndarray, thresholds: list[Threshold]) -> dict[str, float]:
     out = {}
     for th in thresholds:
-        ok = t <= th[0]
-        if th[1] > 0:
-            ok &= r <= th[1]
-        out[threshold_label(th)] = float(ok.mean()) if len(t) else 0.0
+        ok = t <= th.metres
+        if th.degrees is not None:
+            ok &= r <= th.degrees
+        out[th.label] = float(ok.mean()) if len(t) else 0.0
     return out
 
 
@@ -129,7 +133,7 @@ def evaluate(
     conf: EvaluationConfig | None = None,
     output_dir: Path | None = None,
     details: dict[str, dict] | None = None,
-) -> dict:
+) -> Metrics:
     """Evaluate estimated world → camera poses against ground truth.
 
     ``gt`` keys define the evaluated queries (entries with pose None are skipped: secret GT);
@@ -139,9 +143,8 @@ def evaluate(
     e.g. inliers / fallback from the localization log) become extra per-query columns. With
     ``output_dir``, writes ``errors.csv`` (one row per query), ``metrics.json`` and ``recall.md``.
 
-    Returns ``{"recall": {cond: {label: r}}, "median_translation_m": {cond: x}, "median_rotation_deg":
-    {cond: x}, "num_queries": {cond: n}, "num_missing": {cond: n}, "thresholds": [...], "queries": [...]}``
-    where ``cond`` runs over ``"all"`` and every condition.
+    Returns :class:`~semloc.evaluation.metrics.Metrics` (``recall[cond][label]``, medians, counts,
+    per-query rows) where ``cond`` runs over ``"all"`` and every condition.
     """
     conf = conf or EvaluationConfig()
     conditions = conditions or {}
@@ -177,7 +180,7 @@ def evaluate(
         groups[cond] = [r for r in rows if r["condition"] == cond]
     metrics: dict = {
         "thresholds": [list(map(float, th)) for th in conf.thresholds],
-        "threshold_labels": [threshold_label(th) for th in conf.thresholds],
+        "threshold_labels": [th.label for th in parse_thresholds(conf.thresholds)],
         "translation_error": conf.translation_error,
         "recall": {},
         "median_translation_m": {},
@@ -188,15 +191,16 @@ def evaluate(
     for cond, group in groups.items():
         t = np.array([r["t_err"] for r in group], np.float64)
         r = np.array([r["r_err"] for r in group], np.float64)
-        metrics["recall"][cond] = _recalls(t, r, conf.thresholds)
+        metrics["recall"][cond] = _recalls(t, r, parse_thresholds(conf.thresholds))
         metrics["median_translation_m"][cond] = _median(t)
         metrics["median_rotation_deg"][cond] = _median(r)
         metrics["num_queries"][cond] = len(group)
         metrics["num_missing"][cond] = int(sum(not g["estimated"] for g in group))
     metrics["queries"] = [{**row, "t_err": _finite(row["t_err"]), "r_err": _finite(row["r_err"])} for row in rows]
+    result = Metrics.from_dict(metrics)
     if output_dir is not None:
-        metrics["files"] = write_evaluation(metrics, rows, conf, Path(output_dir))
-    return metrics
+        result.files = write_evaluation(result, rows, conf, Path(output_dir))
+    return result
 
 
 def _finite(x: float) -> float | None:
@@ -207,12 +211,13 @@ def errors_csv(rows: list[dict], conf: EvaluationConfig) -> str:
     """Per-query CSV: name, condition, estimated, t_err_m, r_err_deg, one 0/1 column per threshold."""
     buf = io.StringIO()
     writer = csv.writer(buf, lineterminator="\n")
-    labels = [threshold_label(th) for th in conf.thresholds]
+    thresholds = parse_thresholds(conf.thresholds)
+    labels = [th.label for th in thresholds]
     extras = sorted({k for row in rows for k in row} - set(_ROW_KEYS))
     writer.writerow(["name", "condition", "estimated", "t_err_m", "r_err_deg", *labels, *extras])
     for row in rows:
         t, r = row["t_err"], row["r_err"]
-        ok = [int(t <= th[0] and (th[1] <= 0 or r <= th[1])) for th in conf.thresholds]
+        ok = [int(th.passes(t, r)) for th in thresholds]
         writer.writerow(
             [
                 row["name"],
@@ -244,7 +249,9 @@ def _cell(value: Any) -> str:
     return str(value)
 
 
-def write_evaluation(metrics: dict, rows: list[dict], conf: EvaluationConfig, output_dir: Path) -> dict[str, str]:
+def write_evaluation(
+    metrics: Mapping[str, Any], rows: list[dict], conf: EvaluationConfig, output_dir: Path
+) -> dict[str, str]:
     """Write ``errors.csv``, ``metrics.json`` and ``recall.md`` into ``output_dir``; returns their paths."""
     output_dir.mkdir(parents=True, exist_ok=True)
     files = {
@@ -257,7 +264,7 @@ def write_evaluation(metrics: dict, rows: list[dict], conf: EvaluationConfig, ou
     return files
 
 
-def format_recall_table(metrics: dict, title: str | None = None) -> str:
+def format_recall_table(metrics: Mapping[str, Any], title: str | None = None) -> str:
     """A markdown table: one row per condition (``all`` last), recall in % per threshold, medians."""
     labels = metrics["threshold_labels"]
     conds = [c for c in metrics["recall"] if c != ALL] + [ALL]

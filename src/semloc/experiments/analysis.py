@@ -15,13 +15,14 @@ from __future__ import annotations
 
 import json
 import logging
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from semloc.evaluation.thresholds import Threshold
 from semloc.experiments.records import RunRecord, normalize_thresholds, threshold_label
 from semloc.experiments.stats import (
     Interval,
@@ -36,6 +37,7 @@ from semloc.experiments.stats import (
 from semloc.geometry import Pose
 from semloc.io.atomic import atomic_write_text
 from semloc.io.poses import read_submission, write_submission
+from semloc.io.records import JsonRecord, omit_none
 
 logger = logging.getLogger(__name__)
 
@@ -101,7 +103,7 @@ def _condition_of(record: RunRecord, wanted: list[str]) -> dict[str, str]:
 
 def config_stats(
     records: list[RunRecord],
-    thresholds: list[tuple[float, float | None]],
+    thresholds: list[Threshold],
     conditions: list[str],
     n_resamples: int,
     level: float,
@@ -231,8 +233,8 @@ def analyze(
     bootstrap_seed: int = 0,
     labels: dict[str, str] | None = None,
     ranking: str = "schulze-pr",
-) -> dict:
-    """Rankings, CIs, significance and the combined entry for ``records`` (JSON-able dict).
+) -> Analysis:
+    """Rankings, CIs, significance and the combined entry for ``records`` (:class:`Analysis`).
     ``ranking``: ``schulze-pr`` (Schulze proportional ranking, the benchmark's) or ``schulze``
     (beatpath order); see :func:`semloc.experiments.stats.rank_methods`."""
     if not records:
@@ -273,21 +275,50 @@ def analyze(
     winner = stats[overall.order[0]]
     comparisons = [compare(winner, stats[cid], conds, thr_labels, alpha) for cid in overall.order[1:]]
     friedman_all = _friedman_all(stats, conds)
-    return {
-        "thresholds": [[t, r] for t, r in thr],
-        "threshold_labels": thr_labels,
-        "conditions": conds,
-        "alpha": alpha,
+    return Analysis(
+        thresholds=[[t, r] for t, r in thr],
+        threshold_labels=thr_labels,
+        conditions=conds,
+        alpha=alpha,
         # as run: schulze-pr falls back to beatpath beyond its candidate limit
-        "ranking_method": "schulze-pr" if hasattr(overall, "places") else "schulze",
-        "bootstrap": {"n_resamples": n_resamples, "level": level, "seed": bootstrap_seed},
-        "configs": {cid: _stats_dict(s) for cid, s in stats.items()},
-        "ranking": overall.as_dict(),
-        "ranking_by_condition": {c: r.as_dict() for c, r in per_condition.items()},
-        "combined": None if combined is None else {**_stats_dict(combined), "note": COMBINED_NOTE},
-        "ranking_with_combined": None if with_combined is None else with_combined.as_dict(),
-        "significance": {"reference": winner.config_id, "comparisons": comparisons, "friedman_all": friedman_all},
-    }
+        ranking_method="schulze-pr" if hasattr(overall, "places") else "schulze",
+        bootstrap={"n_resamples": n_resamples, "level": level, "seed": bootstrap_seed},
+        configs={cid: _stats_dict(s) for cid, s in stats.items()},
+        ranking=overall.as_dict(),
+        ranking_by_condition={c: r.as_dict() for c, r in per_condition.items()},
+        combined=None if combined is None else {**_stats_dict(combined), "note": COMBINED_NOTE},
+        ranking_with_combined=None if with_combined is None else with_combined.as_dict(),
+        significance={"reference": winner.config_id, "comparisons": comparisons, "friedman_all": friedman_all},
+    )
+
+
+@dataclass(eq=False)  # equality as a mapping: an Analysis equals the dict of its analysis.json
+class Analysis(JsonRecord):
+    """What ``semloc experiment analyze`` finds, saved as ``analysis.json``: per configuration the
+    recall with confidence intervals (``configs``), the Schulze rankings overall and per condition,
+    the combined entry, and the significance tests against the winner."""
+
+    thresholds: list[list[float | None]]  # [metres, degrees]; degrees None = translation only
+    threshold_labels: list[str]
+    conditions: list[str]
+    alpha: float
+    ranking_method: str
+    bootstrap: dict[str, Any]
+    configs: dict[str, dict[str, Any]]
+    ranking: dict[str, Any]
+    ranking_by_condition: dict[str, dict[str, Any]]
+    combined: dict[str, Any] | None
+    ranking_with_combined: dict[str, Any] | None
+    significance: dict[str, Any]
+    experiment: str | None = omit_none()  # the experiment's name, when analysed from one
+
+    @property
+    def winner(self) -> str:
+        """The config id ranked first overall."""
+        return str(self.significance["reference"])
+
+    def threshold_list(self) -> list[Threshold]:
+        return normalize_thresholds(self.thresholds)
 
 
 COMBINED_NOTE = (
@@ -345,7 +376,7 @@ def fmt_triplet(values: Sequence[float]) -> str:
     return " / ".join(f"{v:.1f}" for v in values)
 
 
-def ranked_rows(analysis: dict, ranking_key: str = "ranking_with_combined") -> list[dict]:
+def ranked_rows(analysis: Mapping[str, Any], ranking_key: str = "ranking_with_combined") -> list[dict]:
     """Rows for a ranked table: rank, label, per-condition recalls, significance vs the winner."""
     ranking = analysis.get(ranking_key) or analysis["ranking"]
     configs = dict(analysis["configs"])
@@ -372,7 +403,7 @@ def ranked_rows(analysis: dict, ranking_key: str = "ranking_with_combined") -> l
     return rows
 
 
-def summary_markdown(analysis: dict, title: str = "") -> str:
+def summary_markdown(analysis: Mapping[str, Any], title: str = "") -> str:
     conds = analysis["conditions"]
     thr = " / ".join(analysis["threshold_labels"])
     lines = []
@@ -426,9 +457,9 @@ def summary_markdown(analysis: dict, title: str = "") -> str:
     return "\n".join(lines) + "\n"
 
 
-def write_analysis(exp_dir: str | Path, analysis: dict, title: str = "") -> tuple[Path, Path]:
+def write_analysis(exp_dir: str | Path, analysis: Mapping[str, Any], title: str = "") -> tuple[Path, Path]:
     exp_dir = Path(exp_dir)
-    a = atomic_write_text(exp_dir / "analysis.json", json.dumps(analysis, indent=1))
+    a = atomic_write_text(exp_dir / "analysis.json", json.dumps(dict(analysis), indent=1))
     s = atomic_write_text(exp_dir / "summary.md", summary_markdown(analysis, title))
     return a, s
 
@@ -441,7 +472,9 @@ def _names_by_condition(records: list[RunRecord]) -> dict[str, set[str]]:
     return out
 
 
-def write_combined_submission(exp_dir: str | Path, analysis: dict, records: list[RunRecord]) -> Path | None:
+def write_combined_submission(
+    exp_dir: str | Path, analysis: Mapping[str, Any], records: list[RunRecord]
+) -> Path | None:
     """Merge the best configuration of each condition into ``combined/poses.txt``.
 
     Uses each source configuration's lowest-seed run and its ``artifacts['poses']`` submission file

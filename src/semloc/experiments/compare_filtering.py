@@ -106,7 +106,7 @@ def run_variant(
     )
     labels = dynamic_labels(feats, masks, groups, queries, vconf.semantics.filter.margin)
     n_dyn_pts, n_pts = dynamic_points(model, masks, groups, vconf.semantics.filter.margin)
-    recall = (result.metrics or {}).get("recall", {}).get("all", {})
+    recall = result.metrics.recall.get("all", {}) if result.metrics is not None else {}
     log = [json.loads(line) for line in Path(result.log).read_text().splitlines() if line.strip()]
     return VariantResult(
         variant=variant,

@@ -101,7 +101,7 @@ def _run_point(
     from semloc.localization import localize
     from semloc.localization.config import LocalizationConfig
     from semloc.matching.match import match
-    from semloc.pipeline.stages import effective_localization
+    from semloc.pipeline.stages import effective_localization, point_weights_for
     from semloc.semantics.filtering import subsample_features
 
     queries = [q.name for q in dataset.queries]
@@ -119,7 +119,18 @@ def _run_point(
     )
     matches = match(ctx.query_pairs, feats, conf.matching, out / "matches.h5", features_ref=ctx.features)
     loc_conf = from_dict(LocalizationConfig, effective_localization(conf))
-    poses = localize(dataset.queries, ctx.model, feats, matches, ctx.query_pairs, loc_conf, out / "localization", seed)
+    weights = point_weights_for(loc_conf, Path(ctx.model), Path(feats))
+    poses = localize(
+        dataset.queries,
+        ctx.model,
+        feats,
+        matches,
+        ctx.query_pairs,
+        loc_conf,
+        out / "localization",
+        seed,
+        point_weights=weights,
+    )
     gt = {q.name: q.pose for q in dataset.queries if q.pose is not None}
     metrics = evaluate(read_submission(poses), gt, {q.name: q.condition for q in dataset.queries}, conf.evaluation)
     with h5py.File(feats, "r") as fh:

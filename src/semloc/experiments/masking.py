@@ -156,6 +156,6 @@ def run_masking(exp: ExperimentConfig, exp_dir: str | Path, runner=None, analyze
             bootstrap_seed=exp.bootstrap.seed,
             ranking=exp.ranking,
         )
-        analysis["experiment"] = exp.name
+        analysis.experiment = exp.name
         write_analysis(exp_dir, analysis, exp.name)
     return write_masking_table(exp_dir, result.records, exp.conditions)

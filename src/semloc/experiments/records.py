@@ -15,10 +15,11 @@ from typing import Any
 
 import numpy as np
 
+from semloc.evaluation.thresholds import Threshold, parse_thresholds
 from semloc.io.atomic import atomic_write_text
 
 #: Aachen-style (metres, degrees) thresholds, the evaluation default when none are given
-DEFAULT_THRESHOLDS: list[tuple[float, float | None]] = [(0.25, 2.0), (0.5, 5.0), (5.0, 10.0)]
+DEFAULT_THRESHOLDS: list[Threshold] = [Threshold(0.25, 2.0), Threshold(0.5, 5.0), Threshold(5.0, 10.0)]
 
 
 @dataclass
@@ -30,34 +31,20 @@ class QueryOutcome:
     fallback: bool = False
     extra: dict[str, Any] = field(default_factory=dict)  # e.g. inliers, retrieved images
 
-    def succeeds(self, thresholds: Sequence[tuple[float, float | None]]) -> list[bool]:
-        """Within (metres, degrees) for each threshold; ``None`` degrees = translation only."""
-        out = []
-        for t, r in thresholds:
-            ok = math.isfinite(self.t_err) and self.t_err <= t
-            if r is not None:
-                ok = ok and math.isfinite(self.r_err) and self.r_err <= r
-            out.append(bool(ok))
-        return out
+    def succeeds(self, thresholds: Sequence[Threshold]) -> list[bool]:
+        """Within each threshold (:meth:`Threshold.passes`)."""
+        return [Threshold.parse(th).passes(self.t_err, self.r_err) for th in thresholds]
 
 
 def threshold_label(t: float, r: float | None) -> str:
-    """``0.25m,2deg`` / ``0.1m``: the evaluation's labels (:func:`semloc.evaluation.evaluate.threshold_label`)."""
-    from semloc.evaluation.evaluate import threshold_label as _label
-
-    return _label((t, 0.0 if r is None else r))
+    """``0.25m,2deg`` / ``0.1m``: :attr:`Threshold.label`."""
+    return Threshold.parse((t, r)).label
 
 
-def normalize_thresholds(raw: Sequence[Sequence[float | None]]) -> list[tuple[float, float | None]]:
-    """``[[0.25, 2], [0.1, 0]]`` → ``[(0.25, 2.0), (0.1, None)]`` (degrees <= 0 or None: translation only,
-    the convention of :mod:`semloc.evaluation.evaluate`)."""
-    out = []
-    for entry in raw:
-        t, r = entry[0], entry[1] if len(entry) > 1 else None
-        if t is None:
-            raise ValueError(f"threshold {list(entry)!r}: the translation threshold (metres) is required")
-        out.append((float(t), None if r is None or float(r) <= 0 else float(r)))
-    return out
+def normalize_thresholds(raw: Sequence[Sequence[float | None]]) -> list[Threshold]:
+    """``[[0.25, 2], [0.1, 0]]`` → ``[Threshold(0.25, 2.0), Threshold(0.1, None)]`` (degrees <= 0 or
+    None: translation only, the convention of :mod:`semloc.evaluation.evaluate`)."""
+    return parse_thresholds(raw)
 
 
 @dataclass
@@ -69,7 +56,7 @@ class RunRecord:
     seed: int
     params: dict[str, Any]
     pipeline_config: dict[str, Any]
-    thresholds: list[tuple[float, float | None]]
+    thresholds: list[Threshold]
     queries: list[QueryOutcome]
     artifacts: dict[str, str] = field(default_factory=dict)  # results file, per-query log, stage dirs
     timings: dict[str, float] = field(default_factory=dict)
@@ -96,7 +83,7 @@ class RunRecord:
             "seed": self.seed,
             "params": self.params,
             "pipeline_config": self.pipeline_config,
-            "thresholds": [[t, r] for t, r in self.thresholds],
+            "thresholds": [[t, r] for t, r in self.thresholds],  # degrees None = translation only
             "recall": {c: self.recall(c) for c in self.conditions()},
             "queries": [
                 {

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import logging
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
@@ -56,7 +57,7 @@ def _camera_json(camera: Any) -> dict:
     }
 
 
-def outcomes(metrics: dict, log_path: Path | None, dataset: Any | None = None) -> list[QueryOutcome]:
+def outcomes(metrics: Mapping[str, Any], log_path: Path | None, dataset: Any | None = None) -> list[QueryOutcome]:
     """Per-query outcomes from an evaluation's ``queries`` rows and the localization log (with the
     dataset: also the rank of the first retrieved reference near the query, ``retrieval_hit``)."""
     log = {}

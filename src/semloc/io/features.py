@@ -18,6 +18,9 @@ import numpy as np
 from semloc.errors import MissingEntryError
 from semloc.io.h5 import read_attrs
 
+#: the optional per-keypoint dataset of a features group (semantic weight mode, 0..1)
+WEIGHTS = "weights"
+
 
 @dataclass
 class Features:
@@ -112,3 +115,10 @@ class FeaturesFile:
     def read(self, name: str) -> Features:
         assert self._fh is not None, "open the file with `with`"
         return _read_group(self._fh, name, self.path)
+
+    def weights(self, name: str) -> np.ndarray | None:
+        """The per-keypoint ``weights`` of ``name`` (semantic weight mode), or None when it has none."""
+        assert self._fh is not None, "open the file with `with`"
+        if name not in self._fh or WEIGHTS not in self._fh[name]:
+            return None
+        return np.asarray(self._fh[name][WEIGHTS][()], np.float32)

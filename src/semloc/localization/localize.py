@@ -29,7 +29,7 @@ import tempfile
 import time
 import zlib
 from collections import defaultdict
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -593,9 +593,13 @@ def localize(
     match_fn: MatchFn | None = None,
     precision: str = "",
     executor: Executor | ExecutorConfig | None = None,
+    point_weights: Mapping[int, float] | None = None,
 ) -> Path:
     """Localize every query; returns the poses file (``<output>/poses.txt``). Queries already in
     ``<output>/log.jsonl`` are not redone.
+
+    ``point_weights``: 3D point id → weight in (0, 1] for weighted RANSAC (``conf.weighted``), e.g.
+    from :func:`semloc.semantics.filtering.reference_point_weights`; points not in it weigh 1.
 
     ``matches``: the matches file of the query pairs; with ``match_fn`` (on-demand matching, e.g.
     for ``progressive``) it may be None. ``precision``: the matcher's precision for the log (read
@@ -607,11 +611,7 @@ def localize(
         return poses_path
     output.mkdir(parents=True, exist_ok=True)
     ref_model = ReferenceModel(model)
-    point_weights: dict[int, float] = {}
-    if conf.weighted:  # reference keypoints with 'weights' (semantic weight mode) weight their 3D points
-        from semloc.semantics.filtering import reference_point_weights
-
-        point_weights = reference_point_weights(ref_model, features, list(ref_model.ids))
+    point_weights = dict(point_weights or {}) if conf.weighted else {}
     retrieval = retrieved_by_query(pairs)
     if match_fn is None and matches is None:
         raise ValueError("localize: give a matches file or a match function")

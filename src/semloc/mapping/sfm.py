@@ -17,12 +17,14 @@ import numpy as np
 
 from semloc.datasets.base import ImageRecord
 from semloc.geometry import Camera
+from semloc.io.colmap_logging import capture_colmap_log
 from semloc.io.images import image_size
 from semloc.io.pairs import read_pairs, write_pairs
 from semloc.mapping.config import MappingConfig
 from semloc.mapping.database import write_database
 from semloc.mapping.stats import model_stats, read_stats, write_stats
 from semloc.mapping.triangulation import (
+    COLMAP_LOG,
     MODEL_DIR,
     STATS_FILE,
     _pipeline_options,
@@ -70,13 +72,15 @@ def reconstruct(
     verify = pycolmap.TwoViewGeometryOptions()
     verify.ransac.max_error = conf.geometric_max_error
     verify.min_num_inliers = conf.min_matches
-    pycolmap.verify_matches(str(db_path), str(pairs_db), verify)
+    with capture_colmap_log(output / COLMAP_LOG):
+        pycolmap.verify_matches(str(db_path), str(pairs_db), verify)
     pycolmap.set_random_seed(int(seed))
     opts = _pipeline_options(conf, seed)
     opts.ba_refine_focal_length = True
     opts.ba_refine_extra_params = True
     work = fresh_dir(output / ".sfm.tmp")
-    models = pycolmap.incremental_mapping(str(db_path), str(image_dir), str(work), opts)
+    with capture_colmap_log(output / COLMAP_LOG):
+        models = pycolmap.incremental_mapping(str(db_path), str(image_dir), str(work), opts)
     if not models:
         raise RuntimeError(
             f"incremental mapping of {len(records)} images found no model: too few verified matches "

@@ -22,6 +22,7 @@ from tqdm import tqdm
 
 from semloc.datasets.base import ImageRecord
 from semloc.geometry import Pose
+from semloc.io.colmap_logging import capture_colmap_log
 from semloc.io.pairs import read_pairs, write_pairs
 from semloc.mapping.config import MappingConfig
 from semloc.mapping.database import DatabaseIndex, write_database
@@ -32,6 +33,8 @@ logger = logging.getLogger(__name__)
 
 MODEL_DIR = "model"
 STATS_FILE = "stats.json"
+#: COLMAP's own log of the mapping (verification, triangulation), in the model's folder
+COLMAP_LOG = "colmap.log"
 
 
 def is_finished(output: str | Path) -> bool:
@@ -102,7 +105,8 @@ def _verify(
         opts = pycolmap.TwoViewGeometryOptions()
         opts.ransac.max_error = conf.geometric_max_error
         opts.min_num_inliers = conf.min_matches
-        pycolmap.verify_matches(str(db_path), str(pairs_path), opts)
+        with capture_colmap_log(db_path.parent / COLMAP_LOG):
+            pycolmap.verify_matches(str(db_path), str(pairs_path), opts)
     db = pycolmap.Database.open(str(db_path))
     cams = {cid: cam.to_pycolmap(camera_id=cid) for cid, cam in index.cameras.items()}
     kept = raw_total = verified_total = 0
@@ -234,15 +238,16 @@ def triangulate(
     pycolmap.set_random_seed(int(seed))
     rec = _empty_reconstruction(references, index)
     work = fresh_dir(output / ".triangulation.tmp")
-    rec = pycolmap.triangulate_points(
-        rec,
-        str(db_path),
-        str(image_dir),
-        str(work),
-        clear_points=True,
-        options=_pipeline_options(conf, seed),
-        refine_intrinsics=conf.refine_intrinsics,
-    )
+    with capture_colmap_log(output / COLMAP_LOG):
+        rec = pycolmap.triangulate_points(
+            rec,
+            str(db_path),
+            str(image_dir),
+            str(work),
+            clear_points=True,
+            options=_pipeline_options(conf, seed),
+            refine_intrinsics=conf.refine_intrinsics,
+        )
     publish_model(rec, output)
     shutil.rmtree(work)
     stats = {

@@ -16,6 +16,7 @@ from typing import Any
 from semloc.config import config_hash, save_yaml, to_dict
 from semloc.datasets.base import LocalizationDataset, reader_for
 from semloc.evaluation.evaluate import evaluate
+from semloc.evaluation.metrics import Metrics
 from semloc.executor import Executor, build_executor
 from semloc.io.atomic import atomic_path, atomic_write_text
 from semloc.io.poses import read_submission
@@ -34,7 +35,7 @@ class PipelineResult:
     poses: Path
     log: Path
     stages: dict[str, Stage]
-    metrics: dict | None = None
+    metrics: Metrics | None = None
     seconds: float = 0.0
 
     @property
@@ -88,7 +89,7 @@ def _check_dataset(dataset: LocalizationDataset) -> None:
         raise FileNotFoundError(f"dataset {dataset.name}: image folder not found: {dataset.image_dir}")
 
 
-def _evaluate(dataset: LocalizationDataset, conf: PipelineConfig, poses: Path, out: Path) -> dict | None:
+def _evaluate(dataset: LocalizationDataset, conf: PipelineConfig, poses: Path, out: Path) -> Metrics | None:
     gt = {q.name: q.pose for q in dataset.queries if q.pose is not None}
     if not gt:
         logger.info("no query ground truth: evaluation skipped")
@@ -172,7 +173,7 @@ def run_pipeline(
         },
         "localization": json.loads(Path(loc["summary"]).read_text()),
         "model": json.loads(Path(model_stats).read_text()) if model_stats else None,
-        "metrics": {k: v for k, v in (metrics or {}).items() if k != "queries"} or None,
+        "metrics": {k: v for k, v in metrics.items() if k != "queries"} if metrics is not None else None,
         "seconds": round(result.seconds, 3),
     }
     atomic_write_text(run_dir / "result.json", json.dumps(summary, indent=2, default=str) + "\n")

@@ -49,6 +49,7 @@ from semloc.io.inliers import INLIERS_FILE
 from semloc.io.locks import folder_lock
 from semloc.localization import localize
 from semloc.localization.config import LocalizationConfig
+from semloc.localization.model import ReferenceModel
 from semloc.mapping import build_model
 from semloc.matching.base import MATCHERS, matcher_key
 from semloc.matching.guided import pose_geometry
@@ -57,7 +58,7 @@ from semloc.pairs import make_pairs, pairs_exhaustive, query_pairs_from_poses
 from semloc.pipeline.config import PipelineConfig
 from semloc.pipeline.progressive import OnDemandMatcher
 from semloc.retrieval import retrieve
-from semloc.semantics.filtering import filter_features
+from semloc.semantics.filtering import filter_features, reference_point_weights
 from semloc.semantics.masking import MaskImages
 from semloc.semantics.masks import write_masks
 from semloc.semantics.providers import build_segmenter
@@ -490,8 +491,18 @@ def _query_pairs(run: StageRun) -> dict[str, Path]:
     return {"pairs": path}
 
 
+def point_weights_for(loc_conf: LocalizationConfig, model: Path, features: Path) -> dict[int, float] | None:
+    """Weights of the model's 3D points for weighted RANSAC: in weight mode, the semantic weights of
+    the reference keypoints observing each point (None when RANSAC is not weighted)."""
+    if not loc_conf.weighted:
+        return None
+    ref = ReferenceModel(model)
+    return reference_point_weights(ref, features, list(ref.ids))
+
+
 def _localization(run: StageRun) -> dict[str, Path]:
     loc_conf = from_dict(LocalizationConfig, effective_localization(run.conf))
+    weights = point_weights_for(loc_conf, run.input("model"), run.input("features"))
     outputs = {"log": run.dir / "log.jsonl", "summary": run.dir / "summary.json", "inliers": run.dir / INLIERS_FILE}
     if loc_conf.progressive:  # matches the retrieved references itself, in rank order, and stops early
         with OnDemandMatcher(
@@ -508,6 +519,7 @@ def _localization(run: StageRun) -> dict[str, Path]:
                 seed=run.conf.seed,
                 match_fn=match_fn,
                 precision=match_fn.precision,
+                point_weights=weights,
             )
         return {"poses": poses, **outputs, "matches": run.dir / "matches.h5"}
     poses = localize(
@@ -520,6 +532,7 @@ def _localization(run: StageRun) -> dict[str, Path]:
         run.dir,
         seed=run.conf.seed,
         executor=run.executor,
+        point_weights=weights,
     )
     return {"poses": poses, **outputs}
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import logging
 import math
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -14,6 +14,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from semloc.evaluation.thresholds import Threshold
 from semloc.experiments.records import RunRecord  # noqa: E402
 
 logger = logging.getLogger(__name__)
@@ -68,7 +69,8 @@ def recall_curves(
             for t, r in thresholds:
                 recs = records_by_config[cid]
                 vals = [
-                    100.0 * np.mean([q.succeeds([(t, r)])[0] for q in rec.queries if (q.condition or "all") == cond])
+                    100.0
+                    * np.mean([q.succeeds([Threshold(t, r)])[0] for q in rec.queries if (q.condition or "all") == cond])
                     for rec in recs
                 ]
                 ax.plot([t], [np.mean(vals)], "o", color=line.get_color(), ms=4)
@@ -128,7 +130,7 @@ def sweep_series(configs: dict[str, dict]) -> list[tuple[tuple[str, ...], list[A
     return rows
 
 
-def sweep_plots(analysis: dict, path: Path) -> Path | None:
+def sweep_plots(analysis: Mapping[str, Any], path: Path) -> Path | None:
     """Recall at each threshold vs the value of every varied parameter (see :func:`sweep_series`)."""
     configs = analysis["configs"]
     rows = sweep_series(configs)

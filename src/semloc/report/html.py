@@ -13,6 +13,7 @@ import datetime as _dt
 import html
 import json
 import logging
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
@@ -62,7 +63,7 @@ def _p(p: float | None, alpha: float) -> str:
     return f"<span class='{cls}'>{p:.3g}</span>"
 
 
-def ranking_table(analysis: dict) -> str:
+def ranking_table(analysis: Mapping[str, Any]) -> str:
     conds = analysis["conditions"]
     alpha = analysis["alpha"]
     head = "".join(
@@ -98,7 +99,7 @@ def ranking_table(analysis: dict) -> str:
     return table
 
 
-def per_condition_tables(analysis: dict) -> str:
+def per_condition_tables(analysis: Mapping[str, Any]) -> str:
     out = []
     for cond, ranking in analysis["ranking_by_condition"].items():
         rows = []
@@ -119,7 +120,7 @@ def per_condition_tables(analysis: dict) -> str:
     return "".join(out)
 
 
-def significance_table(analysis: dict) -> str:
+def significance_table(analysis: Mapping[str, Any]) -> str:
     sig = analysis["significance"]
     alpha = analysis["alpha"]
     ref = analysis["configs"][sig["reference"]]["label"]
@@ -154,12 +155,12 @@ def significance_table(analysis: dict) -> str:
     )
 
 
-def _strictest_label(analysis: dict) -> str:
+def _strictest_label(analysis: Mapping[str, Any]) -> str:
     k = min(range(len(analysis["thresholds"])), key=lambda i: analysis["thresholds"][i][0])
     return analysis["threshold_labels"][k]
 
 
-def at_a_glance(analysis: dict, reasons: dict[str, dict[str, int]]) -> str:
+def at_a_glance(analysis: Mapping[str, Any], reasons: dict[str, dict[str, int]]) -> str:
     configs = analysis["configs"]
     order = analysis["ranking"]["order"]
     win = configs[order[0]]
@@ -244,7 +245,7 @@ def _reasons_table(reasons: dict[str, dict[str, int]]) -> str:
     return f"<table><tr><th>condition</th><th>why it misses the strictest threshold (localization log)</th><th>queries</th></tr>{rows}</table>"
 
 
-def _configs_table(analysis: dict) -> str:
+def _configs_table(analysis: Mapping[str, Any]) -> str:
     rows = []
     for cid, s in analysis["configs"].items():
         params = ", ".join(f"<code>{_e(k)}={_e(json.dumps(v))}</code>" for k, v in s["params"].items()) or "base"
@@ -265,7 +266,7 @@ def _img(path: Path | None, root: Path, alt: str) -> str:
 
 
 def render(
-    analysis: dict,
+    analysis: Mapping[str, Any],
     records: list[RunRecord],
     out_dir: Path,
     title: str,

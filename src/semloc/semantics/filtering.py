@@ -33,6 +33,7 @@ from tqdm import tqdm
 
 from semloc.config import to_dict
 from semloc.errors import MissingEntryError
+from semloc.io.features import FeaturesFile
 from semloc.io.h5 import H5Store, StoreError, list_entries, read_attrs
 from semloc.semantics.config import FilterConfig
 from semloc.semantics.masks import MaskReader
@@ -353,13 +354,14 @@ def reference_point_weights(model, features_path: str | Path, references: Iterab
     """Reference-side weight mode: the weight of each 3D point of ``model`` (a
     :class:`~semloc.localization.model.ReferenceModel`) is the smallest ``weights`` value of the
     reference keypoints observing it (a point seen on a dynamic object anywhere is down-weighted).
-    Points of images without ``weights`` keep weight 1 (absent from the dict)."""
+    Points of images without ``weights`` keep weight 1 (absent from the dict). The result is what
+    :func:`semloc.localization.localize` takes as ``point_weights``."""
     out: dict[int, float] = {}
-    with h5py.File(features_path, "r") as fh:
+    with FeaturesFile(features_path) as fh:
         for name in references:
-            if name not in model or name not in fh or "weights" not in fh[name]:
+            weights = fh.weights(name) if name in model else None
+            if weights is None:
                 continue
-            weights = fh[name]["weights"][()]
             ids = model.point_ids(name)
             if len(ids) != len(weights):
                 raise ValueError(
