@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 
 import numpy as np
 import pytest
@@ -162,3 +163,26 @@ def test_covisibility_clusters_split_disconnected_images():
     fake = _FakeModel({"a": [1, 2, -1], "b": [2, 3], "c": [10, 11], "d": [-1], "e": [3]})
     clusters = covisibility_clusters(["c", "a", "b", "d", "e"], fake)
     assert clusters == [["a", "b", "e"], ["c"], ["d"]]
+
+
+def test_same_folder_other_inputs_recomputes_instead_of_reusing(model, tmp_path, caplog):
+    """A finished localization folder is reused only for the same config, seed and input files."""
+    queries = {f"q/{i}.png": (_query_pose(0.2 * i), None, None) for i in range(2)}
+    recs, feats, matches, pairs = write_query(model, tmp_path, queries, outlier_ratio=0.3)
+    out = tmp_path / "out"
+    localize(recs, model["model"], feats, matches, pairs, LocalizationConfig(), out, seed=0)
+    summary = json.loads((out / "summary.json").read_text())
+    stamp = (out / "poses.txt").stat().st_mtime_ns
+    localize(recs, model["model"], feats, matches, pairs, LocalizationConfig(), out, seed=0)
+    assert (out / "poses.txt").stat().st_mtime_ns == stamp  # same inputs: reused
+    with caplog.at_level("WARNING"):
+        localize(recs, model["model"], feats, matches, pairs, LocalizationConfig(ransac_max_error=4.0), out, seed=3)
+    assert "made from other inputs" in caplog.text and str(out) in caplog.text
+    again = json.loads((out / "summary.json").read_text())
+    assert again["seed"] == 3 and summary["seed"] == 0
+    assert json.loads((out / "inputs.json").read_text())["config"]["localization"]["ransac_max_error"] == 4.0
+    # an input file rewritten after the run (same path, other content) also recomputes
+    stamp = (out / "poses.txt").stat().st_mtime_ns
+    os.utime(matches, ns=(os.stat(matches).st_atime_ns, os.stat(matches).st_mtime_ns + 10**9))
+    localize(recs, model["model"], feats, matches, pairs, LocalizationConfig(ransac_max_error=4.0), out, seed=3)
+    assert (out / "poses.txt").stat().st_mtime_ns != stamp

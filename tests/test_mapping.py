@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import numpy as np
@@ -179,3 +180,21 @@ def test_sfm_from_scratch_recovers_cameras_up_to_similarity(tmp_path):
     s = np.trace(np.diag(S) @ D) / np.sum((est - mu_e) ** 2)
     aligned = s * (est - mu_e) @ R.T + mu_t
     assert np.max(np.linalg.norm(aligned - centres, axis=1)) < 0.05
+
+
+def test_triangulation_into_a_folder_of_other_inputs_recomputes(scene, tmp_path, caplog):
+    out = tmp_path / "model"
+    args = (scene["records"], scene["root"], scene["features"], scene["matches"], scene["pairs"])
+    model = triangulate(*args, MappingConfig(), out)
+    stamp = (model / "points3D.bin").stat().st_mtime_ns
+    with caplog.at_level("WARNING"):
+        triangulate(*args, MappingConfig(min_tri_angle=2.0), out)
+    assert "made from other inputs" in caplog.text
+    assert (model / "points3D.bin").stat().st_mtime_ns != stamp
+    # an edited reference pose is another input too
+    stamp = (model / "points3D.bin").stat().st_mtime_ns
+    moved = [
+        dataclasses.replace(r, pose=Pose(r.pose.R, r.pose.t + 0.01)) if i == 0 else r for i, r in enumerate(args[0])
+    ]
+    triangulate(moved, *args[1:], MappingConfig(min_tri_angle=2.0), out)
+    assert (model / "points3D.bin").stat().st_mtime_ns != stamp

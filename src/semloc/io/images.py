@@ -14,6 +14,7 @@ import numpy as np
 from PIL import Image, ImageOps, UnidentifiedImageError
 
 from semloc.errors import SemlocError
+from semloc.io.exif import orient_array
 
 logger = logging.getLogger(__name__)
 
@@ -70,21 +71,6 @@ def _read_unchanged(data: bytes) -> np.ndarray:
     return arr
 
 
-def _orient(arr: np.ndarray, orientation: int) -> np.ndarray:
-    """Apply an EXIF orientation (1-8) to an H×W(×C) array, as ``ImageOps.exif_transpose`` does."""
-    ops = {
-        2: lambda a: a[:, ::-1],
-        3: lambda a: a[::-1, ::-1],
-        4: lambda a: a[::-1],
-        5: lambda a: a.swapaxes(0, 1),
-        6: lambda a: np.rot90(a, -1),
-        7: lambda a: a[::-1, ::-1].swapaxes(0, 1),
-        8: lambda a: np.rot90(a, 1),
-    }
-    op = ops.get(int(orientation))
-    return np.ascontiguousarray(op(arr)) if op else arr
-
-
 #: default pixel limit (width x height) of :func:`read_image`: larger files are refused before decoding
 DEFAULT_MAX_PIXELS = 100_000_000
 
@@ -135,7 +121,7 @@ def decode_image(
                 )
             if _is_16bit_colour(img):
                 # PIL reduces 16-bit colour to 8 bits; decode with OpenCV to keep the precision
-                arr = _orient(_read_unchanged(data), img.getexif().get(_ORIENTATION_TAG, 1))
+                arr = orient_array(_read_unchanged(data), img.getexif().get(_ORIENTATION_TAG, 1))
             else:
                 img.load()
                 img = ImageOps.exif_transpose(img)

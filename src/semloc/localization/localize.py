@@ -36,6 +36,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from semloc.config import to_dict
 from semloc.datasets.base import ImageRecord
 from semloc.executor import (
     Executor,
@@ -50,6 +51,7 @@ from semloc.executor import (
 from semloc.geometry import Pose
 from semloc.io.atomic import atomic_write_text
 from semloc.io.h5 import read_attrs, read_entry, read_matches
+from semloc.io.identity import claim_folder, make_identity
 from semloc.io.inliers import INLIERS_FILE, QueryInliers, write_inliers
 from semloc.io.pairs import read_pairs
 from semloc.io.poses import write_submission
@@ -603,22 +605,36 @@ def localize(
 
     ``matches``: the matches file of the query pairs; with ``match_fn`` (on-demand matching, e.g.
     for ``progressive``) it may be None. ``precision``: the matcher's precision for the log (read
-    from the matches file's ``semloc_matches`` attribute when not given)."""
+    from the matches file's ``semloc_matches`` attribute when not given).
+
+    The folder records what it was made from (``inputs.json``: config, seed, weights, a stamp of
+    each input file, :mod:`semloc.io.identity`): a call with other inputs recomputes instead of
+    resuming or reusing."""
     output = Path(output)
     poses_path = output / POSES_FILE
-    if is_finished(output):
-        logger.info("localization %s exists, skipping", output)
-        return poses_path
-    output.mkdir(parents=True, exist_ok=True)
-    ref_model = ReferenceModel(model)
-    point_weights = dict(point_weights or {}) if conf.weighted else {}
-    retrieval = retrieved_by_query(pairs)
     if match_fn is None and matches is None:
         raise ValueError("localize: give a matches file or a match function")
-    source: str | Path | MatchFn = match_fn if match_fn is not None else matches  # type: ignore[assignment]
     if not precision and matches is not None and Path(matches).exists():
         info = read_attrs(matches).get("semloc_matches")
         precision = str(info.get("precision", "")) if isinstance(info, dict) else ""
+    point_weights = dict(point_weights or {}) if conf.weighted else {}
+    identity = make_identity(
+        {
+            "localization": to_dict(conf),
+            "seed": int(seed),
+            "precision": precision,
+            "matching": "on demand" if match_fn is not None else "matches file",
+            "point_weights": sorted(point_weights.items()),
+        },
+        {"model": model, "features": features, "matches": matches if match_fn is None else None, "pairs": pairs},
+    )
+    made = (LOG_FILE, INLIERS_FILE, POSES_FILE, SUMMARY_FILE)
+    if claim_folder(output, identity, made, "localization") and is_finished(output):
+        logger.info("localization %s exists, skipping", output)
+        return poses_path
+    ref_model = ReferenceModel(model)
+    retrieval = retrieved_by_query(pairs)
+    source: str | Path | MatchFn = match_fn if match_fn is not None else matches  # type: ignore[assignment]
     log_path = output / LOG_FILE
     inliers_path = output / INLIERS_FILE
     done = read_log(log_path)

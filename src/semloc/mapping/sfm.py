@@ -28,8 +28,8 @@ from semloc.mapping.triangulation import (
     MODEL_DIR,
     STATS_FILE,
     _pipeline_options,
+    claim_model_folder,
     fresh_dir,
-    is_finished,
     publish_model,
 )
 
@@ -59,7 +59,8 @@ def reconstruct(
 
     output = Path(output)
     model_dir = output / MODEL_DIR
-    if is_finished(output) and not overwrite:
+    inputs = {"features": features, "matches": matches, "pairs": pairs}
+    if claim_model_folder(output, "sfm", records, image_dir, inputs, conf, seed, overwrite):
         logger.info("model %s exists (%s), skipping", model_dir, read_stats(output / STATS_FILE))
         return model_dir
     t0 = time.perf_counter()

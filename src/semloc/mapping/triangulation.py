@@ -20,9 +20,11 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from semloc.config import to_dict
 from semloc.datasets.base import ImageRecord
 from semloc.geometry import Pose
 from semloc.io.colmap_logging import capture_colmap_log
+from semloc.io.identity import IDENTITY_FILE, claim_folder, make_identity
 from semloc.io.pairs import read_pairs, write_pairs
 from semloc.mapping.config import MappingConfig
 from semloc.mapping.database import DatabaseIndex, write_database
@@ -40,6 +42,42 @@ COLMAP_LOG = "colmap.log"
 def is_finished(output: str | Path) -> bool:
     output = Path(output)
     return (output / STATS_FILE).exists() and (output / MODEL_DIR / "points3D.bin").exists()
+
+
+def claim_model_folder(
+    output: Path,
+    method: str,
+    records: Sequence[ImageRecord],
+    image_dir: str | Path,
+    inputs: dict[str, str | Path],
+    conf: MappingConfig,
+    seed: int,
+    overwrite: bool,
+) -> bool:
+    """Record what the model in ``output`` is made from; True when a finished model of exactly these
+    inputs is there (reuse it), else the folder's old results are removed (:mod:`semloc.io.identity`)."""
+    identity = make_identity(
+        {
+            "method": method,
+            "mapping": to_dict(conf),
+            "seed": int(seed),
+            "image_dir": str(image_dir),
+            "images": [
+                [
+                    r.name,
+                    None if r.pose is None else [*r.pose.qvec.tolist(), *r.pose.t.tolist()],
+                    r.camera.model,
+                    r.camera.params.tolist(),
+                ]
+                for r in sorted(records, key=lambda r: r.name)
+            ],
+        },
+        inputs,
+    )
+    if overwrite:
+        (output / IDENTITY_FILE).unlink(missing_ok=True)
+    results = (MODEL_DIR, STATS_FILE, "database.db", "pairs-db.txt", COLMAP_LOG)
+    return claim_folder(output, identity, results, f"mapping ({method})") and is_finished(output)
 
 
 def fresh_dir(path: Path) -> Path:
@@ -219,12 +257,13 @@ def triangulate(
 
     output = Path(output)
     model_dir = output / MODEL_DIR
-    if is_finished(output) and not overwrite:
-        logger.info("reference model %s exists (%s), skipping", model_dir, read_stats(output / STATS_FILE))
-        return model_dir
     missing = [r.name for r in references if r.pose is None]
     if missing:
         raise ValueError(f"triangulation needs reference poses; {len(missing)} have none (first: {missing[0]})")
+    inputs = {"features": features, "matches": matches, "pairs": pairs}
+    if claim_model_folder(output, "triangulation", references, image_dir, inputs, conf, seed, overwrite):
+        logger.info("reference model %s exists (%s), skipping", model_dir, read_stats(output / STATS_FILE))
+        return model_dir
     t0 = time.perf_counter()
     output.mkdir(parents=True, exist_ok=True)
     records = {r.name: r for r in references}
