@@ -17,14 +17,20 @@ with a :class:`Task`, to an :class:`Executor`::
 * One tqdm bar per call, fed by completed units (its total counts items, e.g. images).
 
 :class:`LocalExecutor` runs everything in this process through the same ``setup``/``load`` path.
-The Ray executor lives in :mod:`semloc.executors_ray` (``pip install 'semloc[ray]'``). The executor
+:class:`ProcessExecutor` (``executor.kind=processes``) runs the units on a pool of worker processes
+on this machine, each with ``num_cpus`` threads: on a CPU whose cores one process cannot keep busy
+(one torch process with 2 threads used ~1.3 of 2 cores in benchmarks/speed.py) two one-thread
+workers get more done. The Ray executor lives in :mod:`semloc.executors_ray` (``pip install 'semloc[ray]'``). The executor
 never changes results, so its config is not part of any stage's cache key.
 """
 
 from __future__ import annotations
 
 import logging
+import multiprocessing
+from collections import deque
 from collections.abc import Callable, Iterable, Iterator, Sequence
+from concurrent.futures import Future, ProcessPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Protocol
@@ -36,7 +42,7 @@ from semloc.errors import SemlocError
 
 logger = logging.getLogger(__name__)
 
-EXECUTOR_KINDS = ("local", "ray")
+EXECUTOR_KINDS = ("local", "processes", "ray")
 
 #: a worker function: the payload of one unit in, its result out
 WorkerFn = Callable[[Any], Any]
@@ -50,15 +56,21 @@ class ExecutorError(SemlocError, RuntimeError):
 class ExecutorConfig:
     """Where a stage's work units run. Not part of any cache key: it never changes results."""
 
-    kind: str = field("local", help="local (this process) | ray (a Ray cluster, see docs/scale.md)")
+    kind: str = field(
+        "local",
+        help="local (this process) | processes (worker processes on this machine) | ray (a Ray cluster, "
+        "see docs/scale.md)",
+    )
     address: str | None = field(
         None,
         help="ray: 'local' starts a Ray instance for the run and stops it at the end; 'auto' or "
         "'ray://HOST:PORT' connects to a running cluster; unset: use the Ray this process already "
         "initialised (nothing else starts a cluster)",
     )
-    num_workers: int = field(0, help="ray: worker actors (processes) of the run; 0 = cluster CPUs / num_cpus")
-    num_cpus: float = field(1.0, help="ray: CPUs reserved per worker actor (also its torch/OpenCV threads)")
+    num_workers: int = field(
+        0, help="processes / ray: worker processes of the run; 0 = the CPUs available (cluster CPUs) / num_cpus"
+    )
+    num_cpus: float = field(1.0, help="processes / ray: CPUs per worker (also its torch/OpenCV threads)")
     max_retries: int = field(2, help="ray: retries of a work unit whose task failed or whose worker died")
     chunk_size: int = field(0, help="items (images / pairs / queries) per work unit; 0 = the stage's default")
     temp_dir: str = field("", help="ray address=local: Ray's session folder (default: <output>/ray)")
@@ -128,7 +140,7 @@ def chunk_size(conf: ExecutorConfig | None, default: int) -> int:
     is stored as soon as it is done: a kill loses at most the item in flight); else the stage's ``default``."""
     if conf is not None and conf.chunk_size > 0:
         return conf.chunk_size
-    if conf is None or conf.kind == "local":
+    if conf is None or conf.kind in ("local", "processes"):
         return 1
     return default
 
@@ -185,12 +197,102 @@ class LocalExecutor:
         self.close()
 
 
+# -- worker processes on this machine -----------------------------------------------------------------
+
+#: the worker function of this worker process (built once by :func:`_start_worker`)
+_PROCESS_WORKER: WorkerFn | None = None
+
+
+def _start_worker(setup: Callable[..., WorkerFn], setup_args: tuple[Any, ...], threads: int) -> None:
+    """Pool initializer: the thread policy first (before the task's module imports torch), then the
+    worker function from the config."""
+    global _PROCESS_WORKER
+    from semloc.threads import apply_thread_policy
+
+    apply_thread_policy(threads)
+    _PROCESS_WORKER = setup(*setup_args)
+
+
+def _run_in_worker(payload: Any) -> Any:
+    assert _PROCESS_WORKER is not None, "worker process started without its task"
+    return _PROCESS_WORKER(payload)
+
+
+class ProcessExecutor:
+    """The units of a call on ``num_workers`` processes of this machine (started per call with the
+    ``spawn`` method, so no torch or OpenMP state is forked); results in unit order, at most two
+    units per worker in flight. Workers share the filesystem, not memory: ``remote`` is True. As on
+    Ray, each worker builds its function from the task's config (``setup``); ``local_worker`` is
+    used only where no pool is started (one worker, or one unit)."""
+
+    kind = "processes"
+    remote = True
+
+    def __init__(self, conf: ExecutorConfig | None = None):
+        from semloc.threads import available_cpus
+
+        self.conf = conf or ExecutorConfig(kind="processes")
+        self.threads = max(1, int(self.conf.num_cpus))
+        self.num_workers = self.conf.num_workers or max(1, int(available_cpus() // self.threads))
+
+    def map_units(
+        self, task: Task, units: Sequence[WorkUnit], *, desc: str, unit: str = "item"
+    ) -> Iterator[tuple[WorkUnit, Any]]:
+        units = list(units)
+        if not units:
+            return
+        if self.num_workers == 1 or len(units) == 1:  # no pool for one worker's worth of work
+            yield from LocalExecutor(self.conf).map_units(task, units, desc=desc, unit=unit)
+            return
+        workers = min(self.num_workers, len(units))
+        pool = ProcessPoolExecutor(
+            workers,
+            mp_context=multiprocessing.get_context("spawn"),
+            initializer=_start_worker,
+            initargs=(task.setup, task.setup_args, self.threads),
+        )
+        pending: deque[tuple[WorkUnit, Future[Any]]] = deque()
+        todo = iter(units)
+        try:
+            with progress(units, desc, unit) as bar:
+                for u in todo:
+                    pending.append((u, pool.submit(_run_in_worker, task.load(u))))
+                    if len(pending) >= 2 * workers:
+                        break
+                while pending:
+                    u, future = pending.popleft()
+                    try:
+                        result = future.result()
+                    except Exception as err:
+                        raise ExecutorError(f"{task.name}: {u.describe()} failed: {type(err).__name__}: {err}") from err
+                    nxt = next(todo, None)
+                    if nxt is not None:
+                        pending.append((nxt, pool.submit(_run_in_worker, task.load(nxt))))
+                    bar.update(len(u.names))
+                    yield u, result
+        finally:
+            for _, future in pending:
+                future.cancel()
+            pool.shutdown(wait=True, cancel_futures=True)
+
+    def close(self) -> None:
+        pass
+
+    def __enter__(self) -> ProcessExecutor:
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()
+
+
 def build_executor(conf: ExecutorConfig | None, temp_dir: str | Path | None = None) -> Executor:
     """The executor ``conf`` asks for. ``temp_dir`` is the default Ray session folder (the run's
     output folder, e.g. ``<output>/ray``) used when ``conf.temp_dir`` is empty."""
     conf = conf or ExecutorConfig()
     if conf.kind == "local":
         return LocalExecutor(conf)
+    if conf.kind == "processes":
+        return ProcessExecutor(conf)
     try:
         from semloc import executors_ray  # optional dependency: imported only when asked for
     except ImportError as err:
