@@ -37,7 +37,11 @@ def build_config(cls: type[T], base: T | dict | None, args: argparse.Namespace) 
 def add_executor_args(parser: argparse.ArgumentParser) -> None:
     """``--executor-kind``, ``--executor-address``, ``--num-workers``, ``--max-retries`` (see docs/scale.md)."""
     g = parser.add_argument_group("executor (where work units run; results are the same)")
-    g.add_argument("--executor-kind", choices=["local", "ray"], help="local (default) or ray")
+    g.add_argument(
+        "--executor-kind",
+        choices=["local", "processes", "ray"],
+        help="local (default), processes (this machine) or ray",
+    )
     g.add_argument(
         "--executor-address",
         metavar="ADDR",

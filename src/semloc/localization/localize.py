@@ -311,6 +311,34 @@ def _prepare(
     return keypoints, weights
 
 
+def _pending_result(
+    name: str,
+    retrieved: Sequence[str],
+    num_matches: int,
+    num_correspondences: int,
+    num_clusters: int,
+    seed: int,
+    weights: np.ndarray | None,
+    matched: Sequence[str],
+    num_pnp: int,
+) -> QueryResult:
+    """A query's log entry before :func:`_finish` fills in the pose (or the fallback)."""
+    return QueryResult(
+        name=name,
+        qvec=[],
+        tvec=[],
+        fallback=False,
+        retrieved=list(retrieved),
+        num_matches=int(num_matches),
+        num_correspondences=int(num_correspondences),
+        num_clusters=int(num_clusters),
+        seed=seed,
+        method="weighted-ransac" if weights is not None else "pycolmap-lo-ransac",
+        matched=list(matched),
+        num_pnp=int(num_pnp),
+    )
+
+
 def passes_early_stop(est: PoseEstimate | None, num_correspondences: int, conf: LocalizationConfig) -> bool:
     """The progressive confidence rule: enough inliers and a high enough inlier ratio."""
     if est is None or num_correspondences == 0:
@@ -373,22 +401,10 @@ def localize_query_progressive(
             f"all {len(refs)} references matched; {got} (rule: >= {conf.early_stop_inliers} inliers, "
             f"ratio >= {conf.early_stop_inlier_ratio})"
         )
-    result = QueryResult(
-        name=query.name,
-        qvec=[],
-        tvec=[],
-        fallback=False,
-        retrieved=list(retrieved),
-        num_matches=int(corr.num_matches),
-        num_correspondences=len(corr),
-        num_clusters=1,
-        seed=qseed,
-        method="weighted-ransac" if weights is not None else "pycolmap-lo-ransac",
-        matched=[r for r, _ in matched],
-        stop=stop,
-        stop_reason=stop_reason,
-        num_pnp=num_pnp,
+    result = _pending_result(
+        query.name, retrieved, corr.num_matches, len(corr), 1, qseed, weights, [r for r, _ in matched], num_pnp
     )
+    result.stop, result.stop_reason = stop, stop_reason
     best = (est, 0, corr, [r for r, _ in matched]) if est is not None else None
     return _finish(result, best, refs, retrieved, model, conf, t0)
 
@@ -424,20 +440,7 @@ def _localize_query(
         num_pnp += int(len(corr) > 0)
         if est is not None and (best is None or est.num_inliers > best[0].num_inliers):
             best = (est, c_idx, corr, list(cluster))
-    result = QueryResult(
-        name=query.name,
-        qvec=[],
-        tvec=[],
-        fallback=False,
-        retrieved=list(retrieved),
-        num_matches=int(num_matches),
-        num_correspondences=int(num_corr),
-        num_clusters=len(clusters),
-        seed=qseed,
-        method="weighted-ransac" if weights is not None else "pycolmap-lo-ransac",
-        matched=list(refs),
-        num_pnp=num_pnp,
-    )
+    result = _pending_result(query.name, retrieved, num_matches, num_corr, len(clusters), qseed, weights, refs, num_pnp)
     return _finish(result, best, refs, retrieved, model, conf, t0)
 
 
