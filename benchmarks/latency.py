@@ -87,13 +87,13 @@ def lund_case(out: Path, prebuilt: Path | None = None) -> Case:
     return Case(label, map_dir, [LUND / "images" / LUND_QUERY], [None])
 
 
-def small_case(out: Path, small_dir: Path | None, num_queries: int) -> Case:
+def small_case(out: Path, small_dir: Path | None, num_queries: int, prebuilt: Path | None = None) -> Case:
     from semloc.map import build_map
     from semloc.map.api import camera_dict
     from semloc.synth import demo_dataset
 
     dataset = demo_dataset("small", small_dir or out / "benchmark-small")
-    map_dir = out / "map-small"
+    map_dir = prebuilt or out / "map-small"
     if not (map_dir / "manifest.json").exists():
         t0 = time.perf_counter()
         build_map(dataset.image_dir, replace(dataset, queries=[]), map_dir, preset="synth-small", overwrite=True)
@@ -195,6 +195,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--skip-small", action="store_true", help="only the Lund door map")
     parser.add_argument("--lund-map", type=Path, help="an existing Lund door map without DSC_0006.JPG (else built)")
     parser.add_argument("--small-dir", type=Path, help="an already generated small benchmark")
+    parser.add_argument(
+        "--small-map", type=Path, help="an existing map of the small benchmark's references (else built)"
+    )
     parser.add_argument("--small-queries", type=int, default=5)
     parser.add_argument("--cli-runs", type=int, default=5)
     parser.add_argument("--service-runs", type=int, default=10)
@@ -207,7 +210,7 @@ def main(argv: list[str] | None = None) -> int:
 
     cases = [lund_case(args.output, args.lund_map)]
     if not args.skip_small:
-        cases.append(small_case(args.output, args.small_dir, args.small_queries))
+        cases.append(small_case(args.output, args.small_dir, args.small_queries, args.small_map))
     rows: list[Row] = []
     extra: list[str] = []
     for case in cases:

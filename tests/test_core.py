@@ -23,20 +23,10 @@ from semloc.matching.match import match
 from semloc.pipeline import run_pipeline
 from semloc.pipeline.presets import build_pipeline_config
 from semloc.pipeline.stages import STAGES, plan_stages, replace_stage
+from semloc.testing import SIFT_NN_RATIO
 
-#: SIFT + mutual NN with the ratio test on the tiny benchmark: seconds per run, no network
-CHEAP = [
-    "features.model=sift",
-    "features.variant=",
-    "features.max_keypoints=512",
-    "features.resize_max=320",
-    "features.grayscale=true",
-    "features.remove_borders=0",
-    "matching.model=nn",
-    "matching.features=",
-    "matching.ratio_threshold=0.8",
-    "mapping.num_threads=1",
-]
+#: SIFT + NN with the ratio test on the tiny benchmark: seconds per run, no network
+CHEAP = SIFT_NN_RATIO
 
 
 @pytest.fixture(scope="module")

@@ -20,22 +20,12 @@ from semloc.config import ConfigError, replace
 from semloc.executor import ExecutorConfig, ExecutorError, LocalExecutor, Task, make_units
 from semloc.io.h5 import H5Store, list_entries, names_to_pair
 from semloc.pipeline.config import PipelineConfig
+from semloc.testing import SIFT_NN_RATIO
 
 ray = pytest.importorskip("ray")
 
-#: cheap features for the tiny benchmark (as tests/conftest.py's TINY_EXPERIMENT): SIFT at 320 px, NN + ratio
-SIFT_NN = [
-    "features.model=sift",
-    "features.variant=",
-    "features.max_keypoints=512",
-    "features.resize_max=320",
-    "features.grayscale=true",
-    "features.remove_borders=0",
-    "matching.model=nn",
-    "matching.features=",
-    "matching.ratio_threshold=0.8",
-    "mapping.num_threads=1",
-]
+#: cheap features for the tiny benchmark: SIFT at 320 px, NN + ratio
+SIFT_NN = SIFT_NN_RATIO
 
 
 @pytest.fixture(scope="module")

@@ -73,3 +73,20 @@ def save_png(path: str | Path, img: np.ndarray) -> Path:
         arr = cv2.cvtColor(arr, cv2.COLOR_RGB2BGR)
     cv2.imwrite(str(path), arr)
     return path
+
+
+#: SIFT at 320 px (512 keypoints, grayscale) + nearest-neighbour matching: the cheapest learned-model-free
+#: features for a whole pipeline on the tiny benchmark (seconds per run, no network); `--set` overrides
+SIFT_NN_FEATURES = [
+    "features.model=sift",
+    "features.variant=",
+    "features.max_keypoints=512",
+    "features.resize_max=320",
+    "features.grayscale=true",
+    "features.remove_borders=0",
+    "matching.model=nn",
+    "matching.features=",
+    "mapping.num_threads=1",
+]
+#: the same with Lowe's ratio test (0.8) on the nearest neighbours
+SIFT_NN_RATIO = [*SIFT_NN_FEATURES, "matching.ratio_threshold=0.8"]

@@ -14,21 +14,10 @@ from pathlib import Path
 import pytest
 
 from semloc.cli import main
+from semloc.testing import SIFT_NN_FEATURES
 
 #: SIFT + mutual NN at 320 px on the tiny benchmark, oracle query pairs: the cheapest full `semloc run`
-FAST_RUN = [
-    "features.model=sift",
-    "features.variant=",
-    "features.max_keypoints=512",
-    "features.resize_max=320",
-    "features.grayscale=true",
-    "features.remove_borders=0",
-    "matching.model=nn",
-    "matching.features=",
-    "matching.mutual=true",
-    "query_pairs.method=poses",
-    "mapping.num_threads=1",
-]
+FAST_RUN = [*SIFT_NN_FEATURES, "matching.mutual=true", "query_pairs.method=poses"]
 
 
 def run_args(dataset: Path, output: Path, *extra: str) -> list[str]:
