@@ -30,6 +30,7 @@ def main() -> int:
     ap.add_argument("--preset", default="synth-small")
     ap.add_argument("--output", type=Path, required=True)
     ap.add_argument("--set", dest="overrides", action="append", default=[])
+    ap.add_argument("--cache", type=Path, help="map build's feature/match cache (semloc map build --cache)")
     args = ap.parse_args()
     sets = [a for kv in args.overrides for a in ("--set", kv)]
     ds = load_dataset(args.dataset)
@@ -54,7 +55,8 @@ def main() -> int:
     )
     map_dir = out / "map"
     build = ["map", "build", "--images", str(ds.image_dir), "--poses", str(refs), "--cameras", str(cams)]
-    assert semloc([*build, "--output", str(map_dir), "--preset", args.preset, "--overwrite", *sets]) == 0
+    cache = ["--cache", str(args.cache)] if args.cache else []
+    assert semloc([*build, "--output", str(map_dir), "--preset", args.preset, "--overwrite", *cache, *sets]) == 0
     photos = [str(Path(ds.image_dir) / q.name) for q in ds.queries]
     loc = ["localize", "--map", str(map_dir), *photos, "--relative-to", str(ds.image_dir), "--intrinsics", str(cams)]
     assert semloc([*loc, "--output", str(out / "localize.txt"), "--format", "txt"]) == 0

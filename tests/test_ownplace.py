@@ -397,6 +397,42 @@ def test_rebuild_refused_without_overwrite(fast_map, lund_cache, tmp_path):
     assert not list(tmp_path.glob(".copy*"))
 
 
+@pytest.mark.slow  # the shared SIFT map takes ~15 s to build (~60 s on a loaded machine)
+def test_map_build_gives_a_pose_guided_matcher_the_reference_poses(fast_map, lund_cache, tmp_path):
+    """``matching.model=guided`` in a map build matches reference pairs within the epipolar band of
+    their known poses (as the pipeline's reference_matches stage does), and its matches are cached
+    apart from the plain matcher's."""
+    from semloc.io.h5 import iter_entries
+    from semloc.map import MapSource, build_map
+    from semloc.matching.guided import epipolar_distances, fundamental_matrix
+
+    guided = [*FAST, "matching.model=guided", "matching.options.inner=nn", "matching.options.band=2.0"]
+    before = set(lund_cache.glob("matches-*.h5"))
+    build_map(
+        LUND_IMAGES, MapSource("colmap", model=LUND_MODEL), tmp_path / "map", overrides=guided, cache_dir=lund_cache
+    )
+    new = set(lund_cache.glob("matches-*.h5")) - before
+    assert len(new) == 1 and before, (before, new)  # keyed apart from the plain NN matches of fast_map
+    ds = load_colmap(LUND_IMAGES, LUND_MODEL)
+    recs = {r.name: r for r in ds.references}
+    feats = next(lund_cache.glob("features-*.h5"))
+    kps = {name: arrays["keypoints"].astype(np.float64) for name, arrays in iter_entries(feats)}
+
+    def worst_distance(path: Path) -> float:
+        worst = 0.0
+        for key, arrays in iter_entries(path):
+            n0, n1 = key.split("/", 1)
+            m = arrays["matches0"]
+            ok = np.flatnonzero(m >= 0)
+            F = fundamental_matrix(recs[n0].camera, recs[n0].pose, recs[n1].camera, recs[n1].pose)
+            d = epipolar_distances(kps[n0][ok], kps[n1][m[ok]], F)
+            worst = max(worst, float(np.diag(d).max()) if len(ok) else 0.0)
+        return worst
+
+    assert worst_distance(next(iter(new))) <= 2.0 + 1e-6
+    assert max(worst_distance(p) for p in before) > 2.0  # plain NN matches do leave the band
+
+
 def _tree_state(root: Path) -> dict[str, tuple[int, int]]:
     return {p.relative_to(root).as_posix(): (p.stat().st_size, p.stat().st_mtime_ns) for p in root.rglob("*")}
 

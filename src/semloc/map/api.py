@@ -55,6 +55,7 @@ from semloc.mapping.database import COLMAP_PIXEL_OFFSET
 from semloc.matching.base import build_matcher
 from semloc.matching.match import match
 from semloc.pipeline.config import PipelineConfig
+from semloc.pipeline.progressive import OnDemandMatcher
 from semloc.pipeline.stages import effective_localization
 from semloc.retrieval.retrieve import describe_new_image, read_global_descriptors, top_k
 
@@ -106,6 +107,9 @@ class LocalizationResult:
     num_correspondences: int = 0
     num_inliers: int = 0
     retrieved: list[str] = field(default_factory=list)
+    #: the retrieved images that were matched (all of them, or with localization.progressive the
+    #: first ones in rank order until the early-stop rule passed)
+    matched: list[str] = field(default_factory=list)
     timings: dict[str, float] = field(default_factory=dict)
     reason: str = ""
     inliers: list[list[float]] = field(default_factory=list)
@@ -347,17 +351,41 @@ class Map:
             retrieved = [r for _, r in pairs]
             result.retrieved = retrieved
             t = lap("retrieval", t)
-            matches = match(
-                pairs,
-                query_features,
-                self.conf.matching,
-                tmp / "matches.h5",
-                features_ref=self.features_path,
-                matcher=self.matcher,
-            )
-            t = lap("matching", t)
             record = ImageRecord(key, camera)
-            res = localize_query(record, retrieved, self.model, query_features, matches, self.loc_conf, self.conf.seed)
+            matches = tmp / "matches.h5"
+            if self.loc_conf.progressive:  # match the retrieved images in rank order, only as many as needed
+                spent = [0.0]
+                with OnDemandMatcher(
+                    self.conf.matching, query_features, self.features_path, matches, matcher=self.matcher
+                ) as on_demand:
+
+                    def match_fn(query: str, reference: str) -> np.ndarray:
+                        t0 = time.perf_counter()
+                        try:
+                            return on_demand(query, reference)
+                        finally:
+                            spent[0] += time.perf_counter() - t0
+
+                    res = localize_query(
+                        record, retrieved, self.model, query_features, match_fn, self.loc_conf, self.conf.seed
+                    )
+                timings["matching"] = round(spent[0], 4)
+                result.matched = list(res.matched)
+                t += spent[0]  # "pose" below: the localization's own time, without the matching in it
+            else:
+                match(
+                    pairs,
+                    query_features,
+                    self.conf.matching,
+                    matches,
+                    features_ref=self.features_path,
+                    matcher=self.matcher,
+                )
+                t = lap("matching", t)
+                res = localize_query(
+                    record, retrieved, self.model, query_features, matches, self.loc_conf, self.conf.seed
+                )
+                result.matched = list(retrieved)
             result.seed = res.seed
             result.num_matches = res.num_matches
             result.num_correspondences = res.num_correspondences

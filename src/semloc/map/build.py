@@ -48,7 +48,8 @@ from semloc.map.store import (
     thumbnail_name,
 )
 from semloc.mapping import build_model
-from semloc.matching.base import matcher_key
+from semloc.matching.base import MATCHERS, matcher_key
+from semloc.matching.guided import pose_geometry
 from semloc.matching.match import match
 from semloc.pairs import make_pairs, pairs_exhaustive
 from semloc.pipeline.config import PipelineConfig
@@ -157,18 +158,21 @@ def _retrieval_meta(global_dir: Path) -> dict[str, Any]:
     return meta
 
 
-def _cached_stores(image_dir: Path, names: list[str], conf: PipelineConfig, work: Path) -> tuple[Path, Path]:
+def _cached_stores(
+    image_dir: Path, names: list[str], conf: PipelineConfig, work: Path, geometry_key: str = ""
+) -> tuple[Path, Path]:
     """(features file holding ``names``, matches file) in the build's work or ``--cache`` folder.
 
     Both files are keyed by the semloc version, the image folder and the extractor / matcher identity,
     not by which photos a build uses, so builds over subsets or supersets of a folder share them (each
     entry is computed once). A sidecar records every photo's size and mtime when its features were
     made; if a photo changed since, both files are discarded and rebuilt (features and the matches
-    made from them would be stale).
+    made from them would be stale). ``geometry_key``: for a matcher guided by the reference poses,
+    a fingerprint of those poses (its matches depend on them).
     """
     feats_key = _key(__version__, str(image_dir.resolve()), extractor_key(conf.features))
     features = work / f"features-{feats_key}.h5"
-    matches = work / f"matches-{_key(feats_key, matcher_key(conf.matching))}.h5"
+    matches = work / f"matches-{_key(feats_key, matcher_key(conf.matching), geometry_key)}.h5"
     stamps_path = work / f"features-{feats_key}.stamps.json"
     stamps: dict[str, Any] = json.loads(stamps_path.read_text()) if stamps_path.exists() else {}
     current = {n: (file_stamp(image_dir / n) or [None])[1:] for n in names}
@@ -230,7 +234,11 @@ def build_map(
     work = Path(cache_dir) if cache_dir is not None else staging / ".work"
     work.mkdir(parents=True, exist_ok=True)
     try:
-        feats_all, matches_path = _cached_stores(image_dir, names, conf, work)
+        # a matcher guided by the known poses (epipolar band) gets them, and its matches are keyed by them
+        guided = bool(MATCHERS.get(conf.matching.model).uses_geometry) and all(r.pose is not None for r in refs)
+        geometry = pose_geometry(refs) if guided else None
+        geometry_key = _key(DatasetFingerprint(dataset).part("references")) if guided else ""
+        feats_all, matches_path = _cached_stores(image_dir, names, conf, work, geometry_key)
         map_features = _copy_features(feats_all, names, staging / FEATURES)
         # pairs depend on the references themselves (names, cameras, poses: semloc.pipeline.stages)
         pairs_key = _key(
@@ -240,7 +248,7 @@ def build_map(
             conf.mapping.method,
         )
         pairs = _reference_pairs(refs, conf, map_features, work / f"pairs-{pairs_key}")
-        matches = match(pairs, feats_all, conf.matching, matches_path)
+        matches = match(pairs, feats_all, conf.matching, matches_path, geometry=geometry)
         mapping_dir = staging / ".mapping"
         model_dir = build_model(
             refs, image_dir, map_features, matches, pairs, conf.mapping, mapping_dir, seed=conf.mapping.seed
