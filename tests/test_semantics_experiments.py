@@ -210,9 +210,59 @@ def test_filtering_sweep_end_to_end(e2e, comparison):
     for key in ("plot_all", "stats", "summary"):
         assert Path(files[key]).exists()
     assert "Major dynamic group of classes" in Path(files["stats"]).read_text()
+    # keep_files: false: the points' query features and matches are gone, their localization stays
+    rows_json = sorted((out / "points").glob("*/result.json"))
+    assert len(rows_json) == 4
+    for path in rows_json:
+        point = json.loads(path.read_text())
+        assert set(point["stages"]) == {"subsample", "query_matches", "localization"}
+        assert not list(pipeline.glob(f"subsample/{point['stages']['subsample']}"))
+        assert not list(pipeline.glob(f"query_matches/{point['stages']['query_matches']}"))
+        assert (pipeline / "localization" / point["stages"]["localization"] / "stage.json").exists()
+    written = {path: path.stat().st_mtime_ns for path in rows_json}
     before = Path(files["csv"]).read_text()
     again = run_filtering_sweep(e2e["dataset"], e2e["conf"], sweep, out, pipeline)
     assert Path(again["csv"]).read_text() == before  # resumed: the finished points are read back
+    assert {path: path.stat().st_mtime_ns for path in rows_json} == written  # and not recomputed
+
+
+@pytest.mark.slow
+def test_sweep_points_share_the_stage_cache(e2e):
+    """A sweep point is the default table with ``subsample`` inserted: a second point (another static
+    share, or another run's seed) reuses every shared stage and recomputes only its own three."""
+    from semloc.experiments.filtering_sweep import POINT_STAGES, point_config, sweep_table
+    from semloc.pipeline.run import run_pipeline
+    from semloc.semantics.filtering import dynamic_labels
+
+    ds, conf, cache = e2e["dataset"], e2e["conf"], e2e["cache"]
+    groups = ["human", "vehicle"]
+    first = run_pipeline(ds, point_config(conf, 11), cache, sweep_table(0.9, 1.0, groups, 0))
+    shared = ["segmentation", "features", "reference_pairs", "reference_matches", "mapping", "query_pairs"]
+    assert list(first.stages) == [*shared, *POINT_STAGES]
+    assert not any(first.stages[n].skipped for n in POINT_STAGES)
+
+    second = run_pipeline(ds, point_config(conf, 11), cache, sweep_table(0.6, 1.0, groups, 0))
+    assert [n for n in second.stages if second.stages[n].skipped] == shared
+    assert all(second.stages[n].dir == first.stages[n].dir for n in shared)
+    assert all(second.stages[n].dir != first.stages[n].dir for n in POINT_STAGES)
+    # the point's share: round(60 % of each query's static keypoints) + all its dynamic ones
+    queries = [q.name for q in ds.queries]
+    labels = dynamic_labels(first.features, second.output("segmentation", "masks"), groups, queries, 0)
+    with h5py.File(second.output("subsample", "features"), "r") as fh:
+        assert sorted(fh.keys()) == sorted(queries)  # only the queries: references come from `features`
+        for q in queries:
+            n_dyn = int(labels[q].sum())
+            assert len(fh[q]["keypoints"]) == round(0.6 * (len(labels[q]) - n_dyn)) + n_dyn, q
+    # the point's seed draws the subset and seeds RANSAC, and is in the keys
+    assert second.stages["subsample"].key["config"]["seed"] == 11
+    assert second.summary["seed"] == 11
+
+    again = run_pipeline(ds, point_config(conf, 11), cache, sweep_table(0.6, 1.0, groups, 0))
+    assert again.skipped == list(again.stages)  # a rerun of a finished point: every stage is a hit
+
+    run2 = run_pipeline(ds, point_config(conf, 12), cache, sweep_table(0.6, 1.0, groups, 0))
+    assert [n for n in run2.stages if not run2.stages[n].skipped] == list(POINT_STAGES)
+    assert run2.summary["seed"] == 12 and run2.stages["subsample"].key["config"]["seed"] == 12
 
 
 def test_masking_experiment_end_to_end(e2e, sem_dataset, comparison):

@@ -1,10 +1,14 @@
 """The static-keypoint robustness sweep (thesis §10.3, Figures 10.3–10.6, Table 10.10).
 
-The pipeline runs once (features, reference model, query pairs — its stage cache is reused). Then for
-every run ``r`` (seed ``seed + r``, recorded), every share of *dynamic* query keypoints kept (100 %
-= the original method, 0 % = filtered) and every share of *static* ones kept (100, 95, …, 5 %), a
-random subset of each query's keypoints is drawn (:func:`~semloc.semantics.filtering.subsample_features`),
-and only matching, localization and evaluation are redone.
+A sweep point is the default stage table with one row inserted: ``subsample`` (before
+``query_matches``) keeps a seeded random share of each query's *static* and *dynamic* keypoints
+(:func:`~semloc.semantics.filtering.subsample_features`), and ``query_matches`` and ``localization``
+read its features instead of the full ones (:func:`sweep_table`). Every point runs that table with
+:func:`~semloc.pipeline.run.run_pipeline` on the pipeline's stage cache, so features, segmentation
+masks, reference pairs and matches, the model and the query pairs are computed once and are cache
+hits for every point; only subsample, query matching, localization and the evaluation run per point.
+Run ``r`` has seed ``seed + r`` (recorded): it is the pipeline's ``seed`` of the point, so it seeds
+both the keypoint draw and the localization RANSAC, and it is part of those stages' keys.
 
 Outputs in ``output_dir``::
 
@@ -13,7 +17,11 @@ Outputs in ``output_dir``::
     sweep_<threshold>.png        one figure per threshold
     keypoint_stats.md            Table 10.10-like keypoint statistics of the queries (and references)
     summary.json                 the sweep config, seeds, files
-    points/<level>/result.json   one finished point (resumable: finished points are not redone)
+    points/<point>/result.json   one finished point's row, with the keys of its per-point stages
+
+Resuming is the stage cache: a killed sweep reruns only the stages that did not finish; a point
+whose row names the key of a finished localization stage (and of the same evaluation: config and
+query ground truth, :func:`evaluation_key`) is read back, not redone.
 """
 
 from __future__ import annotations
@@ -23,7 +31,7 @@ import io
 import json
 import logging
 import shutil
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -32,13 +40,32 @@ import h5py
 import numpy as np
 from tqdm import tqdm
 
-from semloc.config import config_hash, field, from_dict, to_dict
+from semloc.config import config_hash, field, replace, to_dict
 from semloc.datasets.base import LocalizationDataset
 from semloc.io.atomic import atomic_write_text
+from semloc.pipeline.config import PipelineConfig
+from semloc.pipeline.run import PipelineResult, run_pipeline
+from semloc.pipeline.stages import (
+    STAGES,
+    DatasetFingerprint,
+    StageRun,
+    StageSpec,
+    StageTableError,
+    insert_stage,
+    plan_stages,
+    replace_stage,
+)
+from semloc.semantics.cityscapes import parse_groups
+from semloc.semantics.filtering import format_stats_table, keypoint_statistics, subsample_features
 
 logger = logging.getLogger(__name__)
 
 DEFAULT_STATIC_LEVELS = [round(1.0 - 0.05 * i, 2) for i in range(20)]  # 1.00, 0.95, ..., 0.05
+
+#: the stages a sweep point computes itself (every other stage is shared by all points)
+POINT_STAGES = ("subsample", "query_matches", "localization")
+#: the per-point stages ``keep_files: false`` deletes once the point's row is written (the large files)
+BULKY_STAGES = ("subsample", "query_matches")
 
 
 @dataclass
@@ -49,128 +76,216 @@ class SweepConfig:
     seed: int = field(0, help="seed of run 0")
     groups: list[str] = field(["human", "vehicle"], help="dynamic groups (Eq. 10.1)")
     margin: int = field(0, help="mask dilation (px) before labelling")
-    keep_files: bool = field(False, help="keep each point's subsampled features and matches")
+    keep_files: bool = field(
+        False,
+        help="keep each point's subsample and query_matches stage folders (its query features and matches) "
+        "in the stage cache; false deletes them once the point's row is written (its localization stage "
+        "and row stay, so a rerun reads the point back; a point whose localization folder is gone is "
+        "recomputed)",
+    )
 
     def __post_init__(self) -> None:
-        from semloc.semantics.cityscapes import parse_groups
-
         if self.runs < 1:
             raise ValueError(f"runs must be >= 1, got {self.runs}")
+        if not self.static_levels or not self.dynamic_levels:
+            raise ValueError("static_levels and dynamic_levels need at least one share each")
         for v in list(self.static_levels) + list(self.dynamic_levels):
             if not 0.0 <= v <= 1.0:
                 raise ValueError(f"keypoint shares must lie in [0, 1], got {v}")
         self.groups = parse_groups(self.groups)
 
 
+# -- the sweep's stage table --------------------------------------------------------------------------
+
+
+def _row(table: Sequence[StageSpec], name: str) -> StageSpec:
+    for spec in table:
+        if spec.name == name:
+            return spec
+    raise StageTableError(f"no stage {name!r} in the table; stages: {', '.join(s.name for s in table)}")
+
+
+def _subsample(run: StageRun) -> dict[str, Path]:
+    """The ``subsample`` stage: the queries' features with a seeded share of their static and dynamic
+    keypoints kept (only the queries: matching reads the references from the unchanged features)."""
+    point = run.spec.config(run.conf)
+    path = subsample_features(
+        run.input("features"),
+        run.input("masks"),
+        point["static"],
+        point["dynamic"],
+        point["seed"],
+        [q.name for q in run.dataset.queries],
+        run.dir / "features.h5",
+        point["groups"],
+        point["margin"],
+        only_selected=True,
+    )
+    return {"features": path}
+
+
+def _always(conf: PipelineConfig) -> bool:
+    return True
+
+
+def _with_masks(table: Sequence[StageSpec]) -> tuple[StageSpec, ...]:
+    """``table`` with the segmentation stage run even without masking or filtering: the sweep labels
+    keypoints by its masks (its key is that of the segmentation stage, so the masks are shared)."""
+    return replace_stage(table, "segmentation", applies=_always)
+
+
+def sweep_table(
+    static: float,
+    dynamic: float,
+    groups: Sequence[str],
+    margin: int,
+    table: Sequence[StageSpec] = STAGES,
+) -> tuple[StageSpec, ...]:
+    """The stage table of one sweep point: ``table`` with ``subsample`` inserted before
+    ``query_matches``, and query matching and localization reading its features.
+
+    ``subsample`` reads the features localization would use (``features`` or ``filter``) and the
+    segmentation masks; its config is the point (static and dynamic share, the pipeline ``seed``,
+    groups, margin), so its key, and those of the two stages after it, differ per point while every
+    other stage keeps its key and is shared."""
+    table = _with_masks(table)
+    matches_inputs = _row(table, "query_matches").inputs
+    loc_inputs = _row(table, "localization").inputs
+    groups, static, dynamic, margin = list(groups), float(static), float(dynamic), int(margin)
+
+    def config(conf: PipelineConfig) -> dict[str, Any]:
+        return {"static": static, "dynamic": dynamic, "seed": conf.seed, "groups": groups, "margin": margin}
+
+    def inputs(conf: PipelineConfig) -> dict[str, str]:
+        return {"features": loc_inputs(conf)["features"], "masks": "segmentation.masks"}
+
+    def rewired(
+        base: Callable[[PipelineConfig], dict[str, str]], args: tuple[str, ...]
+    ) -> Callable[[PipelineConfig], dict[str, str]]:
+        def wiring(conf: PipelineConfig) -> dict[str, str]:
+            wired = dict(base(conf))
+            return {**wired, **{a: "subsample.features" for a in args if a in wired}}
+
+        return wiring
+
+    subsample = StageSpec(
+        "subsample",
+        _subsample,
+        config=config,
+        outputs=("features",),
+        inputs=inputs,
+        dataset=("queries",),
+        help="sweep point: a seeded share of each query's static and dynamic keypoints (thesis §10.3)",
+    )
+    table = insert_stage(table, subsample, before="query_matches")
+    table = replace_stage(table, "query_matches", inputs=rewired(matches_inputs, ("features",)))
+    # progressive localization matches itself: its query features are the subsample's too
+    return replace_stage(table, "localization", inputs=rewired(loc_inputs, ("features", "query_features")))
+
+
+# -- running it ---------------------------------------------------------------------------------------
+
+
 @dataclass
 class SweepContext:
-    """What the sweep reuses from the pipeline run."""
+    """What every point shares, from the pipeline run."""
 
     features: Path  # features the pipeline localizes with (queries and references)
     masks: Path
-    model: Path
-    query_pairs: Path
 
 
-def _context(dataset: LocalizationDataset, conf, output_dir: Path, pipeline_dir: Path) -> SweepContext:
-    from semloc.pipeline.run import run_pipeline
-    from semloc.semantics.masks import dataset_masks
-
-    result = run_pipeline(dataset, conf, pipeline_dir)
-    stages = result.stages
-    feats = stages["filter"].outputs["features"] if "filter" in stages else stages["features"].outputs["features"]
-    masks = (
-        stages["segmentation"].outputs["masks"]
-        if "segmentation" in stages
-        else dataset_masks(dataset, conf.semantics, output_dir)
-    )
-    return SweepContext(
-        Path(feats), Path(masks), stages["mapping"].outputs["model"], stages["query_pairs"].outputs["pairs"]
-    )
+def _context(dataset: LocalizationDataset, conf: PipelineConfig, pipeline_dir: Path) -> SweepContext:
+    table = _with_masks(STAGES)
+    result = run_pipeline(dataset, conf, pipeline_dir, table)
+    features = result.output(*_row(table, "localization").inputs(conf)["features"].split(".", 1))
+    return SweepContext(Path(features), Path(result.output("segmentation", "masks")))
 
 
 def point_name(static: float, dynamic: float, run: int) -> str:
     return f"static{round(100 * static):03d}-dynamic{round(100 * dynamic):03d}-run{run}"
 
 
-def _run_point(
-    dataset, conf, ctx: SweepContext, labels, static, dynamic, run, seed, sweep: SweepConfig, out: Path
-) -> dict:
-    from semloc.evaluation.evaluate import evaluate
-    from semloc.io.poses import read_submission
-    from semloc.localization import localize
-    from semloc.localization.config import LocalizationConfig
-    from semloc.matching.match import match
-    from semloc.pipeline.stages import effective_localization, point_weights_for
-    from semloc.semantics.filtering import subsample_features
+def point_config(conf: PipelineConfig, seed: int) -> PipelineConfig:
+    """The pipeline config of a point of run seed ``seed``: the same config with ``seed`` set."""
+    return replace(conf, {"seed": int(seed)})
 
+
+def _keypoints(features: Path, names: Sequence[str]) -> int:
+    with h5py.File(features, "r") as fh:
+        return int(sum(fh[n]["keypoints"].shape[0] for n in names))
+
+
+def evaluation_key(dataset: LocalizationDataset, conf: PipelineConfig) -> str:
+    """What a point's recall depends on beyond its localization stage: the evaluation config and the
+    query ground truth (poses and conditions). A row is read back only when it is unchanged."""
+    truth = DatasetFingerprint(dataset).part("query_poses")
+    conditions = sorted((q.name, q.condition) for q in dataset.queries)
+    return config_hash({"evaluation": to_dict(conf.evaluation), "ground_truth": truth, "conditions": conditions})
+
+
+def run_point(
+    dataset: LocalizationDataset,
+    conf: PipelineConfig,
+    sweep: SweepConfig,
+    static: float,
+    dynamic: float,
+    run: int,
+    pipeline_dir: str | Path,
+    row_path: str | Path,
+    total: int,
+) -> tuple[dict, PipelineResult | None]:
+    """One point: its row and the pipeline result (None when the row was read back: it names the key
+    of the point's localization stage, that stage is finished and the evaluation is unchanged)."""
+    seed = sweep.seed + run
+    pconf = point_config(conf, seed)
+    table = sweep_table(static, dynamic, sweep.groups, sweep.margin)
+    row_path = Path(row_path)
+    planned = plan_stages(pconf, dataset, pipeline_dir, table)["localization"]
+    evaluation = evaluation_key(dataset, pconf)
+    if row_path.exists() and planned.finished():
+        row = json.loads(row_path.read_text())
+        if row.get("stages", {}).get("localization") == planned.hash and row.get("evaluation") == evaluation:
+            return row, None
+    result = run_pipeline(dataset, pconf, pipeline_dir, table)
+    if result.metrics is None:
+        raise ValueError(f"dataset {dataset.name}: sweep point {row_path.parent.name} was not evaluated")
     queries = [q.name for q in dataset.queries]
-    feats = subsample_features(
-        ctx.features,
-        labels,
-        static,
-        dynamic,
-        seed,
-        queries,
-        out / "features.h5",
-        sweep.groups,
-        sweep.margin,
-        only_selected=True,
-    )
-    matches = match(ctx.query_pairs, feats, conf.matching, out / "matches.h5", features_ref=ctx.features)
-    loc_conf = from_dict(LocalizationConfig, effective_localization(conf))
-    weights = point_weights_for(loc_conf, Path(ctx.model), Path(feats))
-    poses = localize(
-        dataset.queries,
-        ctx.model,
-        feats,
-        matches,
-        ctx.query_pairs,
-        loc_conf,
-        out / "localization",
-        seed,
-        point_weights=weights,
-    )
-    gt = {q.name: q.pose for q in dataset.queries if q.pose is not None}
-    metrics = evaluate(read_submission(poses), gt, {q.name: q.condition for q in dataset.queries}, conf.evaluation)
-    with h5py.File(feats, "r") as fh:
-        kept = int(sum(fh[n]["keypoints"].shape[0] for n in queries))
-    total = int(sum(len(labels[n]) for n in queries))
-    record = {
+    row = {
         "static": static,
         "dynamic": dynamic,
         "run": run,
         "seed": seed,
-        "kept_keypoints": kept,
+        "kept_keypoints": _keypoints(result.output("subsample", "features"), queries),
         "total_keypoints": total,
-        "threshold_labels": metrics["threshold_labels"],
-        "recall": metrics["recall"],
+        "threshold_labels": list(result.metrics.threshold_labels),
+        "recall": result.metrics.recall,
+        "stages": {name: result.stages[name].hash for name in POINT_STAGES if name in result.stages},
+        "evaluation": evaluation,
     }
-    atomic_write_text(out / "result.json", json.dumps(record, indent=1))
+    atomic_write_text(row_path, json.dumps(row, indent=1))
     if not sweep.keep_files:
-        for name in ("features.h5", "matches.h5"):
-            (out / name).unlink(missing_ok=True)
-    return record
+        for name in BULKY_STAGES:
+            if name in result.stages:
+                shutil.rmtree(result.stages[name].dir, ignore_errors=True)
+    return row, result
 
 
 def run_filtering_sweep(
     dataset: LocalizationDataset,
-    conf,
+    conf: PipelineConfig,
     sweep: SweepConfig,
     output_dir: str | Path,
     pipeline_dir: str | Path | None = None,
 ) -> dict[str, Path]:
-    """Run (or resume) the sweep; returns the written files by kind. The pipeline's stage cache is
+    """Run (or resume) the sweep; returns the written files by kind. The stage cache is
     ``pipeline_dir`` (default ``output_dir/pipeline``; point it at another run's output folder to
-    reuse its features and model)."""
-    from semloc.semantics.filtering import dynamic_labels, format_stats_table, keypoint_statistics
-
+    reuse its features, masks and model)."""
     output_dir = Path(output_dir)
     if not any(q.pose is not None for q in dataset.queries):
         raise ValueError(f"dataset {dataset.name}: the sweep needs query ground-truth poses")
-    ctx = _context(dataset, conf, output_dir, Path(pipeline_dir) if pipeline_dir else output_dir / "pipeline")
+    pipeline_dir = Path(pipeline_dir) if pipeline_dir else output_dir / "pipeline"
+    ctx = _context(dataset, conf, pipeline_dir)
     queries = [q.name for q in dataset.queries]
-    labels = dynamic_labels(ctx.features, ctx.masks, sweep.groups, queries, sweep.margin)
     stats = {
         "queries": keypoint_statistics(
             ctx.features, ctx.masks, sweep.groups, queries, conf.features.max_keypoints, sweep.margin
@@ -185,32 +300,20 @@ def run_filtering_sweep(
         ),
     }
     files = {"stats": atomic_write_text(output_dir / "keypoint_stats.md", format_stats_table(stats) + "\n")}
-    key = config_hash(
-        {
-            "context": {k: str(v) for k, v in vars(ctx).items()},
-            "matching": to_dict(conf.matching),
-            "localization": to_dict(conf.localization),
-            "groups": sweep.groups,
-            "margin": sweep.margin,
-        }
-    )
+    total = _keypoints(ctx.features, queries)
     points = [(s, d, r) for r in range(sweep.runs) for d in sweep.dynamic_levels for s in sweep.static_levels]
     records = []
     for static, dynamic, run in tqdm(points, desc="filtering sweep", unit="point", disable=None):
-        out = output_dir / "points" / key / point_name(static, dynamic, run)
-        done = out / "result.json"
-        if done.exists():
-            records.append(json.loads(done.read_text()))
-            continue
-        if out.exists():  # a killed point: start it again from scratch
-            shutil.rmtree(out)
-        records.append(_run_point(dataset, conf, ctx, labels, static, dynamic, run, sweep.seed + run, sweep, out))
+        row_path = output_dir / "points" / point_name(static, dynamic, run) / "result.json"
+        row, _ = run_point(dataset, conf, sweep, static, dynamic, run, pipeline_dir, row_path, total)
+        records.append(row)
     files["csv"] = atomic_write_text(output_dir / "sweep.csv", sweep_csv(records))
     files.update(plot_sweep(records, output_dir))
     summary = {
         "sweep": to_dict(sweep),
         "seeds": [sweep.seed + r for r in range(sweep.runs)],
-        "points_dir": str(output_dir / "points" / key),
+        "points_dir": str(output_dir / "points"),
+        "pipeline_dir": str(pipeline_dir),
         "files": {k: str(v) for k, v in files.items()},
         "keypoints": {
             k: {
