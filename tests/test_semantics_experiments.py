@@ -226,6 +226,42 @@ def test_filtering_sweep_end_to_end(e2e, comparison):
     assert {path: path.stat().st_mtime_ns for path in rows_json} == written  # and not recomputed
 
 
+def test_sweep_table_wiring_and_keys(e2e, tmp_path):
+    """Planning only: a point's table is the default one with ``subsample`` inserted; every stage but
+    the point's three keeps the default key, and the point's share and seed change only those three."""
+    from semloc.config import replace
+    from semloc.experiments.filtering_sweep import POINT_STAGES, point_config, sweep_table
+    from semloc.pipeline.stages import STAGES, plan_stages, replace_stage
+
+    ds, conf = e2e["dataset"], e2e["conf"]
+    default = plan_stages(conf, ds, tmp_path)
+    a = plan_stages(point_config(conf, conf.seed), ds, tmp_path, sweep_table(0.5, 1.0, ["human", "vehicle"], 0))
+    assert "segmentation" not in default and list(a) == ["segmentation", *default]  # masks: a stage output
+    assert list(a)[list(a).index("query_pairs") + 1 :] == list(POINT_STAGES)
+    assert a["subsample"].inputs == {"features": "features.features", "masks": "segmentation.masks"}
+    assert a["query_matches"].inputs["features"] == "subsample.features"
+    assert a["query_matches"].inputs["features_ref"] == "features.features"  # references unchanged
+    assert a["localization"].inputs["features"] == "subsample.features"
+    assert all(a[n].hash == default[n].hash for n in default if n not in POINT_STAGES)
+    assert all(a[n].hash != default[n].hash for n in ("query_matches", "localization"))
+    for other in (
+        plan_stages(point_config(conf, conf.seed), ds, tmp_path, sweep_table(0.4, 1.0, ["human", "vehicle"], 0)),
+        plan_stages(point_config(conf, conf.seed + 1), ds, tmp_path, sweep_table(0.5, 1.0, ["human", "vehicle"], 0)),
+        plan_stages(point_config(conf, conf.seed), ds, tmp_path, sweep_table(0.5, 1.0, ["human"], 0)),
+    ):
+        assert [n for n in a if a[n].hash != other[n].hash] == list(POINT_STAGES)
+    # a table with the default rows replaced keeps them: the sweep derives its rows from the table given
+    bumped = replace_stage(STAGES, "mapping", version=99)
+    b = plan_stages(conf, ds, tmp_path, sweep_table(0.5, 1.0, ["human", "vehicle"], 0, table=bumped))
+    assert b["mapping"].hash != a["mapping"].hash and b["query_pairs"].hash == a["query_pairs"].hash
+    # progressive localization (no query_matches stage): it matches the subsample's query features
+    prog = replace(conf, {"localization": {"progressive": True}})
+    c = plan_stages(prog, ds, tmp_path, sweep_table(0.5, 1.0, ["human", "vehicle"], 0))
+    assert "query_matches" not in c
+    assert c["localization"].inputs["features"] == c["localization"].inputs["query_features"] == "subsample.features"
+    assert c["localization"].inputs["reference_features"] == "features.features"
+
+
 @pytest.mark.slow
 def test_sweep_points_share_the_stage_cache(e2e):
     """A sweep point is the default table with ``subsample`` inserted: a second point (another static
