@@ -236,7 +236,8 @@ def test_sweep_table_wiring_and_keys(e2e, tmp_path):
     ds, conf = e2e["dataset"], e2e["conf"]
     default = plan_stages(conf, ds, tmp_path)
     a = plan_stages(point_config(conf, conf.seed), ds, tmp_path, sweep_table(0.5, 1.0, ["human", "vehicle"], 0))
-    assert "segmentation" not in default and list(a) == ["segmentation", *default]  # masks: a stage output
+    assert "segmentation" not in default  # the sweep's masks are a stage output all the same
+    assert [n for n in a if n != "subsample"] == ["segmentation", *default]
     assert list(a)[list(a).index("query_pairs") + 1 :] == list(POINT_STAGES)
     assert a["subsample"].inputs == {"features": "features.features", "masks": "segmentation.masks"}
     assert a["query_matches"].inputs["features"] == "subsample.features"
@@ -285,7 +286,8 @@ def test_sweep_points_share_the_stage_cache(e2e):
     queries = [q.name for q in ds.queries]
     labels = dynamic_labels(first.features, second.output("segmentation", "masks"), groups, queries, 0)
     with h5py.File(second.output("subsample", "features"), "r") as fh:
-        assert sorted(fh.keys()) == sorted(queries)  # only the queries: references come from `features`
+        # only the queries: matching reads the references from `features`
+        assert not any(r.name in fh for r in ds.references)
         for q in queries:
             n_dyn = int(labels[q].sum())
             assert len(fh[q]["keypoints"]) == round(0.6 * (len(labels[q]) - n_dyn)) + n_dyn, q
