@@ -36,6 +36,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from semloc.config import to_dict
 from semloc.datasets.base import ImageRecord
 from semloc.executor import (
     Executor,
@@ -50,6 +51,7 @@ from semloc.executor import (
 from semloc.geometry import Pose
 from semloc.io.atomic import atomic_write_text
 from semloc.io.h5 import read_attrs, read_entry, read_matches
+from semloc.io.identity import claim_folder, make_identity
 from semloc.io.inliers import INLIERS_FILE, QueryInliers, write_inliers
 from semloc.io.pairs import read_pairs
 from semloc.io.poses import write_submission
@@ -309,6 +311,34 @@ def _prepare(
     return keypoints, weights
 
 
+def _pending_result(
+    name: str,
+    retrieved: Sequence[str],
+    num_matches: int,
+    num_correspondences: int,
+    num_clusters: int,
+    seed: int,
+    weights: np.ndarray | None,
+    matched: Sequence[str],
+    num_pnp: int,
+) -> QueryResult:
+    """A query's log entry before :func:`_finish` fills in the pose (or the fallback)."""
+    return QueryResult(
+        name=name,
+        qvec=[],
+        tvec=[],
+        fallback=False,
+        retrieved=list(retrieved),
+        num_matches=int(num_matches),
+        num_correspondences=int(num_correspondences),
+        num_clusters=int(num_clusters),
+        seed=seed,
+        method="weighted-ransac" if weights is not None else "pycolmap-lo-ransac",
+        matched=list(matched),
+        num_pnp=int(num_pnp),
+    )
+
+
 def passes_early_stop(est: PoseEstimate | None, num_correspondences: int, conf: LocalizationConfig) -> bool:
     """The progressive confidence rule: enough inliers and a high enough inlier ratio."""
     if est is None or num_correspondences == 0:
@@ -371,22 +401,10 @@ def localize_query_progressive(
             f"all {len(refs)} references matched; {got} (rule: >= {conf.early_stop_inliers} inliers, "
             f"ratio >= {conf.early_stop_inlier_ratio})"
         )
-    result = QueryResult(
-        name=query.name,
-        qvec=[],
-        tvec=[],
-        fallback=False,
-        retrieved=list(retrieved),
-        num_matches=int(corr.num_matches),
-        num_correspondences=len(corr),
-        num_clusters=1,
-        seed=qseed,
-        method="weighted-ransac" if weights is not None else "pycolmap-lo-ransac",
-        matched=[r for r, _ in matched],
-        stop=stop,
-        stop_reason=stop_reason,
-        num_pnp=num_pnp,
+    result = _pending_result(
+        query.name, retrieved, corr.num_matches, len(corr), 1, qseed, weights, [r for r, _ in matched], num_pnp
     )
+    result.stop, result.stop_reason = stop, stop_reason
     best = (est, 0, corr, [r for r, _ in matched]) if est is not None else None
     return _finish(result, best, refs, retrieved, model, conf, t0)
 
@@ -422,20 +440,7 @@ def _localize_query(
         num_pnp += int(len(corr) > 0)
         if est is not None and (best is None or est.num_inliers > best[0].num_inliers):
             best = (est, c_idx, corr, list(cluster))
-    result = QueryResult(
-        name=query.name,
-        qvec=[],
-        tvec=[],
-        fallback=False,
-        retrieved=list(retrieved),
-        num_matches=int(num_matches),
-        num_correspondences=int(num_corr),
-        num_clusters=len(clusters),
-        seed=qseed,
-        method="weighted-ransac" if weights is not None else "pycolmap-lo-ransac",
-        matched=list(refs),
-        num_pnp=num_pnp,
-    )
+    result = _pending_result(query.name, retrieved, num_matches, num_corr, len(clusters), qseed, weights, refs, num_pnp)
     return _finish(result, best, refs, retrieved, model, conf, t0)
 
 
@@ -603,22 +608,36 @@ def localize(
 
     ``matches``: the matches file of the query pairs; with ``match_fn`` (on-demand matching, e.g.
     for ``progressive``) it may be None. ``precision``: the matcher's precision for the log (read
-    from the matches file's ``semloc_matches`` attribute when not given)."""
+    from the matches file's ``semloc_matches`` attribute when not given).
+
+    The folder records what it was made from (``inputs.json``: config, seed, weights, a stamp of
+    each input file, :mod:`semloc.io.identity`): a call with other inputs recomputes instead of
+    resuming or reusing."""
     output = Path(output)
     poses_path = output / POSES_FILE
-    if is_finished(output):
-        logger.info("localization %s exists, skipping", output)
-        return poses_path
-    output.mkdir(parents=True, exist_ok=True)
-    ref_model = ReferenceModel(model)
-    point_weights = dict(point_weights or {}) if conf.weighted else {}
-    retrieval = retrieved_by_query(pairs)
     if match_fn is None and matches is None:
         raise ValueError("localize: give a matches file or a match function")
-    source: str | Path | MatchFn = match_fn if match_fn is not None else matches  # type: ignore[assignment]
     if not precision and matches is not None and Path(matches).exists():
         info = read_attrs(matches).get("semloc_matches")
         precision = str(info.get("precision", "")) if isinstance(info, dict) else ""
+    point_weights = dict(point_weights or {}) if conf.weighted else {}
+    identity = make_identity(
+        {
+            "localization": to_dict(conf),
+            "seed": int(seed),
+            "precision": precision,
+            "matching": "on demand" if match_fn is not None else "matches file",
+            "point_weights": sorted(point_weights.items()),
+        },
+        {"model": model, "features": features, "matches": matches if match_fn is None else None, "pairs": pairs},
+    )
+    made = (LOG_FILE, INLIERS_FILE, POSES_FILE, SUMMARY_FILE)
+    if claim_folder(output, identity, made, "localization") and is_finished(output):
+        logger.info("localization %s exists, skipping", output)
+        return poses_path
+    ref_model = ReferenceModel(model)
+    retrieval = retrieved_by_query(pairs)
+    source: str | Path | MatchFn = match_fn if match_fn is not None else matches  # type: ignore[assignment]
     log_path = output / LOG_FILE
     inliers_path = output / INLIERS_FILE
     done = read_log(log_path)
