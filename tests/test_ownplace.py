@@ -433,6 +433,27 @@ def test_map_build_gives_a_pose_guided_matcher_the_reference_poses(fast_map, lun
     assert max(worst_distance(p) for p in before) > 2.0  # plain NN matches do leave the band
 
 
+@pytest.mark.slow  # the shared SIFT map takes ~15 s to build (~60 s on a loaded machine)
+def test_progressive_map_matches_only_the_images_it_needs(fast_map, lund_cache, tmp_path):
+    """With ``localization.progressive`` a map localizes a photo matching its retrieved images in rank
+    order and stops once the rule passes: fewer images matched, the same pose as matching all."""
+    from semloc.map import Map, MapSource, build_map
+
+    prog = [*FAST, "localization.progressive=true", "localization.early_stop_inliers=30"]
+    model = write_fold_model(tmp_path / "model", exclude="DSC_0005.JPG")
+    build_map(LUND_IMAGES, MapSource("colmap", model=model), tmp_path / "map", overrides=prog, cache_dir=lund_cache)
+    photo = LUND_IMAGES / "DSC_0005.JPG"
+    every = Map.load(fast_map).localize(photo)
+    early = Map.load(tmp_path / "map").localize(photo)
+    assert every.success and early.success
+    assert every.matched == every.retrieved and len(every.retrieved) == 4
+    assert early.retrieved == every.retrieved and early.matched == early.retrieved[: len(early.matched)]
+    assert 1 <= len(early.matched) < len(early.retrieved) and early.num_inliers >= 30
+    dt, dr = pose_error(Pose.from_qt(early.qvec, early.tvec), Pose.from_qt(every.qvec, every.tvec))
+    assert dt < 0.05 * median_spacing(gt_poses()) and dr < 0.5, (dt, dr)
+    assert {"matching", "pose", "total"} <= set(early.timings)
+
+
 def _tree_state(root: Path) -> dict[str, tuple[int, int]]:
     return {p.relative_to(root).as_posix(): (p.stat().st_size, p.stat().st_mtime_ns) for p in root.rglob("*")}
 
