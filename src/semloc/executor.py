@@ -33,12 +33,13 @@ from collections.abc import Callable, Iterable, Iterator, Sequence
 from concurrent.futures import Future, ProcessPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any, Protocol, Self
 
 from tqdm import tqdm
 
 from semloc.config import ConfigError, field
 from semloc.errors import SemlocError
+from semloc.threads import apply_thread_policy, available_cpus
 
 logger = logging.getLogger(__name__)
 
@@ -190,7 +191,7 @@ class LocalExecutor:
     def close(self) -> None:
         pass
 
-    def __enter__(self) -> LocalExecutor:
+    def __enter__(self) -> Self:
         return self
 
     def __exit__(self, *exc: Any) -> None:
@@ -207,8 +208,6 @@ def _start_worker(setup: Callable[..., WorkerFn], setup_args: tuple[Any, ...], t
     """Pool initializer: the thread policy first (before the task's module imports torch), then the
     worker function from the config."""
     global _PROCESS_WORKER
-    from semloc.threads import apply_thread_policy
-
     apply_thread_policy(threads)
     _PROCESS_WORKER = setup(*setup_args)
 
@@ -218,7 +217,7 @@ def _run_in_worker(payload: Any) -> Any:
     return _PROCESS_WORKER(payload)
 
 
-class ProcessExecutor:
+class ProcessExecutor(LocalExecutor):
     """The units of a call on ``num_workers`` processes of this machine (started per call with the
     ``spawn`` method, so no torch or OpenMP state is forked); results in unit order, at most two
     units per worker in flight. Workers share the filesystem, not memory: ``remote`` is True. As on
@@ -229,8 +228,6 @@ class ProcessExecutor:
     remote = True
 
     def __init__(self, conf: ExecutorConfig | None = None):
-        from semloc.threads import available_cpus
-
         self.conf = conf or ExecutorConfig(kind="processes")
         self.threads = max(1, int(self.conf.num_cpus))
         self.num_workers = self.conf.num_workers or max(1, int(available_cpus() // self.threads))
@@ -274,15 +271,6 @@ class ProcessExecutor:
             for _, future in pending:
                 future.cancel()
             pool.shutdown(wait=True, cancel_futures=True)
-
-    def close(self) -> None:
-        pass
-
-    def __enter__(self) -> ProcessExecutor:
-        return self
-
-    def __exit__(self, *exc: Any) -> None:
-        self.close()
 
 
 def build_executor(conf: ExecutorConfig | None, temp_dir: str | Path | None = None) -> Executor:
