@@ -13,8 +13,9 @@ from PIL import Image, ImageOps
 from semloc.cli import main as cli_main
 from semloc.features.base import ExtractorConfig
 from semloc.features.extract import ExtractionFailed, extract
+from semloc.io.exif import orient_array
 from semloc.io.h5 import list_entries
-from semloc.io.images import ImageReadError, _orient, image_size, list_images, read_image
+from semloc.io.images import ImageReadError, image_size, list_images, read_image
 from semloc.testing import skimage_photo
 
 ORIENTATION = 0x0112
@@ -146,7 +147,7 @@ def test_orient_matches_pil_for_all_orientations():
         img = Image.fromarray(arr)
         img.getexif()[ORIENTATION] = orientation  # the cached Exif that exif_transpose reads
         expected = np.asarray(ImageOps.exif_transpose(img))
-        np.testing.assert_array_equal(_orient(arr, orientation), expected, err_msg=f"orientation {orientation}")
+        np.testing.assert_array_equal(orient_array(arr, orientation), expected, err_msg=f"orientation {orientation}")
 
 
 # -- bad files --------------------------------------------------------------------------------

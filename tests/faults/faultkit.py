@@ -6,6 +6,7 @@ import contextlib
 import logging
 import os
 import shutil
+import signal
 import subprocess
 import sys
 from collections.abc import Iterator
@@ -46,8 +47,16 @@ def semloc_subprocess(argv: list[str], env: dict[str, str] | None = None, **kwar
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
+        preexec_fn=_default_sigint,
         **kwargs,
     )
+
+
+def _default_sigint() -> None:
+    """In the child before exec: SIGINT back to its default action. A parent that ignores SIGINT (a
+    pytest-xdist worker, a background job) passes the ignored disposition on, and Python then installs
+    no KeyboardInterrupt handler, so the tests' Ctrl-C would be ignored."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
 
 
 def error_lines(text: str) -> list[str]:
