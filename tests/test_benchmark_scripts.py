@@ -49,6 +49,7 @@ def test_benchmark_imports_resolve(script: Path) -> None:
     assert not missing, "\n".join(missing)
 
 
+@pytest.mark.slow  # every script starts an interpreter and imports semloc (~8 s)
 def test_benchmark_scripts_build_their_help() -> None:
     failed = []
     for script in SCRIPTS:

@@ -132,6 +132,7 @@ def photos(tmp_path_factory) -> dict:
     return {"root": root, "names": ["a.png", "b.png", "c.png"]}
 
 
+@pytest.mark.slow  # a CLI process and two matchers (~7 s)
 def test_two_matchers_into_one_store_are_refused(photos, tmp_path):
     feats = extract(photos["root"], ExtractorConfig(model="sift", max_keypoints=300, resize_max=0), tmp_path / "f.h5")
     pairs = write_pairs(tmp_path / "pairs.txt", [("a.png", "b.png"), ("a.png", "c.png")])

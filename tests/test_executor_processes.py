@@ -32,6 +32,7 @@ def _make_square(offset: int):
     return run
 
 
+@pytest.mark.slow  # spawns worker processes (~9 s)
 def test_units_come_back_in_order_from_several_processes():
     executor = build_executor(ExecutorConfig(kind="processes", num_workers=2))
     assert isinstance(executor, ProcessExecutor) and executor.remote
@@ -43,6 +44,7 @@ def test_units_come_back_in_order_from_several_processes():
     assert pids and os.getpid() not in pids  # computed in worker processes (as many as it took)
 
 
+@pytest.mark.slow  # spawns worker processes (~8 s)
 def test_a_failing_unit_is_named():
     executor = ProcessExecutor(ExecutorConfig(kind="processes", num_workers=2))
     units = make_units([1, 2, -3, 4], 1)

@@ -110,7 +110,13 @@ def check_output(m0: np.ndarray, s0: np.ndarray, n0: int, n1: int) -> None:
 # -- every preset with its natural matcher ---------------------------------------------------------
 
 
-@pytest.mark.parametrize("preset", PRESETS)
+#: presets whose check takes > 8 s on 2 cores: run with the slow tests (aliked-n16 stays in the fast lane)
+SLOW_PRESETS = {"disk", "aliked-n32"}
+
+
+@pytest.mark.parametrize(
+    "preset", [pytest.param(p, marks=pytest.mark.slow) if p in SLOW_PRESETS else p for p in PRESETS]
+)
 def test_natural_matcher_precision(preset, features_of, photo_pair):
     f0, f1 = features_of(preset)
     name = NATURAL_MATCHER[preset]

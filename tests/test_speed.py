@@ -78,6 +78,7 @@ def test_requested_threads_rules(monkeypatch):
     assert threads.pycolmap_threads(-1) == 2 and threads.pycolmap_threads(8) == 4
 
 
+@pytest.mark.slow  # starts several CLI processes (~6 s)
 def test_threads_option_rejects_bad_values():
     env = {**os.environ, "PYTHONPATH": SRC}
     proc = subprocess.run(

@@ -41,6 +41,7 @@ def _generate(tmp: Path, overrides: list[str]) -> Path:
     return tmp
 
 
+@pytest.mark.slow  # renders three small cities (~25 s)
 def test_same_seed_same_bytes_other_seed_other_city(tmp_path):
     a = _generate(tmp_path / "a", ["seed=3"])
     b = _generate(tmp_path / "b", ["seed=3"])

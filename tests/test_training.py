@@ -328,6 +328,7 @@ def test_train_cli_preview(tmp_path):
     assert img.shape == (240, 320, 3)
 
 
+@pytest.mark.slow  # trains and evaluates a detector (~10 s)
 def test_run_evaluation_writes_tables(tmp_path, labelled_folder):
     from semloc.training.evaluate import DetectorEvaluationConfig, run_evaluation
 
