@@ -36,13 +36,13 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import h5py
 import numpy as np
 from tqdm import tqdm
 
 from semloc.config import config_hash, field, replace, to_dict
 from semloc.datasets.base import LocalizationDataset
 from semloc.io.atomic import atomic_write_text
+from semloc.io.features import FeaturesFile
 from semloc.pipeline.config import PipelineConfig
 from semloc.pipeline.run import PipelineResult, run_pipeline
 from semloc.pipeline.stages import (
@@ -211,8 +211,8 @@ def point_config(conf: PipelineConfig, seed: int) -> PipelineConfig:
 
 
 def _keypoints(features: Path, names: Sequence[str]) -> int:
-    with h5py.File(features, "r") as fh:
-        return int(sum(fh[n]["keypoints"].shape[0] for n in names))
+    with FeaturesFile(features) as fh:
+        return sum(fh.num_keypoints(n) for n in names)
 
 
 def evaluation_key(dataset: LocalizationDataset, conf: PipelineConfig) -> str:

@@ -17,6 +17,7 @@ from typing import Any
 from semloc.config import load_config, to_dict
 from semloc.experiments.records import QueryOutcome, RunRecord, normalize_thresholds
 from semloc.io.atomic import atomic_write_text
+from semloc.io.features import FeaturesFile
 
 logger = logging.getLogger(__name__)
 
@@ -120,15 +121,13 @@ def artifacts_of(
 def keypoint_stats(stages: dict[str, Any], dataset: Any) -> dict[str, float]:
     """Mean keypoints per image of the features the matcher saw (queries / references), split into
     static and dynamic (thesis Table 10.10) when the run has semantic masks."""
-    import h5py
-
     st = stages.get("filter") or stages["features"]
     features = st.outputs["features"]
     groups = {"query": [q.name for q in dataset.queries], "reference": [r.name for r in dataset.references]}
     out: dict[str, float] = {}
-    with h5py.File(features, "r") as fh:
+    with FeaturesFile(features) as fh:
         for side, names in groups.items():
-            counts = [len(fh[n]["keypoints"]) for n in names if n in fh]
+            counts = [fh.num_keypoints(n) for n in names if n in fh]
             if counts:
                 out[f"{side}: total"] = float(sum(counts) / len(counts))
     seg = stages.get("segmentation")

@@ -116,6 +116,13 @@ class FeaturesFile:
         assert self._fh is not None, "open the file with `with`"
         return _read_group(self._fh, name, self.path)
 
+    def num_keypoints(self, name: str) -> int:
+        """How many keypoints ``name`` has (reads only the dataset's shape)."""
+        assert self._fh is not None, "open the file with `with`"
+        if name not in self._fh:
+            raise MissingEntryError(f"{self.path}: no features for {name}")
+        return int(self._fh[name]["keypoints"].shape[0])
+
     def weights(self, name: str) -> np.ndarray | None:
         """The per-keypoint ``weights`` of ``name`` (semantic weight mode), or None when it has none."""
         assert self._fh is not None, "open the file with `with`"
