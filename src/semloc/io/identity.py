@@ -27,15 +27,17 @@ IDENTITY_FILE = "inputs.json"
 
 
 def file_stamp(path: str | Path | None) -> Any:
-    """``[size, mtime_ns]`` of a file; a folder's files by name; None for no path or a missing one."""
-    if path is None:
+    """``[size, mtime_ns]`` of a file (a cheap content identity); a folder's files by name; None for no
+    path or a missing one."""
+    if not path:
         return None
     p = Path(path)
     if p.is_dir():
         return {c.name: file_stamp(c) for c in sorted(p.iterdir()) if c.is_file() and not c.name.startswith(".")}
-    if not p.exists():
+    try:
+        st = p.stat()
+    except OSError:
         return None
-    st = p.stat()
     return [st.st_size, st.st_mtime_ns]
 
 

@@ -30,6 +30,7 @@ from semloc.features.extract import extract
 from semloc.geometry import Pose
 from semloc.io.atomic import atomic_write_text
 from semloc.io.h5 import H5Store, read_attrs, read_entry, remove_store
+from semloc.io.identity import file_stamp
 from semloc.io.poses import write_submission
 from semloc.map.store import (
     CONFIG,
@@ -54,7 +55,7 @@ from semloc.matching.match import match
 from semloc.pairs import make_pairs, pairs_exhaustive
 from semloc.pipeline.config import PipelineConfig
 from semloc.pipeline.presets import build_pipeline_config
-from semloc.pipeline.stages import DatasetFingerprint, file_stamp
+from semloc.pipeline.stages import DatasetFingerprint
 from semloc.retrieval import RetrievalConfig, retrieve
 
 logger = logging.getLogger(__name__)
@@ -175,7 +176,7 @@ def _cached_stores(
     matches = work / f"matches-{_key(feats_key, matcher_key(conf.matching), geometry_key)}.h5"
     stamps_path = work / f"features-{feats_key}.stamps.json"
     stamps: dict[str, Any] = json.loads(stamps_path.read_text()) if stamps_path.exists() else {}
-    current = {n: (file_stamp(image_dir / n) or [None])[1:] for n in names}
+    current = {n: file_stamp(image_dir / n) or [] for n in names}
     changed = sorted(n for n in names if n in stamps and stamps[n] != current[n])
     if changed or (features.exists() and not stamps_path.exists()):
         logger.warning(

@@ -45,6 +45,7 @@ from semloc.features.base import extractor_key
 from semloc.features.extract import extract
 from semloc.io.atomic import atomic_write_text
 from semloc.io.h5 import StoreError, check_store
+from semloc.io.identity import file_stamp as stamp_of
 from semloc.io.inliers import INLIERS_FILE
 from semloc.io.locks import folder_lock
 from semloc.localization import localize
@@ -91,14 +92,9 @@ def _pose(rec: ImageRecord) -> list[float] | None:
 
 
 def file_stamp(path: str | Path | None) -> list[Any] | None:
-    """Size and modification time of a file (None when unset or missing): a cheap content identity."""
-    if not path:
-        return None
-    try:
-        st = os.stat(path)
-    except OSError:
-        return None
-    return [str(path), st.st_size, st.st_mtime_ns]
+    """``[path, size, mtime_ns]`` of a file named in a config (None when unset or missing)."""
+    stamp = stamp_of(path)
+    return None if stamp is None else [str(path), *stamp]
 
 
 class DatasetFingerprint:
@@ -136,12 +132,12 @@ class DatasetFingerprint:
             return [[q.name, _pose(q)] for q in sorted(ds.queries, key=lambda q: q.name)]
         if name == "images":
             names = sorted({r.name for r in ds.references + ds.queries})
-            return [[n, *(file_stamp(Path(ds.image_dir) / n) or [None])[1:]] for n in names]
+            return [[n, *(stamp_of(Path(ds.image_dir) / n) or [])] for n in names]
         if name == "labels":
             if ds.label_dir is None:
                 return None
             names = sorted({r.name for r in ds.references + ds.queries})
-            return [[n, *(file_stamp(Path(ds.label_dir) / Path(n).with_suffix(".png")) or [None])[1:]] for n in names]
+            return [[n, *(stamp_of(Path(ds.label_dir) / Path(n).with_suffix(".png")) or [])] for n in names]
         return {k: v for k, v in sorted(ds.meta.items()) if isinstance(v, (str, int, float, bool, type(None)))}
 
 
