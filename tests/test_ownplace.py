@@ -434,16 +434,20 @@ def test_map_build_gives_a_pose_guided_matcher_the_reference_poses(fast_map, lun
 
 
 @pytest.mark.slow  # the shared SIFT map takes ~15 s to build (~60 s on a loaded machine)
-def test_progressive_map_matches_only_the_images_it_needs(fast_map, lund_cache, tmp_path):
-    """With ``localization.progressive`` a map localizes a photo matching its retrieved images in rank
-    order and stops once the rule passes: fewer images matched, the same pose as matching all."""
+def test_progressive_map_matches_only_the_images_it_needs(lund_cache, tmp_path):
+    """With ``localization.progressive`` (the default preset's) a map localizes a photo matching its
+    retrieved images in rank order and stops once the rule passes: fewer images matched, the same
+    pose as a map that matches all of them (``progressive=false``)."""
     from semloc.map import Map, MapSource, build_map
 
-    prog = [*FAST, "localization.progressive=true", "localization.early_stop_inliers=30"]
+    prog = [*FAST, "localization.early_stop_inliers=30", "localization.early_stop_inlier_ratio=0.4"]
     model = write_fold_model(tmp_path / "model", exclude="DSC_0005.JPG")
-    build_map(LUND_IMAGES, MapSource("colmap", model=model), tmp_path / "map", overrides=prog, cache_dir=lund_cache)
+    source = MapSource("colmap", model=model)
+    build_map(LUND_IMAGES, source, tmp_path / "map", overrides=prog, cache_dir=lund_cache)
+    all_ = [*FAST, "localization.progressive=false"]
+    build_map(LUND_IMAGES, source, tmp_path / "every", overrides=all_, cache_dir=lund_cache)
     photo = LUND_IMAGES / "DSC_0005.JPG"
-    every = Map.load(fast_map).localize(photo)
+    every = Map.load(tmp_path / "every").localize(photo)
     early = Map.load(tmp_path / "map").localize(photo)
     assert every.success and early.success
     assert every.matched == every.retrieved and len(every.retrieved) == 4

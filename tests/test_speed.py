@@ -229,22 +229,36 @@ def test_progressive_localization_early_and_fallback(tmp_path):
     assert "all 4 references matched" in h.stop_reason and h.num_pnp >= 1
 
 
+def _tiny_progressive(tiny_pipeline_run):
+    """The tiny run's pieces and a progressive localization config with a rule (60 inliers, ratio
+    0.4) that lets some tiny queries stop early and others fall back."""
+    from semloc.config import replace
+    from semloc.localization import LocalizationConfig
+
+    run, conf, dataset = tiny_pipeline_run["result"], tiny_pipeline_run["conf"], tiny_pipeline_run["dataset"]
+    rule = ["localization.progressive=true", "localization.early_stop_inliers=60"]
+    pconf = replace(conf, [*rule, "localization.early_stop_inlier_ratio=0.4"])
+    st = run.stages
+    return (
+        run,
+        conf,
+        dataset,
+        st["features"].outputs["features"],
+        st["mapping"].outputs["model"],
+        st["query_pairs"].outputs["pairs"],
+        LocalizationConfig(**vars(pconf.localization)),
+    )
+
+
 @pytest.mark.slow
 def test_progressive_on_tiny_benchmark(tiny_pipeline_run, tmp_path):
     """On the rendered benchmark with on-demand mutual-NN matching: queries that pass the rule
     stop before their full top-n, the others match all of it, and poses match the full run's."""
-    from semloc.config import replace
     from semloc.geometry import pose_error
-    from semloc.localization import LocalizationConfig, localize, read_log
+    from semloc.localization import localize, read_log
     from semloc.pipeline.progressive import OnDemandMatcher
 
-    run, conf = tiny_pipeline_run["result"], tiny_pipeline_run["conf"]
-    dataset = tiny_pipeline_run["dataset"]
-    feats = run.stages["features"].outputs["features"]
-    model = run.stages["mapping"].outputs["model"]
-    pairs = run.stages["query_pairs"].outputs["pairs"]
-    pconf = replace(conf, ["localization.progressive=true", "localization.early_stop_inliers=60"])
-    loc_conf = LocalizationConfig(**vars(pconf.localization))
+    run, conf, dataset, feats, model, pairs, loc_conf = _tiny_progressive(tiny_pipeline_run)
     out = tmp_path / "progressive"
     with OnDemandMatcher(conf.matching, feats, feats, out / "matches.h5") as match_fn:
         localize(dataset.queries, model, feats, None, pairs, loc_conf, out, seed=conf.seed, match_fn=match_fn)
@@ -262,6 +276,50 @@ def test_progressive_on_tiny_benchmark(tiny_pipeline_run, tmp_path):
         dt_p, dr_p = pose_error(r.pose, gt[r.name])
         dt_f, _ = pose_error(full[r.name].pose, gt[r.name])
         assert dt_p < max(2 * dt_f, 0.5) and dr_p < 5.0, (r.name, dt_p, dt_f)
+
+
+@pytest.mark.slow  # two spawned workers import torch
+def test_progressive_localization_on_worker_processes_is_the_local_one(tiny_pipeline_run, tmp_path):
+    """Progressive localization on ``executor.kind=processes`` (each worker its own matcher, the
+    driver reading the features and storing what the workers matched) gives the local run's log:
+    the same references matched per query, the same stop, the same pose; and the same matches file."""
+    from semloc.executor import ExecutorConfig
+    from semloc.io.h5 import iter_entries
+    from semloc.localization import localize, read_log
+    from semloc.pipeline.progressive import OnDemandMatcher
+
+    run, conf, dataset, feats, model, pairs, loc_conf = _tiny_progressive(tiny_pipeline_run)
+    logs, stored, counts = {}, {}, {}
+    for kind in ("local", "processes"):
+        out = tmp_path / kind
+        executor = ExecutorConfig(kind=kind, num_workers=2, num_cpus=1, chunk_size=2)
+        with OnDemandMatcher(conf.matching, feats, feats, out / "matches.h5") as match_fn:
+            localize(
+                dataset.queries,
+                model,
+                feats,
+                None,
+                pairs,
+                loc_conf,
+                out,
+                seed=conf.seed,
+                match_fn=match_fn,
+                executor=executor,
+            )
+            counts[kind] = match_fn.num_pairs
+        logs[kind] = read_log(out / "log.jsonl")
+        stored[kind] = dict(iter_entries(out / "matches.h5"))
+    local, pooled = logs["local"], logs["processes"]
+    assert local.keys() == pooled.keys() == {q.name for q in dataset.queries}
+    assert {r.stop for r in local.values()} == {"early", "fallback"}  # both paths exercised
+    for name, a in local.items():
+        b = pooled[name]
+        assert (a.matched, a.stop, a.num_inliers, a.fallback) == (b.matched, b.stop, b.num_inliers, b.fallback), name
+        assert np.allclose(a.qvec, b.qvec) and np.allclose(a.tvec, b.tvec), name
+    assert counts["local"] == counts["processes"] == sum(len(r.matched) for r in local.values())
+    assert stored["local"].keys() == stored["processes"].keys() and len(stored["local"]) == counts["local"]
+    for key, entry in stored["local"].items():
+        assert np.array_equal(entry["matches0"], stored["processes"][key]["matches0"]), key
 
 
 @pytest.mark.slow

@@ -86,7 +86,10 @@ def run_variant(
     from semloc.semantics.filtering import dynamic_labels
 
     side, mode = parse_variant(variant)
-    vconf = replace(conf, {"semantics": {"filter": {"side": side, "mode": mode}}})
+    # the dynamic-inlier counts read the matches to every retrieved image: no progressive early stop
+    vconf = replace(
+        conf, {"semantics": {"filter": {"side": side, "mode": mode}}, "localization": {"progressive": False}}
+    )
     result = run_pipeline(dataset, vconf, pipeline_dir)
     feats, model, matches, pairs = _localized_features(result)
     queries = [q.name for q in dataset.queries]

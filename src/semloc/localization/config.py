@@ -33,9 +33,9 @@ class LocalizationConfig:
     progressive_min_correspondences: int = field(
         24, help="progressive: run PnP once this many 2D-3D correspondences exist"
     )
-    early_stop_inliers: int = field(64, help="progressive: stop when a pose has at least this many inliers ...")
+    early_stop_inliers: int = field(200, help="progressive: stop when a pose has at least this many inliers ...")
     early_stop_inlier_ratio: float = field(
-        0.4, help="progressive: ... and this share of the correspondences are inliers"
+        0.5, help="progressive: ... and this share of the correspondences are inliers"
     )
 
     def __post_init__(self) -> None:

@@ -32,6 +32,7 @@ from collections import defaultdict
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 from tqdm import tqdm
@@ -71,6 +72,36 @@ MatchFn = Callable[[str, str], np.ndarray]
 
 #: queries per work unit when the executor config does not say
 LOCALIZE_CHUNK = 4
+
+#: what a worker's on-demand matcher stored for the driver: (query, reference, matches0, matching_scores0)
+MatchRecord = tuple[str, str, np.ndarray, np.ndarray]
+
+
+class WorkerMatcher(Protocol):
+    """The worker side of a :class:`DistributableMatchFn`: bound to one query's inputs (read by
+    the driver), it is that query's :data:`MatchFn`; ``take_records`` hands over what it matched."""
+
+    def bind(self, inputs: Any) -> MatchFn: ...
+
+    def take_records(self) -> list[MatchRecord]: ...
+
+
+@runtime_checkable
+class DistributableMatchFn(Protocol):
+    """An on-demand :data:`MatchFn` that progressive localization can run on an executor's workers:
+    the driver reads what one query's matching needs (``load_inputs``, picklable), each worker
+    builds its own matcher once (``worker_setup()``: a picklable function and its arguments that
+    return a :class:`WorkerMatcher`), and the driver stores the pairs the workers matched
+    (``record``) as it would have its own."""
+
+    def __call__(self, query: str, reference: str) -> np.ndarray: ...
+
+    def load_inputs(self, query: str, references: Sequence[str]) -> Any: ...
+
+    def worker_setup(self) -> tuple[Callable[..., WorkerMatcher], tuple[Any, ...]]: ...
+
+    def record(self, records: Sequence[MatchRecord]) -> None: ...
+
 
 #: a query's matches to its retrieved references, read by the driver: reference name → M×2 (query, ref) indices
 PairMatches = dict[str, np.ndarray]
@@ -518,6 +549,49 @@ def make_localize_worker(
     return LocalizeWorker(ReferenceModel(source), conf, seed, point_weights)
 
 
+class ProgressiveLocalizeWorker:
+    """Runs on a worker: ``[(query, retrieved, QueryFeatures, matcher inputs)]`` in,
+    ``[(QueryResult, QueryInliers, [MatchRecord])]`` out — progressive localization with the
+    worker's own matcher, on the inputs the driver read."""
+
+    def __init__(
+        self,
+        model: ReferenceModel,
+        conf: LocalizationConfig,
+        seed: int,
+        point_weights: dict[int, float],
+        matcher: WorkerMatcher,
+    ):
+        self.model, self.conf, self.seed, self.point_weights = model, conf, seed, point_weights
+        self.matcher = matcher
+
+    def __call__(
+        self, payload: list[tuple[ImageRecord, list[str], QueryFeatures, Any]]
+    ) -> list[tuple[QueryResult, QueryInliers, list[MatchRecord]]]:
+        out = []
+        for query, retrieved, feats, inputs in payload:
+            fn = self.matcher.bind(inputs)
+            res, inl = _localize_query(
+                query, retrieved, self.model, feats, fn, self.conf, self.seed, self.point_weights
+            )
+            out.append((res, inl, self.matcher.take_records()))
+        return out
+
+
+def make_progressive_localize_worker(
+    source: ModelSource,
+    conf: LocalizationConfig,
+    seed: int,
+    point_weights: dict[int, float],
+    matcher_setup: Callable[..., WorkerMatcher],
+    matcher_args: tuple[Any, ...],
+) -> ProgressiveLocalizeWorker:
+    """Worker setup of distributed progressive localization: the model (as for
+    :func:`make_localize_worker`) and the worker's own matcher, both built once per worker."""
+    base = make_localize_worker(source, conf, seed, point_weights)
+    return ProgressiveLocalizeWorker(base.model, conf, seed, point_weights, matcher_setup(*matcher_args))
+
+
 def _localize_all(
     todo: Sequence[ImageRecord],
     retrieval: dict[str, list[str]],
@@ -532,7 +606,13 @@ def _localize_all(
     executor: Executor,
 ) -> Iterator[tuple[QueryResult, QueryInliers]]:
     """Every query of ``todo`` localized, in order: through ``executor`` in work units of queries
-    whose inputs the driver reads (from the matches file), or here with an on-demand ``source``."""
+    whose inputs the driver reads (from the matches file, or a :class:`DistributableMatchFn`'s
+    inputs), or here with any other on-demand ``source``."""
+    if isinstance(source, DistributableMatchFn) and conf.progressive and executor.kind != "local":
+        yield from _localize_progressive_on(
+            executor, todo, retrieval, ref_model, model, features, source, conf, seed, point_weights
+        )
+        return
     if callable(source) or matches is None:
         for query in tqdm(todo, desc="localize", unit="query", disable=None):
             yield _localize_query(
@@ -559,6 +639,46 @@ def _localize_all(
     units = make_units(list(todo), chunk_size(executor.conf, LOCALIZE_CHUNK), name=lambda q: q.name)
     for _, results in executor.map_units(task, units, desc="localize", unit="query"):
         yield from results
+
+
+def _localize_progressive_on(
+    executor: Executor,
+    todo: Sequence[ImageRecord],
+    retrieval: dict[str, list[str]],
+    ref_model: ReferenceModel,
+    model: Path,
+    features: Path,
+    source: DistributableMatchFn,
+    conf: LocalizationConfig,
+    seed: int,
+    point_weights: dict[int, float],
+) -> Iterator[tuple[QueryResult, QueryInliers]]:
+    """Progressive localization on ``executor``'s workers: the driver reads each query's keypoints
+    and the features of its retrieved references in the model, a worker matches in rank order and
+    stops early as it would here, and the driver stores the pairs the worker matched."""
+
+    def load_unit(unit: WorkUnit) -> list[tuple[ImageRecord, list[str], QueryFeatures, Any]]:
+        out = []
+        for query in unit.items:
+            retrieved = retrieval.get(query.name, [])
+            feats = _query_inputs(features, query.name, conf.weighted)
+            out.append(
+                (query, retrieved, feats, source.load_inputs(query.name, [r for r in retrieved if r in ref_model]))
+            )
+        return out
+
+    matcher_setup, matcher_args = source.worker_setup()
+    task = Task(
+        "localize",
+        setup=make_progressive_localize_worker,
+        setup_args=(model_source(model, executor.remote), conf, seed, point_weights, matcher_setup, matcher_args),
+        load=load_unit,
+    )
+    units = make_units(list(todo), chunk_size(executor.conf, LOCALIZE_CHUNK), name=lambda q: q.name)
+    for _, results in executor.map_units(task, units, desc="localize", unit="query"):
+        for res, inl, records in results:
+            source.record(records)
+            yield res, inl
 
 
 def read_log(path: str | Path) -> dict[str, QueryResult]:
@@ -651,7 +771,8 @@ def localize(
             with open(path, "a") as fh:  # a killed run left half a line: end it, the readers skip it
                 fh.write("\n")
     executor_, owned = as_executor(executor, output / "ray")
-    if match_fn is not None and executor_.remote:
+    distributed = match_fn is None or (isinstance(match_fn, DistributableMatchFn) and conf.progressive)
+    if not distributed and executor_.kind != "local":
         logger.info("on-demand matching runs in this process: localization is not distributed")
     try:
         with open(log_path, "a") as log, open(inliers_path, "a") as inl:
@@ -666,7 +787,7 @@ def localize(
                 conf,
                 seed,
                 point_weights,
-                executor_ if match_fn is None else LocalExecutor(),
+                executor_ if distributed else LocalExecutor(),
             ):
                 res.precision = precision
                 write_inliers(inl, inliers)  # before the log line: a logged query always has its inliers

@@ -515,6 +515,7 @@ def _localization(run: StageRun) -> dict[str, Path]:
                 seed=run.conf.seed,
                 match_fn=match_fn,
                 precision=match_fn.precision,
+                executor=run.executor,
                 point_weights=weights,
             )
         return {"poses": poses, **outputs, "matches": run.dir / "matches.h5"}

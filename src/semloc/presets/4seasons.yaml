@@ -15,6 +15,7 @@ retrieval:
   num_loc: 10
 localization:
   ransac_max_error: 12.0
+  progressive: false   # benchmark preset: every retrieved image matched (comparable with hloc and the thesis)
 evaluation:
   thresholds: [[0.10, 0.0], [0.20, 0.0], [0.50, 0.0]]
 seed: 0

@@ -17,6 +17,7 @@ retrieval:
   num_loc: 50
 localization:
   ransac_max_error: 12.0
+  progressive: false   # benchmark preset: every retrieved image matched (comparable with hloc and the thesis)
 evaluation:
   thresholds: [[0.25, 2.0], [0.5, 5.0], [5.0, 10.0]]
 submission_names: basename

@@ -22,6 +22,7 @@ retrieval:
   num_clusters: 64
 localization:
   ransac_max_error: 12.0
+  progressive: false   # benchmark preset: every retrieved image matched (comparable with hloc and the thesis)
   covisibility_clustering: false
 evaluation:
   thresholds: [[0.25, 2.0], [0.5, 5.0], [5.0, 10.0]]

@@ -22,4 +22,5 @@ retrieval:
   num_clusters: 32
 localization:
   ransac_max_error: 8.0
+  progressive: false   # benchmark preset: every retrieved image matched (comparable with hloc and the thesis)
 seed: 0

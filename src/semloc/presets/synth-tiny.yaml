@@ -24,4 +24,5 @@ retrieval:
   num_clusters: 16
 localization:
   ransac_max_error: 6.0
+  progressive: false   # benchmark preset: every retrieved image matched (comparable with hloc and the thesis)
 seed: 0

@@ -1,0 +1,249 @@
+"""Choose the reference pairs and the progressive early-stop rule offline, from one exhaustive run.
+
+    python benchmarks/replay.py --result RUN/runs/<hash>/result.json --benchmark BENCH
+    python benchmarks/replay.py --result ... --benchmark ... --rules 64:0.4,100:0.5,150:0.6 \\
+        --map num_pairs=5 --map method=frustum,num_pairs=6,min_overlap=0.3
+
+Matching a pair is deterministic, so what a cheaper configuration would compute is a subset of what
+an `exhaustive` run (every reference pair and every retrieved image matched with LightGlue) already
+stored in its stage folders:
+
+* **the early-stop rule** of progressive localization (`localization.progressive`: retrieved images
+  matched in rank order, stop once `inliers >= I` and `inliers / correspondences >= R`) only decides
+  how many of the stored query matches are used;
+* **fewer reference pairs** (`--map`: `reference_pairs` keys, e.g. `num_pairs=5`) only decides which
+  stored reference matches are triangulated — the pairs must be a subset of the run's.
+
+So this script replays them with PnP and triangulation only, no matcher: for each map (the run's own,
+then each `--map`) it triangulates the model and localizes every query with the full top-n and with
+each rule, and prints the matching each would need (reference pairs, retrieved images per query),
+the recall per condition at the first evaluation threshold and the queries lost or gained against
+the run itself at any threshold (a query is lost when it misses a threshold the run met). Choose by matching cost at recall held per condition, then confirm on a second city
+(`semloc synth --seed N`) and time the choice with benchmarks/speed.py.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import logging
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+
+def _stage_output(result: dict, stage: str, name: str) -> Path:
+    """An output file of a stage recorded in ``result.json`` (read from the stage's marker)."""
+    from semloc.pipeline.stages import MARKER
+
+    try:
+        folder = Path(result["stages"][stage]["dir"])
+    except KeyError as exc:
+        raise SystemExit(f"result.json: no stage {stage!r} (is this a run_pipeline result?)") from exc
+    info = json.loads((folder / MARKER).read_text())
+    return folder / info["outputs"][name]
+
+
+def _parse_rules(text: str) -> list[tuple[int, float]]:
+    rules = []
+    for item in filter(None, text.split(",")):
+        try:
+            inliers, ratio = item.split(":")
+            rules.append((int(inliers), float(ratio)))
+        except ValueError as exc:
+            raise SystemExit(f"--rules: {item!r} is not INLIERS:RATIO (e.g. 100:0.5)") from exc
+    return rules
+
+
+def _parse_map(text: str) -> dict[str, str]:
+    out = {}
+    for item in filter(None, text.split(",")):
+        key, sep, value = item.partition("=")
+        if not sep:
+            raise SystemExit(f"--map: {item!r} is not KEY=VALUE (a reference_pairs key)")
+        out[key.strip()] = value.strip()
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--result", type=Path, required=True, help="runs/<hash>/result.json of an exhaustive run")
+    parser.add_argument("--benchmark", type=Path, required=True, help="the rendered benchmark it ran on")
+    parser.add_argument(
+        "--rules", default="64:0.4,100:0.5,150:0.5,150:0.6,200:0.6", help="early-stop rules INLIERS:RATIO"
+    )
+    parser.add_argument(
+        "--map",
+        dest="maps",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE[,KEY=VALUE]",
+        help="a reference_pairs variant to triangulate from the stored matches (repeatable)",
+    )
+    parser.add_argument("--min-correspondences", type=int, default=24, help="progressive_min_correspondences")
+    parser.add_argument("--json", type=Path, help="also write the numbers here")
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.WARNING)
+
+    from semloc.threads import apply_thread_policy
+
+    apply_thread_policy(None)
+
+    from semloc.config import load_config
+    from semloc.datasets.synth import load_synth_dataset
+    from semloc.evaluation.evaluate import evaluate
+    from semloc.evaluation.thresholds import parse_thresholds
+    from semloc.io.pairs import read_pairs
+    from semloc.localization import localize, read_log
+    from semloc.mapping.sfm import build_model
+    from semloc.pairs.config import PairsConfig
+    from semloc.pairs.generate import make_pairs
+    from semloc.pipeline.config import PipelineConfig
+
+    result = json.loads(args.result.read_text())
+    conf = load_config(PipelineConfig, args.result.parent / "config.yaml")
+    if conf.localization.progressive:
+        raise SystemExit(f"{args.result}: this run localized progressively; a replay needs one that matched all")
+    dataset = load_synth_dataset(args.benchmark)
+    features = _stage_output(result, "features", "features")
+    qpairs = _stage_output(result, "query_pairs", "pairs")
+    qmatches = _stage_output(result, "query_matches", "matches")
+    rpairs = _stage_output(result, "reference_pairs", "pairs")
+    rmatches = _stage_output(result, "reference_matches", "matches")
+    run_model = _stage_output(result, "mapping", "model")
+    stored = {frozenset(p) for p in read_pairs(rpairs)}
+    ref_seconds = float(result["stages"]["reference_matches"]["seconds"])
+    q_seconds = float(result["stages"]["query_matches"]["seconds"])
+    gt = {q.name: q.pose for q in dataset.queries}
+    conds = {q.name: q.condition for q in dataset.queries}
+    rules = _parse_rules(args.rules)
+
+    thresholds = parse_thresholds(conf.evaluation.thresholds)
+
+    def correct(metrics, name: str) -> tuple[bool, ...]:
+        """Whether ``name`` is within each evaluation threshold."""
+        row = next(r for r in metrics["queries"] if r["name"] == name)
+        t = float("inf") if row["t_err"] is None else row["t_err"]
+        r = float("inf") if row["r_err"] is None else row["r_err"]
+        return tuple(th.passes(t, r) for th in thresholds)
+
+    def worse(a, b, name: str) -> bool:  # b misses a threshold that a meets
+        return any(x and not y for x, y in zip(correct(a, name), correct(b, name), strict=True))
+
+    def replay(model: Path, tmp: Path, rule: tuple[int, float] | None):
+        lconf = conf.localization
+        if rule is not None:
+            lconf = dataclasses.replace(
+                lconf,
+                progressive=True,
+                early_stop_inliers=rule[0],
+                early_stop_inlier_ratio=rule[1],
+                progressive_min_correspondences=args.min_correspondences,
+            )
+        out = tmp / ("full" if rule is None else f"{rule[0]}-{rule[1]}")
+        localize(dataset.queries, model, features, qmatches, qpairs, lconf, out, seed=conf.seed)
+        log = read_log(out / "log.jsonl")
+        metrics = evaluate({k: v.pose for k, v in log.items()}, gt, conds, conf.evaluation)
+        matched = sum(len(r.matched) if rule is not None else len(r.retrieved) for r in log.values())
+        return metrics, matched / max(len(log), 1), sum(1 for r in log.values() if r.stop == "early")
+
+    run_log = read_log(_stage_output(result, "localization", "log"))
+    run_metrics = evaluate({k: v.pose for k, v in run_log.items()}, gt, conds, conf.evaluation)
+    label = run_metrics["threshold_labels"][0]
+    conditions = [c for c in run_metrics["recall"] if c != "all"] + ["all"]
+    n_q_pairs = sum(len(r.retrieved) for r in run_log.values())
+    rows: list[dict] = []
+    t_start = time.perf_counter()
+    with tempfile.TemporaryDirectory() as tmp_root:
+        variants: list[tuple[str, Path, int, int]] = [
+            ("the run's", run_model, len(stored), int(result["model"]["num_points3D"]))
+        ]
+        for i, text in enumerate(args.maps):
+            pconf = load_config(
+                PairsConfig, dataclasses.asdict(conf.reference_pairs), [f"{k}={v}" for k, v in _parse_map(text).items()]
+            )
+            tmp = Path(tmp_root) / f"map{i}"
+            pairs = {frozenset(p) for p in read_pairs(make_pairs(dataset.references, pconf, tmp / "pairs-ref.txt"))}
+            missing = pairs - stored
+            if missing:
+                raise SystemExit(
+                    f"--map {text}: {len(missing)} of {len(pairs)} pairs were not matched by the run "
+                    f"(e.g. {' / '.join(sorted(next(iter(missing))))}); only subsets of its pairs replay"
+                )
+            model = build_model(
+                dataset.references,
+                dataset.image_dir,
+                features,
+                rmatches,
+                tmp / "pairs-ref.txt",
+                conf.mapping,
+                tmp / "mapping",
+                seed=conf.mapping.seed,
+            )
+            stats = json.loads((tmp / "mapping" / "stats.json").read_text())
+            variants.append((text, model, len(pairs), int(stats["num_points3D"])))
+        for v_idx, (name, model, n_pairs, n_points) in enumerate(variants):
+            for rule in [None, *rules]:
+                metrics, matched, early = replay(model, Path(tmp_root) / f"loc{v_idx}", rule)
+                lost = sorted(q for q in gt if worse(run_metrics, metrics, q))
+                gained = sorted(q for q in gt if worse(metrics, run_metrics, q))
+                rows.append(
+                    {
+                        "map": name,
+                        "reference_pairs": n_pairs,
+                        "model_points": n_points,
+                        "rule": list(rule) if rule else None,
+                        "matched_per_query": round(matched, 3),
+                        "early_stops": early,
+                        "recall": {c: metrics["recall"][c] for c in conditions},
+                        "lost": lost,
+                        "gained": gained,
+                        # matching seconds this choice needs, at the run's own seconds per pair
+                        "matching_s": round(
+                            ref_seconds * n_pairs / max(len(stored), 1)
+                            + q_seconds * matched * len(gt) / max(n_q_pairs, 1),
+                            1,
+                        ),
+                    }
+                )
+    print(
+        f"## Replay of {args.result.parent.name} on {dataset.name}: {len(gt)} queries, recall at {label} "
+        f"(lost / gained: at any of {', '.join(t.label for t in thresholds)}); "
+        f"matching seconds at the run's own s/pair ({ref_seconds:.0f} s for {len(stored)} reference pairs, "
+        f"{q_seconds:.0f} s for {n_q_pairs} query pairs); replay took {time.perf_counter() - t_start:.0f} s"
+    )
+    print()
+    head = [
+        "map",
+        "ref pairs",
+        "points",
+        "rule (inl:ratio)",
+        "matched/query",
+        "matching s",
+        *conditions,
+        "lost",
+        "gained",
+    ]
+    print("| " + " | ".join(head) + " |")
+    print("|" + "|".join(["---"] * 4 + ["---:"] * (len(head) - 4)) + "|")
+    for r in rows:
+        rule = "full top-n" if r["rule"] is None else f"{r['rule'][0]}:{r['rule'][1]:g}"
+        cells = [f"{100 * r['recall'][c][label]:.1f}" for c in conditions]
+        print(
+            f"| {r['map']} | {r['reference_pairs']} | {r['model_points']} | {rule} | {r['matched_per_query']:.2f} | "
+            f"{r['matching_s']:.0f} | " + " | ".join(cells) + f" | {len(r['lost'])} | {len(r['gained'])} |"
+        )
+    print()
+    for r in rows:
+        if r["lost"] or r["gained"]:
+            rule = "full top-n" if r["rule"] is None else f"{r['rule'][0]}:{r['rule'][1]:g}"
+            print(f"- {r['map']} / {rule}: lost {', '.join(r['lost']) or '—'}; gained {', '.join(r['gained']) or '—'}")
+    if args.json:
+        args.json.write_text(json.dumps({"label": label, "rows": rows}, indent=2) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
