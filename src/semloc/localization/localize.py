@@ -32,7 +32,7 @@ from collections import defaultdict
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any, Protocol, runtime_checkable
+from typing import Any, Protocol, TypeGuard, runtime_checkable
 
 import numpy as np
 from tqdm import tqdm
@@ -608,7 +608,7 @@ def _localize_all(
     """Every query of ``todo`` localized, in order: through ``executor`` in work units of queries
     whose inputs the driver reads (from the matches file, or a :class:`DistributableMatchFn`'s
     inputs), or here with any other on-demand ``source``."""
-    if isinstance(source, DistributableMatchFn) and conf.progressive and executor.kind != "local":
+    if _on_workers(source, conf) and executor.kind != "local":
         yield from _localize_progressive_on(
             executor, todo, retrieval, ref_model, model, features, source, conf, seed, point_weights
         )
@@ -639,6 +639,11 @@ def _localize_all(
     units = make_units(list(todo), chunk_size(executor.conf, LOCALIZE_CHUNK), name=lambda q: q.name)
     for _, results in executor.map_units(task, units, desc="localize", unit="query"):
         yield from results
+
+
+def _on_workers(source: object, conf: LocalizationConfig) -> TypeGuard[DistributableMatchFn]:
+    """Whether an on-demand match function can localize on an executor's workers."""
+    return conf.progressive and isinstance(source, DistributableMatchFn)
 
 
 def _localize_progressive_on(
@@ -771,7 +776,7 @@ def localize(
             with open(path, "a") as fh:  # a killed run left half a line: end it, the readers skip it
                 fh.write("\n")
     executor_, owned = as_executor(executor, output / "ray")
-    distributed = match_fn is None or (isinstance(match_fn, DistributableMatchFn) and conf.progressive)
+    distributed = match_fn is None or _on_workers(match_fn, conf)
     if not distributed and executor_.kind != "local":
         logger.info("on-demand matching runs in this process: localization is not distributed")
     try:
