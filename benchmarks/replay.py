@@ -11,8 +11,14 @@ stored in its stage folders:
 * **the early-stop rule** of progressive localization (`localization.progressive`: retrieved images
   matched in rank order, stop once `inliers >= I` and `inliers / correspondences >= R`) only decides
   how many of the stored query matches are used;
-* **fewer reference pairs** (`--map`: `reference_pairs` keys, e.g. `num_pairs=5`) only decides which
-  stored reference matches are triangulated — the pairs must be a subset of the run's.
+* **other reference pairs** (`--map`: `reference_pairs` keys, e.g. `num_pairs=5` or `method=frustum`)
+  only decide which stored reference matches are triangulated; pairs the run did not match are
+  matched here with its matcher (their seconds are counted at the run's seconds per pair);
+* **another map matcher** (`--map matching.model=guided,matching.options.band=3,...`: keys of the
+  `matching` section) re-matches the variant's reference pairs, timed, and triangulates those matches
+  (`mapping.` keys change the triangulation); the query side still replays the run's stored matches,
+  which is what a run with that map would compute, since the query pairs never use the map's matcher
+  when it is the epipolar-guided one (it hands pairs without known poses to its inner matcher).
 
 So this script replays them with PnP and triangulation only, no matcher: for each map (the run's own,
 then each `--map`) it triangulates the model and localizes every query with the full top-n and with
@@ -28,6 +34,7 @@ import argparse
 import dataclasses
 import json
 import logging
+import shutil
 import sys
 import tempfile
 import time
@@ -57,13 +64,19 @@ def _parse_rules(text: str) -> list[tuple[int, float]]:
     return rules
 
 
-def _parse_map(text: str) -> dict[str, str]:
-    out = {}
+def _parse_map(text: str) -> dict[str, dict[str, str]]:
+    """``--map`` text → ``{"reference_pairs": {...}, "matching": {...}, "mapping": {...}}`` (keys
+    without a ``matching.`` / ``mapping.`` prefix are reference_pairs keys)."""
+    out: dict[str, dict[str, str]] = {"reference_pairs": {}, "matching": {}, "mapping": {}}
     for item in filter(None, text.split(",")):
         key, sep, value = item.partition("=")
         if not sep:
-            raise SystemExit(f"--map: {item!r} is not KEY=VALUE (a reference_pairs key)")
-        out[key.strip()] = value.strip()
+            raise SystemExit(f"--map: {item!r} is not KEY=VALUE (a reference_pairs, matching. or mapping. key)")
+        section, dot, rest = key.strip().partition(".")
+        if dot and section in ("matching", "mapping"):
+            out[section][rest] = value.strip()
+        else:
+            out["reference_pairs"][key.strip()] = value.strip()
     return out
 
 
@@ -80,7 +93,9 @@ def main(argv: list[str] | None = None) -> int:
         action="append",
         default=[],
         metavar="KEY=VALUE[,KEY=VALUE]",
-        help="a reference_pairs variant to triangulate from the stored matches (repeatable)",
+        help="a map variant (repeatable): reference_pairs keys (triangulated from the run's stored matches, "
+        "pairs it did not match are matched with its matcher); keys starting with matching. re-match the variant's reference pairs with that "
+        "matcher (e.g. matching.model=guided); keys starting with mapping. change the triangulation",
     )
     parser.add_argument("--min-correspondences", type=int, default=24, help="progressive_min_correspondences")
     parser.add_argument("--json", type=Path, help="also write the numbers here")
@@ -91,13 +106,15 @@ def main(argv: list[str] | None = None) -> int:
 
     apply_thread_policy(None)
 
-    from semloc.config import load_config
+    from semloc.config import load_config, replace
     from semloc.datasets.synth import load_synth_dataset
     from semloc.evaluation.evaluate import evaluate
     from semloc.evaluation.thresholds import parse_thresholds
     from semloc.io.pairs import read_pairs
     from semloc.localization import localize, read_log
     from semloc.mapping.sfm import build_model
+    from semloc.matching.guided import pose_geometry
+    from semloc.matching.match import match
     from semloc.pairs.config import PairsConfig
     from semloc.pairs.generate import make_pairs
     from semloc.pipeline.config import PipelineConfig
@@ -157,34 +174,60 @@ def main(argv: list[str] | None = None) -> int:
     rows: list[dict] = []
     t_start = time.perf_counter()
     with tempfile.TemporaryDirectory() as tmp_root:
-        variants: list[tuple[str, Path, int, int]] = [
-            ("the run's", run_model, len(stored), int(result["model"]["num_points3D"]))
+        variants: list[tuple[str, Path, int, int, float]] = [
+            ("the run's", run_model, len(stored), int(result["model"]["num_points3D"]), ref_seconds)
         ]
         for i, text in enumerate(args.maps):
+            keys = _parse_map(text)
             pconf = load_config(
-                PairsConfig, dataclasses.asdict(conf.reference_pairs), [f"{k}={v}" for k, v in _parse_map(text).items()]
+                PairsConfig,
+                dataclasses.asdict(conf.reference_pairs),
+                [f"{k}={v}" for k, v in keys["reference_pairs"].items()],
             )
+            mapping_conf = replace(conf.mapping, [f"{k}={v}" for k, v in keys["mapping"].items()])
             tmp = Path(tmp_root) / f"map{i}"
-            pairs = {frozenset(p) for p in read_pairs(make_pairs(dataset.references, pconf, tmp / "pairs-ref.txt"))}
-            missing = pairs - stored
-            if missing:
-                raise SystemExit(
-                    f"--map {text}: {len(missing)} of {len(pairs)} pairs were not matched by the run "
-                    f"(e.g. {' / '.join(sorted(next(iter(missing))))}); only subsets of its pairs replay"
+            pairs_file = make_pairs(dataset.references, pconf, tmp / "pairs-ref.txt")
+            pairs = {frozenset(p) for p in read_pairs(pairs_file)}
+            variant_matches, seconds = rmatches, ref_seconds * len(pairs) / max(len(stored), 1)
+            if keys["matching"]:  # this variant's own reference matches, timed
+                mconf = replace(conf.matching, [f"{k}={v}" for k, v in keys["matching"].items()])
+                t0 = time.perf_counter()
+                variant_matches = match(
+                    pairs_file,
+                    features,
+                    mconf,
+                    tmp / "matches-ref.h5",
+                    features_ref=features,
+                    geometry=pose_geometry(dataset.references),
+                )
+                seconds = time.perf_counter() - t0
+            elif pairs - stored:  # the pairs the run did not match, with its matcher, added to a copy
+                variant_matches = tmp / "matches-ref.h5"
+                shutil.copyfile(rmatches, variant_matches)
+                logging.getLogger("replay").warning(
+                    "--map %s: matching the %d of %d pairs the run did not match", text, len(pairs - stored), len(pairs)
+                )
+                match(
+                    pairs_file,
+                    features,
+                    conf.matching,
+                    variant_matches,
+                    features_ref=features,
+                    geometry=pose_geometry(dataset.references),
                 )
             model = build_model(
                 dataset.references,
                 dataset.image_dir,
                 features,
-                rmatches,
-                tmp / "pairs-ref.txt",
-                conf.mapping,
+                variant_matches,
+                pairs_file,
+                mapping_conf,
                 tmp / "mapping",
-                seed=conf.mapping.seed,
+                seed=mapping_conf.seed,
             )
             stats = json.loads((tmp / "mapping" / "stats.json").read_text())
-            variants.append((text, model, len(pairs), int(stats["num_points3D"])))
-        for v_idx, (name, model, n_pairs, n_points) in enumerate(variants):
+            variants.append((text, model, len(pairs), int(stats["num_points3D"]), seconds))
+        for v_idx, (name, model, n_pairs, n_points, map_seconds) in enumerate(variants):
             for rule in [None, *rules]:
                 metrics, matched, early = replay(model, Path(tmp_root) / f"loc{v_idx}", rule)
                 lost = sorted(q for q in gt if worse(run_metrics, metrics, q))
@@ -200,18 +243,18 @@ def main(argv: list[str] | None = None) -> int:
                         "recall": {c: metrics["recall"][c] for c in conditions},
                         "lost": lost,
                         "gained": gained,
-                        # matching seconds this choice needs, at the run's own seconds per pair
-                        "matching_s": round(
-                            ref_seconds * n_pairs / max(len(stored), 1)
-                            + q_seconds * matched * len(gt) / max(n_q_pairs, 1),
-                            1,
-                        ),
+                        # matching seconds this choice needs: the reference side as measured here
+                        # (re-matched variants) or at the run's own seconds per pair, the query side at
+                        # the run's own seconds per pair
+                        "reference_matching_s": round(map_seconds, 1),
+                        "matching_s": round(map_seconds + q_seconds * matched * len(gt) / max(n_q_pairs, 1), 1),
                     }
                 )
     print(
         f"## Replay of {args.result.parent.name} on {dataset.name}: {len(gt)} queries, recall at {label} "
         f"(lost / gained: at any of {', '.join(t.label for t in thresholds)}); "
-        f"matching seconds at the run's own s/pair ({ref_seconds:.0f} s for {len(stored)} reference pairs, "
+        f"matching seconds: re-matched maps as measured, the rest at the run's own s/pair "
+        f"({ref_seconds:.0f} s for {len(stored)} reference pairs, "
         f"{q_seconds:.0f} s for {n_q_pairs} query pairs); replay took {time.perf_counter() - t_start:.0f} s"
     )
     print()

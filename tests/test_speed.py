@@ -458,3 +458,98 @@ def test_frustum_pairs_follow_view_overlap(tmp_path):
     )
     assert pairs and all("back" not in p for p in pairs)
     assert ("f0", "f1") in pairs and len({frozenset(p) for p in pairs}) == len(pairs)
+
+
+class _SpyExecutor:
+    """A local executor that builds its worker from the task's setup (as a worker process would) and
+    records what the task shipped to it; ``shared_filesystem`` as given."""
+
+    kind, remote = "spy", True
+
+    def __init__(self, shared_filesystem: bool):
+        from semloc.executor import ExecutorConfig
+
+        self.conf, self.shared_filesystem, self.shipped = ExecutorConfig(), shared_filesystem, []
+
+    def map_units(self, task, units, *, desc, unit="item"):
+        self.shipped.append(task.setup_args[0])
+        worker = task.setup(*task.setup_args)
+        for u in units:
+            yield u, worker(task.load(u))
+
+    def close(self):
+        pass
+
+
+@pytest.mark.slow
+def test_workers_sharing_the_filesystem_get_the_model_path_others_its_files(tiny_pipeline_run, tmp_path):
+    """Localization passes the reference model to workers as its folder's path where they see the
+    driver's files (processes, Ray started locally) and as the files' bytes elsewhere; both give the
+    local run's poses."""
+    from semloc.localization import LocalizationConfig, localize, read_log
+
+    run, conf, dataset = tiny_pipeline_run["result"], tiny_pipeline_run["conf"], tiny_pipeline_run["dataset"]
+    st = run.stages
+    model = st["mapping"].outputs["model"]
+    logs = {}
+    for shared in (True, False):
+        spy = _SpyExecutor(shared)
+        out = tmp_path / f"shared-{shared}"
+        localize(
+            dataset.queries,
+            model,
+            st["features"].outputs["features"],
+            st["query_matches"].outputs["matches"],
+            st["query_pairs"].outputs["pairs"],
+            LocalizationConfig(**vars(conf.localization)),
+            out,
+            seed=conf.seed,
+            executor=spy,
+        )
+        (source,) = spy.shipped
+        if shared:
+            assert source == str(model)
+        else:
+            assert isinstance(source, dict) and source.keys() == {p.name for p in model.iterdir() if p.is_file()}
+            assert all(source[p.name] == p.read_bytes() for p in model.iterdir() if p.is_file())
+        logs[shared] = read_log(out / "log.jsonl")
+    full = read_log(run.log)
+    for name, ref in full.items():
+        for shared in (True, False):
+            got = logs[shared][name]
+            assert got.num_inliers == ref.num_inliers and np.allclose(got.tvec, ref.tvec), (name, shared)
+
+
+@pytest.mark.slow
+def test_replay_reproduces_the_run_and_replays_other_maps_and_rules(tiny_pipeline_run, tmp_path):
+    """benchmarks/replay.py on the tiny run: replaying the run's own map with the full top-n gives the
+    run's recall with no query lost or gained; an early-stop rule matches fewer retrieved images;
+    fewer reference pairs triangulate a subset of the stored matches; more pairs than the run matched
+    and another matcher (re-matched, timed) build their own maps."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location(
+        "replay_script", Path(__file__).resolve().parents[1] / "benchmarks" / "replay.py"
+    )
+    assert spec is not None and spec.loader is not None
+    replay = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(replay)
+
+    run = tiny_pipeline_run["result"]
+    out = tmp_path / "replay.json"
+    argv = ["--result", str(run.run_dir / "result.json"), "--benchmark", str(tiny_pipeline_run["root"])]
+    argv += ["--rules", "30:0.3", "--map", "num_pairs=3", "--map", "num_pairs=7", "--map", "matching.mutual=false"]
+    assert replay.main([*argv, "--json", str(out)]) == 0
+    rows = json.loads(out.read_text())["rows"]
+    label = json.loads(out.read_text())["label"]
+    by = {(r["map"], None if r["rule"] is None else tuple(r["rule"])): r for r in rows}
+    own = by[("the run's", None)]
+    assert own["lost"] == own["gained"] == []
+    assert own["recall"]["all"][label] == run.metrics["recall"]["all"][label]
+    assert own["matched_per_query"] == 5.0  # synth-tiny retrieves the top 5
+    assert by[("the run's", (30, 0.3))]["matched_per_query"] < 5.0
+    stored = own["reference_pairs"]
+    assert by[("num_pairs=3", None)]["reference_pairs"] < stored < by[("num_pairs=7", None)]["reference_pairs"]
+    rematched = by[("matching.mutual=false", None)]
+    assert rematched["reference_pairs"] == stored and rematched["reference_matching_s"] > 0
+    assert rematched["model_points"] != own["model_points"]  # one-way NN matches triangulate another model

@@ -151,8 +151,11 @@ class Executor(Protocol):
 
     kind: str
     conf: ExecutorConfig
-    #: whether workers run outside this process (no shared memory, maybe no shared filesystem)
+    #: whether workers run outside this process (no shared memory)
     remote: bool
+    #: whether workers read the driver's files by path (the same filesystem); when False, a task ships
+    #: the contents of the files its workers need
+    shared_filesystem: bool
 
     def map_units(
         self, task: Task, units: Sequence[WorkUnit], *, desc: str, unit: str = "item"
@@ -171,6 +174,7 @@ class LocalExecutor:
 
     kind = "local"
     remote = False
+    shared_filesystem = True
 
     def __init__(self, conf: ExecutorConfig | None = None):
         self.conf = conf or ExecutorConfig()
@@ -220,12 +224,14 @@ def _run_in_worker(payload: Any) -> Any:
 class ProcessExecutor(LocalExecutor):
     """The units of a call on ``num_workers`` processes of this machine (started per call with the
     ``spawn`` method, so no torch or OpenMP state is forked); results in unit order, at most two
-    units per worker in flight. Workers share the filesystem, not memory: ``remote`` is True. As on
+    units per worker in flight. Workers share the filesystem (``shared_filesystem``), not memory
+    (``remote``). As on
     Ray, each worker builds its function from the task's config (``setup``); ``local_worker`` is
     used only where no pool is started (one worker, or one unit)."""
 
     kind = "processes"
     remote = True
+    shared_filesystem = True
 
     def __init__(self, conf: ExecutorConfig | None = None):
         self.conf = conf or ExecutorConfig(kind="processes")

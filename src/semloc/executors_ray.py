@@ -103,6 +103,9 @@ class RayExecutor:
 
     def __init__(self, conf: ExecutorConfig, temp_dir: str | Path | None = None):
         self.conf = conf
+        #: a Ray started for the run (address=local) runs on this machine; a cluster's nodes may not see
+        #: this machine's files, so tasks ship the file contents their workers need
+        self.shared_filesystem = conf.address == "local"
         self._owns_ray = False
         #: PIDs of the actors of the running map_units call (refs until resolved), for logs and tests
         self._pid_refs: list[Any] = []

@@ -509,9 +509,9 @@ def read_query_inputs(
 ModelSource = str | dict[str, bytes]
 
 
-def model_source(model: Path, remote: bool) -> ModelSource:
+def model_source(model: Path, shared_filesystem: bool) -> ModelSource:
     """The model folder's path, or for workers without the driver's filesystem its files' contents."""
-    if not remote:
+    if shared_filesystem:
         return str(model)
     return {p.name: p.read_bytes() for p in sorted(model.iterdir()) if p.is_file()}
 
@@ -632,7 +632,7 @@ def _localize_all(
     task = Task(
         "localize",
         setup=make_localize_worker,
-        setup_args=(model_source(model, executor.remote), conf, seed, point_weights),
+        setup_args=(model_source(model, executor.shared_filesystem), conf, seed, point_weights),
         load=load_unit,
         local_worker=LocalizeWorker(ref_model, conf, seed, point_weights),
     )
@@ -676,7 +676,14 @@ def _localize_progressive_on(
     task = Task(
         "localize",
         setup=make_progressive_localize_worker,
-        setup_args=(model_source(model, executor.remote), conf, seed, point_weights, matcher_setup, matcher_args),
+        setup_args=(
+            model_source(model, executor.shared_filesystem),
+            conf,
+            seed,
+            point_weights,
+            matcher_setup,
+            matcher_args,
+        ),
         load=load_unit,
     )
     units = make_units(list(todo), chunk_size(executor.conf, LOCALIZE_CHUNK), name=lambda q: q.name)
