@@ -203,6 +203,33 @@ def test_unreadable_store_is_reported(tmp_path):
         H5Store(tmp_path / "x.h5").open()
 
 
+def test_entry_reader_reads_what_the_store_wrote_and_names_what_is_missing(tmp_path):
+    """EntryReader (many reads through one handle) gives back the arrays and attributes H5Store
+    wrote, nested names included, and names the file, the entry and the array that are missing."""
+    from semloc.errors import MissingEntryError
+    from semloc.io.h5 import EntryReader
+
+    kp = np.arange(12, dtype=np.float32).reshape(6, 2)
+    with H5Store(tmp_path / "f.h5") as store:
+        store.put("sub/a.png", {"keypoints": kp, "image_size": np.array([64, 48])}, {"source": "test"})
+        store.put("b.png", {"keypoints": kp[:2]})
+    with pytest.raises(FileNotFoundError, match=r"features file not found: .*nope.h5 \(run it\)"):
+        EntryReader(tmp_path / "nope.h5", "features file", " (run it)")
+    with EntryReader(tmp_path / "f.h5", "features file") as entries:
+        assert "sub/a.png" in entries and "b.png" in entries and "c.png" not in entries
+        assert entries.array_names("sub/a.png") == ["image_size", "keypoints"]
+        assert np.array_equal(entries.array("sub/a.png", "keypoints"), kp)
+        assert entries.shape("b.png", "keypoints") == (2, 2)
+        assert entries.has("sub/a.png", "image_size") and not entries.has("b.png", "image_size")
+        assert not entries.has("c.png", "keypoints")
+        assert entries.attrs("sub/a.png")["source"] == "test"
+        assert set(entries.arrays("sub/a.png")) == {"keypoints", "image_size"}
+        with pytest.raises(MissingEntryError, match=r"'c.png' not found in features file .*f.h5"):
+            entries.array("c.png", "keypoints")
+        with pytest.raises(MissingEntryError, match=r"'b.png' has no 'image_size' in features file"):
+            entries.array("b.png", "image_size")
+
+
 # -- kill -9 during a real `semloc extract` run -------------------------------------------------------
 KILL_OVERRIDES = {"max_keypoints": 512, "resize_max": 0}
 KILL_CONF = [arg for key, value in KILL_OVERRIDES.items() for arg in ("--set", f"{key}={value}")]

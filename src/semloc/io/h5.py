@@ -504,6 +504,79 @@ def read_attrs(path: str | Path) -> dict[str, Any]:
     return out
 
 
+class EntryReader:
+    """Many reads from one entry store (one group per image or pair, its arrays inside: the layout
+    of features, matches, masks and global-descriptor files) through one open handle, the reading
+    side of :class:`H5Store`. ``what`` names the file in errors (e.g. ``"features file"``), ``hint``
+    is appended to the message of a missing file (e.g. the command that makes it)::
+
+        with EntryReader(path, "masks file") as masks:
+            human = masks.array("img.png", "human")
+    """
+
+    def __init__(self, path: str | Path, what: str = "store", hint: str = ""):
+        self.path, self.what = Path(path), what
+        if not self.path.is_file():
+            raise FileNotFoundError(f"{what} not found: {self.path}{hint}")
+        self._fh: h5py.File | None = None
+
+    def _file(self) -> h5py.File:
+        if self._fh is None:
+            self._fh = h5py.File(self.path, "r")
+        return self._fh
+
+    def __enter__(self) -> EntryReader:
+        self._file()
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()
+
+    def close(self) -> None:
+        if self._fh is not None:
+            self._fh.close()
+            self._fh = None
+
+    def __contains__(self, key: str) -> bool:
+        fh = self._file()
+        return key in fh and isinstance(fh[key], h5py.Group)
+
+    def _group(self, key: str) -> h5py.Group:
+        if key not in self:
+            raise MissingEntryError(f"{key!r} not found in {self.what} {self.path}")
+        return self._file()[key]
+
+    def array_names(self, key: str) -> list[str]:
+        """The arrays of entry ``key``, sorted."""
+        return sorted(k for k, v in self._group(key).items() if isinstance(v, h5py.Dataset))
+
+    def has(self, key: str, array: str) -> bool:
+        """Whether entry ``key`` exists and holds ``array``."""
+        return key in self and isinstance(self._file()[key].get(array), h5py.Dataset)
+
+    def array(self, key: str, array: str) -> np.ndarray:
+        grp = self._group(key)
+        if not isinstance(grp.get(array), h5py.Dataset):
+            raise MissingEntryError(f"{key!r} has no {array!r} in {self.what} {self.path}")
+        return grp[array][()]
+
+    def shape(self, key: str, array: str) -> tuple[int, ...]:
+        """The shape of an array, without reading it."""
+        grp = self._group(key)
+        if not isinstance(grp.get(array), h5py.Dataset):
+            raise MissingEntryError(f"{key!r} has no {array!r} in {self.what} {self.path}")
+        return tuple(grp[array].shape)
+
+    def arrays(self, key: str) -> dict[str, np.ndarray]:
+        """Every array of entry ``key``."""
+        grp = self._group(key)
+        return {name: v[()] for name, v in grp.items() if isinstance(v, h5py.Dataset)}
+
+    def attrs(self, key: str) -> dict[str, Any]:
+        """The attributes of entry ``key`` (as stored)."""
+        return dict(self._group(key).attrs)
+
+
 def iter_entries(path: str | Path) -> Iterator[tuple[str, dict[str, np.ndarray]]]:
     for key in list_entries(path):
         yield key, read_entry(path, key)

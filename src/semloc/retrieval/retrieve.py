@@ -21,7 +21,6 @@ import logging
 from collections.abc import Callable, Iterable
 from pathlib import Path
 
-import h5py
 import numpy as np
 from tqdm import tqdm
 
@@ -29,7 +28,7 @@ from semloc.config import config_hash, to_dict
 from semloc.errors import SemlocError
 from semloc.executor import Executor, ExecutorConfig, Task, WorkUnit, as_executor, chunk_size, make_units
 from semloc.io.atomic import atomic_path, atomic_write_text
-from semloc.io.h5 import H5Store, read_attrs
+from semloc.io.h5 import EntryReader, H5Store, read_attrs
 from semloc.io.pairs import write_pairs
 from semloc.retrieval.config import RetrievalConfig
 from semloc.retrieval.vlad import (
@@ -59,29 +58,27 @@ class LocalDescriptors:
     """Read one image's local descriptors (N×D float32, normalised) from an hloc-layout features file."""
 
     def __init__(self, path: Path, conf: RetrievalConfig):
-        if not path.exists():
-            raise FileNotFoundError(f"features file not found: {path}")
         self.path, self.conf = path, conf
-        self._fh: h5py.File | None = None
+        self._entries = EntryReader(path, "features file")
 
     def __enter__(self) -> LocalDescriptors:
-        self._fh = h5py.File(self.path, "r")
+        self._entries.__enter__()
         return self
 
     def __exit__(self, *exc) -> None:
-        if self._fh is not None:
-            self._fh.close()
-            self._fh = None
+        self._entries.close()
 
     def __call__(self, name: str) -> np.ndarray:
-        assert self._fh is not None, "use LocalDescriptors as a context manager"
-        if name not in self._fh or "descriptors" not in self._fh[name]:
+        if not self._entries.has(name, "descriptors"):
             raise RetrievalError(f"image {name!r} has no descriptors in features file {self.path}")
-        grp = self._fh[name]
-        desc = grp["descriptors"][()].astype(np.float32).T  # stored D×N (hloc layout)
+        desc = self._entries.array(name, "descriptors").astype(np.float32).T  # stored D×N (hloc layout)
         cap = self.conf.max_descriptors_per_image
         if cap > 0 and desc.shape[0] > cap:
-            scores = grp["scores"][()] if "scores" in grp else np.zeros(desc.shape[0], np.float32)
+            scores = (
+                self._entries.array(name, "scores")
+                if self._entries.has(name, "scores")
+                else np.zeros(desc.shape[0], np.float32)
+            )
             keep = np.sort(np.argsort(-scores, kind="stable")[:cap])
             desc = desc[keep]
         return normalize_local(desc, self.conf.local_norm)
@@ -308,12 +305,12 @@ def compute_global_descriptors(
 
 def read_global_descriptors(path: Path, names: list[str]) -> np.ndarray:
     """len(names)×G float32 matrix of stored global descriptors."""
-    with h5py.File(path, "r") as fh:
+    with EntryReader(path, "global descriptors file") as entries:
         rows = []
         for name in names:
-            if name not in fh or GLOBAL_KEY not in fh[name]:
+            if not entries.has(name, GLOBAL_KEY):
                 raise RetrievalError(f"image {name!r} has no {GLOBAL_KEY} in {path}")
-            rows.append(fh[name][GLOBAL_KEY][()].astype(np.float32).reshape(-1))
+            rows.append(entries.array(name, GLOBAL_KEY).astype(np.float32).reshape(-1))
     return np.stack(rows) if rows else np.zeros((0, 0), np.float32)
 
 
@@ -452,10 +449,10 @@ def _apply_pca(
             with open(tmp, "wb") as fh:
                 np.savez(fh, **pca.to_arrays())
     out = raw_path.with_name(f"{raw_path.stem}-pca{len(pca.components)}-{key}.h5")
-    with h5py.File(raw_path, "r") as fh:
+    with EntryReader(raw_path, "global descriptors file") as entries:
 
         def project(name: str) -> np.ndarray:
-            return pca(fh[name][GLOBAL_KEY][()].astype(np.float32))
+            return pca(entries.array(name, GLOBAL_KEY).astype(np.float32))
 
         compute_global_descriptors(all_names, project, out, {**attrs, "pca": pca_path.name}, desc="PCA whitening")
     return out

@@ -27,14 +27,13 @@ from pathlib import Path
 from typing import Any
 
 import cv2
-import h5py
 import numpy as np
 from tqdm import tqdm
 
 from semloc.config import to_dict
 from semloc.errors import MissingEntryError
 from semloc.io.features import FeaturesFile
-from semloc.io.h5 import H5Store, StoreError, list_entries, read_attrs
+from semloc.io.h5 import EntryReader, H5Store, StoreError, list_entries, read_attrs
 from semloc.semantics.config import FilterConfig
 from semloc.semantics.masks import MaskReader
 from semloc.semantics.providers import image_rng
@@ -93,15 +92,19 @@ def dynamic_labels(
     """Dynamic flag (bool, one per keypoint) of every image in ``names`` (default: all)."""
     groups = list(groups)
     out: dict[str, np.ndarray] = {}
-    with h5py.File(features_path, "r") as fh, MaskReader(masks_path) as masks:
+    with EntryReader(features_path, "features file") as fh, MaskReader(masks_path) as masks:
         todo = list(names) if names is not None else list_entries(features_path)
         for name in tqdm(todo, desc="label keypoints", unit="img", disable=None):
-            if name not in fh:
-                raise MissingEntryError(f"image {name!r} not found in features file {features_path}")
-            kpts = fh[name]["keypoints"][()]
-            size = tuple(int(v) for v in fh[name]["image_size"][()])
+            kpts, size = _keypoints_and_size(fh, name)
             out[name] = label_keypoints(kpts, masks.union(name, groups), margin, size)
     return out
+
+
+def _keypoints_and_size(features: EntryReader, name: str) -> tuple[np.ndarray, tuple[int, ...]]:
+    """An image's keypoints and ``image_size`` from an open features file."""
+    if name not in features:
+        raise MissingEntryError(f"image {name!r} not found in features file {features.path}")
+    return features.array(name, "keypoints"), tuple(int(v) for v in features.array(name, "image_size"))
 
 
 def _subset_arrays(arrays: dict[str, np.ndarray], index: np.ndarray) -> dict[str, np.ndarray]:
@@ -147,12 +150,11 @@ def _rewrite(
     missing = sorted(selected - set(keys))
     if missing:
         raise MissingEntryError(f"{len(missing)} image(s) not in features file {features_path}, e.g. {missing[0]!r}")
-    with H5Store(output, overwrite=overwrite, attrs=attrs) as store, h5py.File(features_path, "r") as fh:
+    with H5Store(output, overwrite=overwrite, attrs=attrs) as store, EntryReader(features_path, "features file") as fh:
         todo = [k for k in keys if k not in store and (k in selected or not only_selected)]
         for key in tqdm(todo, desc=desc, unit="img", disable=None):
-            grp = fh[key]
-            arrays = {n: grp[n][()] for n in grp if isinstance(grp[n], h5py.Dataset)}
-            store.put(key, select(key, arrays) if key in selected else arrays, dict(grp.attrs))
+            arrays = fh.arrays(key)
+            store.put(key, select(key, arrays) if key in selected else arrays, fh.attrs(key))
     return output
 
 
@@ -321,13 +323,10 @@ def keypoint_statistics(
         conf = read_attrs(features_path).get("semloc_features", {})
         max_keypoints = int((conf.get("conf") or {}).get("max_keypoints", 0)) if isinstance(conf, dict) else 0
     stats = KeypointStats(per_group={g: 0 for g in groups}, max_keypoints=max(0, max_keypoints))
-    with h5py.File(features_path, "r") as fh, MaskReader(masks_path) as masks:
+    with EntryReader(features_path, "features file") as fh, MaskReader(masks_path) as masks:
         todo = list(names) if names is not None else list_entries(features_path)
         for name in tqdm(todo, desc="keypoint statistics", unit="img", disable=None):
-            if name not in fh:
-                raise MissingEntryError(f"image {name!r} not found in features file {features_path}")
-            kpts = fh[name]["keypoints"][()]
-            size = tuple(int(v) for v in fh[name]["image_size"][()])
+            kpts, size = _keypoints_and_size(fh, name)
             per = {g: label_keypoints(kpts, masks.mask(name, g), margin, size) for g in groups}
             dyn = np.zeros(len(kpts), bool)
             for g, flags in per.items():

@@ -12,12 +12,11 @@ import logging
 from collections.abc import Iterable, Mapping
 from pathlib import Path
 
-import h5py
 import numpy as np
 from tqdm import tqdm
 
 from semloc.errors import SemlocError
-from semloc.io.h5 import H5Store, StoreError, read_attrs
+from semloc.io.h5 import EntryReader, H5Store, StoreError, read_attrs
 from semloc.io.images import list_images, read_image
 from semloc.semantics.cityscapes import group_mask, resolve_groups
 from semloc.semantics.providers import Segmenter
@@ -84,54 +83,42 @@ class MaskReader:
 
     def __init__(self, path: str | Path):
         self.path = Path(path)
-        if not self.path.is_file():
-            raise FileNotFoundError(f"masks file not found: {self.path} (make it with `semloc segment`)")
-        self._fh: h5py.File | None = None
+        self._entries = EntryReader(self.path, "masks file", " (make it with `semloc segment`)")
 
     def __enter__(self) -> MaskReader:
-        self._fh = h5py.File(self.path, "r")
+        self._entries.__enter__()
         return self
 
     def __exit__(self, *exc: object) -> None:
-        if self._fh is not None:
-            self._fh.close()
-            self._fh = None
-
-    def _file(self) -> h5py.File:
-        if self._fh is None:
-            self._fh = h5py.File(self.path, "r")
-        return self._fh
+        self._entries.close()
 
     def groups(self, name: str) -> list[str]:
-        fh = self._file()
-        if name not in fh:
+        if name not in self._entries:
             raise MaskError(f"image {name!r} has no masks in {self.path}")
-        return sorted(k for k, v in fh[name].items() if isinstance(v, h5py.Dataset))
+        return self._entries.array_names(name)
 
     def mask(self, name: str, group: str) -> np.ndarray:
-        fh = self._file()
-        if name not in fh:
+        if name not in self._entries:
             raise MaskError(f"image {name!r} has no masks in {self.path}")
-        if group not in fh[name]:
+        if not self._entries.has(name, group):
             raise MaskError(
                 f"group {group!r} of image {name!r} is not in {self.path} (has: {', '.join(self.groups(name))}); "
                 "re-run `semloc segment` with that group"
             )
-        return fh[name][group][()] > 0
+        return self._entries.array(name, group) > 0
 
     def union(self, name: str, groups: Iterable[str]) -> np.ndarray:
         """Boolean union of the masks of ``groups`` (all False when ``groups`` is empty)."""
         groups = list(groups)
         if not groups:
-            shape = self._file()[name][self.groups(name)[0]].shape
-            return np.zeros(shape, bool)
+            return np.zeros(self._entries.shape(name, self.groups(name)[0]), bool)
         out = self.mask(name, groups[0]).copy()
         for g in groups[1:]:
             out |= self.mask(name, g)
         return out
 
     def close(self) -> None:
-        self.__exit__()
+        self._entries.close()
 
 
 def read_mask(path: str | Path, name: str, groups: Iterable[str]) -> np.ndarray:

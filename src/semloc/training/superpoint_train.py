@@ -19,7 +19,6 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-import h5py
 import numpy as np
 import torch
 import torch.nn.functional as F
@@ -27,6 +26,7 @@ from tqdm import tqdm
 
 from semloc.config import field, to_dict
 from semloc.features.superpoint import CELL, SuperPointNet, fold_batchnorm, save_state_dict
+from semloc.io.h5 import iter_entries
 from semloc.training.common import (
     CheckpointError,
     RunLog,
@@ -75,15 +75,7 @@ def read_pseudo_labels(path: str | Path) -> dict[str, np.ndarray]:
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"pseudo-label file not found: {path}")
-    out: dict[str, np.ndarray] = {}
-    with h5py.File(path, "r") as fh:
-
-        def visit(name, obj):
-            if isinstance(obj, h5py.Group) and "points" in obj:
-                out[name] = obj["points"][()]
-
-        fh.visititems(visit)
-    return out
+    return {name: arrays["points"] for name, arrays in iter_entries(path) if "points" in arrays}
 
 
 def _crop(img: np.ndarray, pts: np.ndarray, mask: np.ndarray | None, size: tuple[int, int], rng: np.random.Generator):
