@@ -189,32 +189,32 @@ def main(argv: list[str] | None = None) -> int:
             pairs_file = make_pairs(dataset.references, pconf, tmp / "pairs-ref.txt")
             pairs = {frozenset(p) for p in read_pairs(pairs_file)}
             variant_matches, seconds = rmatches, ref_seconds * len(pairs) / max(len(stored), 1)
-            if keys["matching"]:  # this variant's own reference matches, timed
-                mconf = replace(conf.matching, [f"{k}={v}" for k, v in keys["matching"].items()])
-                t0 = time.perf_counter()
-                variant_matches = match(
-                    pairs_file,
-                    features,
-                    mconf,
-                    tmp / "matches-ref.h5",
-                    features_ref=features,
-                    geometry=pose_geometry(dataset.references),
-                )
-                seconds = time.perf_counter() - t0
-            elif pairs - stored:  # the pairs the run did not match, with its matcher, added to a copy
+            if keys["matching"] or pairs - stored:
+                # another matcher: this variant's own reference matches, timed; the run's matcher: the
+                # pairs it did not match, added to a copy of its matches
                 variant_matches = tmp / "matches-ref.h5"
-                shutil.copyfile(rmatches, variant_matches)
-                logging.getLogger("replay").warning(
-                    "--map %s: matching the %d of %d pairs the run did not match", text, len(pairs - stored), len(pairs)
-                )
+                mconf = conf.matching
+                if keys["matching"]:
+                    mconf = replace(conf.matching, [f"{k}={v}" for k, v in keys["matching"].items()])
+                else:
+                    shutil.copyfile(rmatches, variant_matches)
+                    logging.getLogger("replay").warning(
+                        "--map %s: matching the %d of %d pairs the run did not match",
+                        text,
+                        len(pairs - stored),
+                        len(pairs),
+                    )
+                t0 = time.perf_counter()
                 match(
                     pairs_file,
                     features,
-                    conf.matching,
+                    mconf,
                     variant_matches,
                     features_ref=features,
                     geometry=pose_geometry(dataset.references),
                 )
+                if keys["matching"]:
+                    seconds = time.perf_counter() - t0
             model = build_model(
                 dataset.references,
                 dataset.image_dir,

@@ -10,13 +10,12 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 import h5py
 import numpy as np
 
 from semloc.errors import MissingEntryError
-from semloc.io.h5 import read_attrs
+from semloc.io.h5 import EntryReader, read_attrs
 
 #: the optional per-keypoint dataset of a features group (semantic weight mode, 0..1)
 WEIGHTS = "weights"
@@ -92,40 +91,23 @@ def features_info(path: str | Path) -> dict:
     return attrs.get("semloc_features", {}) if isinstance(attrs.get("semloc_features"), dict) else {}
 
 
-class FeaturesFile:
+class FeaturesFile(EntryReader):
     """A features file opened once for many reads (``with FeaturesFile(path) as f: f.read(name)``)."""
 
     def __init__(self, path: str | Path):
-        self.path = Path(path)
-        self._fh: h5py.File | None = None
-
-    def __enter__(self) -> FeaturesFile:
-        self._fh = h5py.File(self.path, "r")
-        return self
-
-    def __exit__(self, *exc: Any) -> None:
-        if self._fh is not None:
-            self._fh.close()
-            self._fh = None
-
-    def __contains__(self, name: str) -> bool:
-        assert self._fh is not None, "open the file with `with`"
-        return name in self._fh
+        super().__init__(path, "features file")
 
     def read(self, name: str) -> Features:
-        assert self._fh is not None, "open the file with `with`"
-        return _read_group(self._fh, name, self.path)
+        return _read_group(self._file(), name, self.path)
 
     def num_keypoints(self, name: str) -> int:
         """How many keypoints ``name`` has (reads only the dataset's shape)."""
-        assert self._fh is not None, "open the file with `with`"
-        if name not in self._fh:
+        if name not in self:
             raise MissingEntryError(f"{self.path}: no features for {name}")
-        return int(self._fh[name]["keypoints"].shape[0])
+        return self.shape(name, "keypoints")[0]
 
     def weights(self, name: str) -> np.ndarray | None:
         """The per-keypoint ``weights`` of ``name`` (semantic weight mode), or None when it has none."""
-        assert self._fh is not None, "open the file with `with`"
-        if name not in self._fh or WEIGHTS not in self._fh[name]:
+        if not self.has(name, WEIGHTS):
             return None
-        return np.asarray(self._fh[name][WEIGHTS][()], np.float32)
+        return np.asarray(self.array(name, WEIGHTS), np.float32)

@@ -40,7 +40,7 @@ import shutil
 import zipfile
 from collections.abc import Iterator
 from pathlib import Path
-from typing import Any
+from typing import Any, Self
 
 import h5py
 import numpy as np
@@ -525,7 +525,7 @@ class EntryReader:
             self._fh = h5py.File(self.path, "r")
         return self._fh
 
-    def __enter__(self) -> EntryReader:
+    def __enter__(self) -> Self:
         self._file()
         return self
 
@@ -554,18 +554,18 @@ class EntryReader:
         """Whether entry ``key`` exists and holds ``array``."""
         return key in self and isinstance(self._file()[key].get(array), h5py.Dataset)
 
-    def array(self, key: str, array: str) -> np.ndarray:
-        grp = self._group(key)
-        if not isinstance(grp.get(array), h5py.Dataset):
+    def _dataset(self, key: str, array: str) -> h5py.Dataset:
+        data = self._group(key).get(array)
+        if not isinstance(data, h5py.Dataset):
             raise MissingEntryError(f"{key!r} has no {array!r} in {self.what} {self.path}")
-        return grp[array][()]
+        return data
+
+    def array(self, key: str, array: str) -> np.ndarray:
+        return self._dataset(key, array)[()]
 
     def shape(self, key: str, array: str) -> tuple[int, ...]:
         """The shape of an array, without reading it."""
-        grp = self._group(key)
-        if not isinstance(grp.get(array), h5py.Dataset):
-            raise MissingEntryError(f"{key!r} has no {array!r} in {self.what} {self.path}")
-        return tuple(grp[array].shape)
+        return tuple(self._dataset(key, array).shape)
 
     def arrays(self, key: str) -> dict[str, np.ndarray]:
         """Every array of entry ``key``."""

@@ -33,7 +33,7 @@ from tqdm import tqdm
 from semloc.config import to_dict
 from semloc.errors import MissingEntryError
 from semloc.io.features import FeaturesFile
-from semloc.io.h5 import EntryReader, H5Store, StoreError, list_entries, read_attrs
+from semloc.io.h5 import H5Store, StoreError, list_entries, read_attrs
 from semloc.semantics.config import FilterConfig
 from semloc.semantics.masks import MaskReader
 from semloc.semantics.providers import image_rng
@@ -92,7 +92,7 @@ def dynamic_labels(
     """Dynamic flag (bool, one per keypoint) of every image in ``names`` (default: all)."""
     groups = list(groups)
     out: dict[str, np.ndarray] = {}
-    with EntryReader(features_path, "features file") as fh, MaskReader(masks_path) as masks:
+    with FeaturesFile(features_path) as fh, MaskReader(masks_path) as masks:
         todo = list(names) if names is not None else list_entries(features_path)
         for name in tqdm(todo, desc="label keypoints", unit="img", disable=None):
             kpts, size = _keypoints_and_size(fh, name)
@@ -100,7 +100,7 @@ def dynamic_labels(
     return out
 
 
-def _keypoints_and_size(features: EntryReader, name: str) -> tuple[np.ndarray, tuple[int, ...]]:
+def _keypoints_and_size(features: FeaturesFile, name: str) -> tuple[np.ndarray, tuple[int, ...]]:
     """An image's keypoints and ``image_size`` from an open features file."""
     if name not in features:
         raise MissingEntryError(f"image {name!r} not found in features file {features.path}")
@@ -150,7 +150,7 @@ def _rewrite(
     missing = sorted(selected - set(keys))
     if missing:
         raise MissingEntryError(f"{len(missing)} image(s) not in features file {features_path}, e.g. {missing[0]!r}")
-    with H5Store(output, overwrite=overwrite, attrs=attrs) as store, EntryReader(features_path, "features file") as fh:
+    with H5Store(output, overwrite=overwrite, attrs=attrs) as store, FeaturesFile(features_path) as fh:
         todo = [k for k in keys if k not in store and (k in selected or not only_selected)]
         for key in tqdm(todo, desc=desc, unit="img", disable=None):
             arrays = fh.arrays(key)
@@ -323,7 +323,7 @@ def keypoint_statistics(
         conf = read_attrs(features_path).get("semloc_features", {})
         max_keypoints = int((conf.get("conf") or {}).get("max_keypoints", 0)) if isinstance(conf, dict) else 0
     stats = KeypointStats(per_group={g: 0 for g in groups}, max_keypoints=max(0, max_keypoints))
-    with EntryReader(features_path, "features file") as fh, MaskReader(masks_path) as masks:
+    with FeaturesFile(features_path) as fh, MaskReader(masks_path) as masks:
         todo = list(names) if names is not None else list_entries(features_path)
         for name in tqdm(todo, desc="keypoint statistics", unit="img", disable=None):
             kpts, size = _keypoints_and_size(fh, name)
