@@ -44,7 +44,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.WARNING)
 
-    from semloc.threads import apply_thread_policy
+    from semloc.runtime.threads import apply_thread_policy
 
     policy = apply_thread_policy(args.threads)
 
@@ -55,7 +55,7 @@ def main(argv: list[str] | None = None) -> int:
     from semloc.io.images import read_image
     from semloc.matching.base import build_matcher
     from semloc.pipeline.presets import pipeline_preset
-    from semloc.precision import BF16_CPU_FLAGS, cpu_flags, resolve_precision
+    from semloc.runtime.precision import BF16_CPU_FLAGS, cpu_flags, resolve_precision
 
     dataset = load_synth_dataset(args.benchmark)
     conf = pipeline_preset(args.preset)

@@ -6,7 +6,7 @@
 Each measurement starts fresh worker processes that build LightGlue (ALIKED weights), warm up, and
 match --pairs pairs, reporting seconds per pair. "before" is a worker as semloc ran before the
 policy: no thread variables (torch's default pool of one thread per core, OpenMP's default
-spin-waiting); "after" calls semloc.threads.apply_thread_policy() before torch loads (threads from
+spin-waiting); "after" calls semloc.runtime.threads.apply_thread_policy() before torch loads (threads from
 the affinity mask / cgroup quota, passive waiting). The table gives the time per pair alone, two at
 once, and the share of the alone speed each of the two keeps (a fair share on a machine with as
 many cores as one process uses is 50 %). Other jobs on the machine distort all of it: compare the
@@ -36,7 +36,7 @@ CLEAR = (
 
 def worker(args: argparse.Namespace) -> int:
     if args.policy == "after":
-        from semloc.threads import apply_thread_policy
+        from semloc.runtime.threads import apply_thread_policy
 
         apply_thread_policy(None, import_libraries=False)
     import h5py

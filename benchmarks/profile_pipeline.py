@@ -62,7 +62,7 @@ def instrument() -> None:
     fbase = importlib.import_module("semloc.features.base")
     fextract = importlib.import_module("semloc.features.extract")
     loc = importlib.import_module("semloc.localization.localize")  # the package exports a function of that name
-    tri = importlib.import_module("semloc.mapping.triangulation")
+    tri = importlib.import_module("semloc.reconstruction.triangulation")
     mbase = importlib.import_module("semloc.matching.base")
     mmatch = importlib.import_module("semloc.matching.match")
     h5 = importlib.import_module("semloc.io.h5")
@@ -126,7 +126,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
 
-    from semloc.threads import apply_thread_policy
+    from semloc.runtime.threads import apply_thread_policy
 
     policy = apply_thread_policy(args.threads)
 

@@ -84,7 +84,7 @@ def main(argv: list[str] | None = None) -> int:
             if "peak memory" in msg:
                 peaks[msg.split(":")[0]] = msg.rsplit("peak memory ", 1)[1]
 
-    logging.getLogger("semloc.executors_ray").addHandler(_Peaks())
+    logging.getLogger("semloc.runtime.ray_executor").addHandler(_Peaks())
     t0 = time.perf_counter()
     ray.init(
         num_cpus=args.workers,

@@ -102,7 +102,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.WARNING)
 
-    from semloc.threads import apply_thread_policy
+    from semloc.runtime.threads import apply_thread_policy
 
     apply_thread_policy(None)
 
@@ -112,12 +112,12 @@ def main(argv: list[str] | None = None) -> int:
     from semloc.evaluation.thresholds import parse_thresholds
     from semloc.io.pairs import read_pairs
     from semloc.localization import localize, read_log
-    from semloc.mapping.sfm import build_model
     from semloc.matching.guided import pose_geometry
     from semloc.matching.match import match
     from semloc.pairs.config import PairsConfig
     from semloc.pairs.generate import make_pairs
     from semloc.pipeline.config import PipelineConfig
+    from semloc.reconstruction.sfm import build_model
 
     result = json.loads(args.result.read_text())
     conf = load_config(PipelineConfig, args.result.parent / "config.yaml")

@@ -87,7 +87,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
 
-    from semloc.threads import apply_thread_policy
+    from semloc.runtime.threads import apply_thread_policy
 
     policy = apply_thread_policy(args.threads)
 

@@ -8,13 +8,13 @@ import os
 import numpy as np
 import pytest
 
-from semloc.executor import ExecutorConfig, ExecutorError, ProcessExecutor, Task, build_executor, make_units
 from semloc.features.extract import extract
 from semloc.features.presets import extractor_preset
 from semloc.io.h5 import iter_entries
 from semloc.matching.match import match
 from semloc.matching.presets import matcher_preset
 from semloc.pairs import pairs_exhaustive
+from semloc.runtime.executor import ExecutorConfig, ExecutorError, ProcessExecutor, Task, build_executor, make_units
 
 
 def _square(x: int) -> int:

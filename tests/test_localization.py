@@ -7,6 +7,7 @@ import os
 
 import numpy as np
 import pytest
+from test_mapping import look_at, synthetic_scene
 
 from semloc.datasets.base import ImageRecord
 from semloc.features.base import Features
@@ -17,8 +18,7 @@ from semloc.io.pairs import write_pairs
 from semloc.io.poses import read_submission
 from semloc.localization import LocalizationConfig, localize, read_log
 from semloc.localization.localize import covisibility_clusters
-from semloc.mapping import MappingConfig, triangulate
-from test_mapping import look_at, synthetic_scene
+from semloc.reconstruction import MappingConfig, triangulate
 
 
 @pytest.fixture(scope="module")

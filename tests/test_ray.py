@@ -17,9 +17,9 @@ import numpy as np
 import pytest
 
 from semloc.config import ConfigError, replace
-from semloc.executor import ExecutorConfig, ExecutorError, LocalExecutor, Task, make_units
 from semloc.io.h5 import H5Store, list_entries, names_to_pair
 from semloc.pipeline.config import PipelineConfig
+from semloc.runtime.executor import ExecutorConfig, ExecutorError, LocalExecutor, Task, make_units
 from semloc.testing import SIFT_NN_RATIO
 
 ray = pytest.importorskip("ray")
@@ -103,7 +103,7 @@ def test_cli_executor_flags_become_config():
 
 
 def test_ray_without_address_or_running_ray_is_a_clear_error(tmp_path):
-    from semloc.executor import build_executor
+    from semloc.runtime.executor import build_executor
 
     if ray.is_initialized():
         pytest.skip("a Ray instance is running in this process")
@@ -199,9 +199,9 @@ NN = {"model": "nn", "features": "", "ratio_threshold": 0.8}
 
 @pytest.mark.slow
 def test_worker_killed_during_matching_run_finishes_identical(ray_cluster, sift_features, tmp_path):
-    from semloc.executors_ray import RayExecutor
     from semloc.matching.base import MatcherConfig
     from semloc.matching.match import match
+    from semloc.runtime.ray_executor import RayExecutor
 
     conf = MatcherConfig(**NN)
     pairs = sift_features["pairs"]
@@ -263,7 +263,7 @@ def test_failing_unit_is_retried_then_named(ray_cluster, sift_features, tmp_path
     match(pairs[:9], src, conf, tmp_path / "local.h5")
     out = tmp_path / "ray.h5"
     ray_conf = ExecutorConfig(kind="ray", num_workers=2, chunk_size=1, max_retries=2)
-    with caplog.at_level(logging.WARNING, logger="semloc.executors_ray"):
+    with caplog.at_level(logging.WARNING, logger="semloc.runtime.ray_executor"):
         with pytest.raises(ExecutorError) as info:
             match(pairs, broken, conf, out, executor=ray_conf)
     message = str(info.value)
@@ -326,7 +326,7 @@ def test_cli_address_local_starts_and_stops_its_own_ray(tiny_benchmark, tmp_path
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert_same_store(tmp_path / "local.h5", tmp_path / "ray.h5")
     assert any(session.glob("session_*")), "Ray's session files are not under --ray-temp-dir"
-    from semloc.executors_ray import temp_link
+    from semloc.runtime.ray_executor import temp_link
 
     link = temp_link(session.resolve())
     assert not link.exists() and not link.is_symlink(), "the short link to the session folder was not removed"

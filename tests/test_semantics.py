@@ -26,7 +26,7 @@ from semloc.semantics.filtering import (
     label_keypoints,
     subsample_features,
 )
-from semloc.semantics.masking import MaskImages
+from semloc.semantics.image_masking import MaskImages
 from semloc.semantics.masks import MaskError, MaskReader, write_masks
 from semloc.semantics.providers import SegmentationError, build_segmenter, read_class_mapping
 

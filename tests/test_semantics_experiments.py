@@ -9,7 +9,7 @@ import io
 import numpy as np
 
 from semloc.experiments.filtering_sweep import plot_sweep, point_name, sweep_csv
-from semloc.experiments.masking import format_masking_table, masking_csv, masking_experiment, masking_rows
+from semloc.experiments.masking_study import format_masking_table, masking_csv, masking_experiment, masking_rows
 from semloc.experiments.records import QueryOutcome, RunRecord
 
 THRESHOLDS = [(0.25, 2.0), (0.5, 5.0), (5.0, 10.0)]
@@ -305,7 +305,7 @@ def test_sweep_points_share_the_stage_cache(e2e):
 
 def test_masking_experiment_end_to_end(e2e, sem_dataset, comparison):
     from semloc.config import to_dict
-    from semloc.experiments.masking import masking_experiment, run_masking
+    from semloc.experiments.masking_study import masking_experiment, run_masking
     from semloc.experiments.runner import PipelineRunner
 
     class Runner(PipelineRunner):  # the benchmark is already loaded

@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 
 from semloc.io.inliers import QueryInliers, read_inliers, write_inliers
-from semloc.precision import PrecisionError, cpu_supports_bf16, resolve_precision, resolved_config
-from semloc.threads import available_cpus, cgroup_cpu_limit, thread_env
+from semloc.runtime.precision import PrecisionError, cpu_supports_bf16, resolve_precision, resolved_config
+from semloc.runtime.threads import available_cpus, cgroup_cpu_limit, thread_env
 
 SRC = str(Path(__file__).resolve().parents[1] / "src")
 
@@ -197,12 +197,13 @@ def _progressive_conf(**kw):
 def test_progressive_localization_early_and_fallback(tmp_path):
     """A synthetic scene: an easy query (every visible point, 10 % outliers) stops after its first
     reference; a hard one (70 % outliers) never passes the rule and matches the full top-n."""
+    from test_mapping import look_at, synthetic_scene
+
     from semloc.geometry import pose_error
     from semloc.localization import localize, read_log
     from semloc.localization.localize import INLIERS_FILE
-    from semloc.mapping import MappingConfig, triangulate
+    from semloc.reconstruction import MappingConfig, triangulate
     from test_localization import write_query
-    from test_mapping import look_at, synthetic_scene
 
     scene = synthetic_scene(tmp_path, num_images=6, num_points=500, outlier_ratio=0.1, seed=2)
     scene["model"] = triangulate(
@@ -283,10 +284,10 @@ def test_progressive_localization_on_worker_processes_is_the_local_one(tiny_pipe
     """Progressive localization on ``executor.kind=processes`` (each worker its own matcher, the
     driver reading the features and storing what the workers matched) gives the local run's log:
     the same references matched per query, the same stop, the same pose; and the same matches file."""
-    from semloc.executor import ExecutorConfig
     from semloc.io.h5 import iter_entries
     from semloc.localization import localize, read_log
     from semloc.pipeline.progressive import OnDemandMatcher
+    from semloc.runtime.executor import ExecutorConfig
 
     run, conf, dataset, feats, model, pairs, loc_conf = _tiny_progressive(tiny_pipeline_run)
     logs, stored, counts = {}, {}, {}
@@ -377,9 +378,10 @@ def test_bf16_and_float32_give_the_same_poses_on_tiny(tiny_pipeline_run, tmp_pat
 def _two_views(seed: int = 0, desc_noise: float = 1.2):
     """Two cameras 1 m apart looking at a block of points; descriptors = a per-point code plus
     strong noise, so plain nearest neighbours often pick a wrong point."""
+    from test_mapping import look_at
+
     from semloc.features.base import Features
     from semloc.geometry import Camera, project
-    from test_mapping import look_at
 
     rng = np.random.default_rng(seed)
     pts = np.stack([rng.uniform(-4, 4, 800), rng.uniform(8, 11, 800), rng.uniform(0, 4, 800)], 1)
@@ -437,12 +439,13 @@ def test_guided_matcher_options_are_checked():
 
 
 def test_frustum_pairs_follow_view_overlap(tmp_path):
+    from test_mapping import look_at
+
     from semloc.datasets.base import ImageRecord
     from semloc.geometry import Camera
     from semloc.io.pairs import read_pairs
     from semloc.pairs import PairsConfig, make_pairs
     from semloc.pairs.generate import frustum_overlap
-    from test_mapping import look_at
 
     cam = Camera.pinhole(300.0, 300.0, 160.0, 120.0, 320, 240)
     fwd = [
@@ -467,7 +470,7 @@ class _SpyExecutor:
     kind, remote = "spy", True
 
     def __init__(self, shared_filesystem: bool):
-        from semloc.executor import ExecutorConfig
+        from semloc.runtime.executor import ExecutorConfig
 
         self.conf, self.shared_filesystem, self.shipped = ExecutorConfig(), shared_filesystem, []
 

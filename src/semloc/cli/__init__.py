@@ -110,7 +110,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     setup_logging(args.verbose, args.quiet)
-    from semloc.threads import apply_thread_policy
+    from semloc.runtime.threads import apply_thread_policy
 
     # before any command imports torch, so its OpenMP pool starts with the policy's size and waits passively
     apply_thread_policy(args.threads, import_libraries=False)

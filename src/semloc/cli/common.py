@@ -67,7 +67,7 @@ def executor_overrides(args: argparse.Namespace, prefix: str = "executor.") -> l
 
 
 def executor_config(args: argparse.Namespace):
-    """An :class:`~semloc.executor.ExecutorConfig` from the executor flags (commands without a pipeline config)."""
-    from semloc.executor import ExecutorConfig
+    """An :class:`~semloc.runtime.executor.ExecutorConfig` from the executor flags (commands without a pipeline config)."""
+    from semloc.runtime.executor import ExecutorConfig
 
     return load_config(ExecutorConfig, {}, executor_overrides(args, prefix=""))

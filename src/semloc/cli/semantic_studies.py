@@ -11,7 +11,7 @@ from semloc.config import apply_overrides, config_help, load_config, read_yaml
 from semloc.datasets import dataset_kinds, load_dataset
 from semloc.experiments.compare_filtering import DEFAULT_VARIANTS, compare_filtering, format_comparison, parse_variants
 from semloc.experiments.filtering_sweep import SweepConfig, run_filtering_sweep
-from semloc.experiments.masking import masking_experiment, run_masking
+from semloc.experiments.masking_study import masking_experiment, run_masking
 from semloc.pipeline.presets import build_pipeline_config
 from semloc.semantics.cityscapes import parse_groups
 

@@ -82,7 +82,7 @@ def run_variant(
     from semloc.io.poses import read_submission
     from semloc.localization.localize import retrieved_by_query
     from semloc.pipeline.run import run_pipeline
-    from semloc.semantics.analysis import dynamic_inliers, dynamic_points
+    from semloc.semantics.dynamic_counts import dynamic_inliers, dynamic_points
     from semloc.semantics.filtering import dynamic_labels
 
     side, mode = parse_variant(variant)

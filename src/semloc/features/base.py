@@ -17,8 +17,8 @@ import numpy as np
 
 from semloc.config import ConfigView, check_number, field
 from semloc.io.features import Features
-from semloc.precision import check_precision, resolve_precision
 from semloc.registry import Registry
+from semloc.runtime.precision import check_precision, resolve_precision
 
 #: extractor plug-ins: one module per model in this package (``semloc.features.<name>``), found by the
 #: registry itself (see :mod:`semloc.registry`); third-party ones under the entry-point group below

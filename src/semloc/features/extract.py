@@ -11,12 +11,12 @@ from typing import Any
 import numpy as np
 
 from semloc.errors import SemlocError
-from semloc.executor import Executor, ExecutorConfig, Task, WorkUnit, as_executor, chunk_size, make_units
 from semloc.features.base import Extractor, ExtractorConfig, build_extractor
 from semloc.io.features import features_info, features_producer, features_to_arrays, read_features
 from semloc.io.h5 import H5Store
 from semloc.io.images import DEFAULT_MAX_PIXELS, ImageReadError, decode_image, list_images, read_image
 from semloc.io.names import check_names, join_inside
+from semloc.runtime.executor import Executor, ExecutorConfig, Task, WorkUnit, as_executor, chunk_size, make_units
 
 logger = logging.getLogger(__name__)
 

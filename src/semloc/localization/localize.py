@@ -39,16 +39,6 @@ from tqdm import tqdm
 
 from semloc.config import to_dict
 from semloc.datasets.base import ImageRecord
-from semloc.executor import (
-    Executor,
-    ExecutorConfig,
-    LocalExecutor,
-    Task,
-    WorkUnit,
-    as_executor,
-    chunk_size,
-    make_units,
-)
 from semloc.geometry import Pose
 from semloc.io.atomic import atomic_write_text
 from semloc.io.h5 import read_attrs, read_entry, read_matches
@@ -59,7 +49,17 @@ from semloc.io.poses import write_submission
 from semloc.localization.config import LocalizationConfig
 from semloc.localization.model import NO_POINT, ReferenceModel
 from semloc.localization.ransac import PoseEstimate, estimate_pose, weighted_ransac
-from semloc.mapping.database import COLMAP_PIXEL_OFFSET
+from semloc.reconstruction.database import COLMAP_PIXEL_OFFSET
+from semloc.runtime.executor import (
+    Executor,
+    ExecutorConfig,
+    LocalExecutor,
+    Task,
+    WorkUnit,
+    as_executor,
+    chunk_size,
+    make_units,
+)
 
 logger = logging.getLogger(__name__)
 

@@ -51,12 +51,12 @@ from semloc.map.store import (
     read_manifest,
     thumbnail_name,
 )
-from semloc.mapping.database import COLMAP_PIXEL_OFFSET
 from semloc.matching.base import build_matcher
 from semloc.matching.match import match
 from semloc.pipeline.config import PipelineConfig
 from semloc.pipeline.progressive import OnDemandMatcher
 from semloc.pipeline.stages import effective_localization
+from semloc.reconstruction.database import COLMAP_PIXEL_OFFSET
 from semloc.retrieval.retrieve import describe_new_image, read_global_descriptors, top_k
 
 logger = logging.getLogger(__name__)

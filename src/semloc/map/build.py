@@ -1,7 +1,7 @@
 """``build_map``: a user's photos (+ COLMAP model, poses file, or nothing) → one self-contained map folder.
 
 The stages are semloc's own: :func:`semloc.features.extract.extract`, :func:`semloc.pairs.make_pairs`,
-:func:`semloc.matching.match.match`, :func:`semloc.mapping.build_model` (triangulation from the
+:func:`semloc.matching.match.match`, :func:`semloc.reconstruction.build_model` (triangulation from the
 given poses, or incremental SfM) and :func:`semloc.retrieval.retrieve` (the references' global
 descriptors). The map is assembled in a hidden sibling folder and renamed into place at the end, so
 an interrupted build never leaves a half-written map (nor destroys the old one with ``overwrite``).
@@ -48,7 +48,6 @@ from semloc.map.store import (
     content_hash,
     thumbnail_name,
 )
-from semloc.mapping import build_model
 from semloc.matching.base import MATCHERS, matcher_key
 from semloc.matching.guided import pose_geometry
 from semloc.matching.match import match
@@ -56,6 +55,7 @@ from semloc.pairs import make_pairs, pairs_exhaustive
 from semloc.pipeline.config import PipelineConfig
 from semloc.pipeline.presets import build_pipeline_config
 from semloc.pipeline.stages import DatasetFingerprint
+from semloc.reconstruction import build_model
 from semloc.retrieval import RetrievalConfig, retrieve
 
 logger = logging.getLogger(__name__)

@@ -11,8 +11,8 @@ import numpy as np
 from semloc.config import ConfigView, FieldValueError, check_number, field
 from semloc.errors import SemlocError
 from semloc.features.base import Features
-from semloc.precision import check_precision, resolve_precision
 from semloc.registry import Registry
+from semloc.runtime.precision import check_precision, resolve_precision
 
 #: matcher plug-ins: one module per model in this package, found by the registry (:mod:`semloc.registry`)
 MATCHERS: Registry = Registry(

@@ -9,12 +9,12 @@ from pathlib import Path
 
 import numpy as np
 
-from semloc.executor import Executor, ExecutorConfig, Task, WorkUnit, as_executor, chunk_size, make_units
 from semloc.features.base import Features
 from semloc.features.extract import features_info, features_producer, read_features
 from semloc.io.h5 import H5Store, names_to_pair, read_attrs
 from semloc.io.pairs import read_pairs
 from semloc.matching.base import Matcher, MatcherConfig, build_matcher, matcher_key
+from semloc.runtime.executor import Executor, ExecutorConfig, Task, WorkUnit, as_executor, chunk_size, make_units
 
 logger = logging.getLogger(__name__)
 

@@ -6,13 +6,13 @@ from dataclasses import dataclass
 
 from semloc.config import FieldValueError, field
 from semloc.evaluation.evaluate import EvaluationConfig
-from semloc.executor import ExecutorConfig
 from semloc.features.base import EXTRACTORS, ExtractorConfig
 from semloc.localization.config import LocalizationConfig
-from semloc.mapping.config import MappingConfig
 from semloc.matching.base import MatcherConfig
 from semloc.pairs.config import PairsConfig
+from semloc.reconstruction.config import MappingConfig
 from semloc.retrieval.config import RetrievalConfig
+from semloc.runtime.executor import ExecutorConfig
 from semloc.semantics.config import SemanticsConfig
 
 QUERY_PAIR_METHODS = ("retrieval", "poses", "exhaustive")

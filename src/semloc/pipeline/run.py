@@ -17,11 +17,11 @@ from semloc.config import config_hash, save_yaml, to_dict
 from semloc.datasets.base import LocalizationDataset, reader_for
 from semloc.evaluation.evaluate import evaluate
 from semloc.evaluation.metrics import Metrics
-from semloc.executor import Executor, build_executor
 from semloc.io.atomic import atomic_path, atomic_write_text
 from semloc.io.poses import read_submission
 from semloc.pipeline.config import PipelineConfig
 from semloc.pipeline.stages import STAGES, Stage, StageRun, StageSpec, StageTableError, plan_stages, run_stage
+from semloc.runtime.executor import Executor, build_executor
 
 logger = logging.getLogger(__name__)
 

@@ -40,7 +40,6 @@ from semloc import __version__
 from semloc.config import config_hash, from_dict, to_dict
 from semloc.datasets.base import ImageRecord, LocalizationDataset
 from semloc.errors import SemlocError
-from semloc.executor import Executor
 from semloc.features.base import extractor_key
 from semloc.features.extract import extract
 from semloc.io.atomic import atomic_write_text
@@ -51,16 +50,17 @@ from semloc.io.locks import folder_lock
 from semloc.localization import localize
 from semloc.localization.config import LocalizationConfig
 from semloc.localization.model import ReferenceModel
-from semloc.mapping import build_model
 from semloc.matching.base import MATCHERS, matcher_key
 from semloc.matching.guided import pose_geometry
 from semloc.matching.match import match
 from semloc.pairs import make_pairs, pairs_exhaustive, query_pairs_from_poses
 from semloc.pipeline.config import PipelineConfig
 from semloc.pipeline.progressive import OnDemandMatcher
+from semloc.reconstruction import build_model
 from semloc.retrieval import retrieve
+from semloc.runtime.executor import Executor
 from semloc.semantics.filtering import filter_features, reference_point_weights
-from semloc.semantics.masking import MaskImages
+from semloc.semantics.image_masking import MaskImages
 from semloc.semantics.masks import write_masks
 from semloc.semantics.providers import build_segmenter
 

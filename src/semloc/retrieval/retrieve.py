@@ -26,7 +26,6 @@ from tqdm import tqdm
 
 from semloc.config import config_hash, to_dict
 from semloc.errors import SemlocError
-from semloc.executor import Executor, ExecutorConfig, Task, WorkUnit, as_executor, chunk_size, make_units
 from semloc.io.atomic import atomic_path, atomic_write_text
 from semloc.io.h5 import EntryReader, H5Store, read_attrs
 from semloc.io.pairs import write_pairs
@@ -39,6 +38,7 @@ from semloc.retrieval.vlad import (
     soft_assignment_alpha,
     vlad_residuals,
 )
+from semloc.runtime.executor import Executor, ExecutorConfig, Task, WorkUnit, as_executor, chunk_size, make_units
 
 logger = logging.getLogger(__name__)
 

@@ -1,6 +1,6 @@
 """Structure-from-motion from scratch (pycolmap incremental mapping) for photos without poses.
 
-Same output layout as :mod:`semloc.mapping.triangulation` (``database.db``, ``model/``,
+Same output layout as :mod:`semloc.reconstruction.triangulation` (``database.db``, ``model/``,
 ``stats.json``); the model is in an arbitrary similarity frame (no known poses). The largest of
 the models pycolmap returns is kept.
 """
@@ -20,10 +20,10 @@ from semloc.geometry import Camera
 from semloc.io.colmap_logging import capture_colmap_log
 from semloc.io.images import image_size
 from semloc.io.pairs import read_pairs, write_pairs
-from semloc.mapping.config import MappingConfig
-from semloc.mapping.database import write_database
-from semloc.mapping.stats import model_stats, read_stats, write_stats
-from semloc.mapping.triangulation import (
+from semloc.reconstruction.config import MappingConfig
+from semloc.reconstruction.database import write_database
+from semloc.reconstruction.stats import model_stats, read_stats, write_stats
+from semloc.reconstruction.triangulation import (
     COLMAP_LOG,
     MODEL_DIR,
     STATS_FILE,
@@ -116,7 +116,7 @@ def build_model(
     seed: int = 0,
 ) -> Path:
     """The mapping stage: :func:`triangulate` or :func:`reconstruct` by ``conf.method``."""
-    from semloc.mapping.triangulation import triangulate
+    from semloc.reconstruction.triangulation import triangulate
 
     fn = triangulate if conf.method == "triangulation" else reconstruct
     return fn(references, image_dir, features, matches, pairs, conf, output, seed=seed)

@@ -36,7 +36,7 @@ from typing import Any, cast
 import ray
 from ray.exceptions import GetTimeoutError, RayActorError, RayError, RayTaskError
 
-from semloc.executor import ExecutorConfig, ExecutorError, Task, WorkerFn, WorkUnit, progress
+from semloc.runtime.units import ExecutorConfig, ExecutorError, Task, WorkerFn, WorkUnit, progress
 
 logger = logging.getLogger(__name__)
 

@@ -13,9 +13,9 @@ from semloc.features.base import Features
 from semloc.features.extract import features_to_arrays
 from semloc.geometry import Camera, Pose, project
 from semloc.io.h5 import H5Store, names_to_pair
-from semloc.mapping import MappingConfig, triangulate
-from semloc.mapping.triangulation import epipolar_errors, is_finished
 from semloc.pairs import pairs_from_poses
+from semloc.reconstruction import MappingConfig, triangulate
+from semloc.reconstruction.triangulation import epipolar_errors, is_finished
 
 
 def look_at(center: np.ndarray, target: np.ndarray) -> Pose:
@@ -162,7 +162,7 @@ def test_sfm_from_scratch_recovers_cameras_up_to_similarity(tmp_path):
     scene = synthetic_scene(tmp_path, num_images=6, num_points=400, outlier_ratio=0.1, seed=1)
     records = [ImageRecord(r.name, r.camera, None) for r in scene["records"]]
     conf = MappingConfig(method="sfm")
-    from semloc.mapping import build_model
+    from semloc.reconstruction import build_model
 
     model = build_model(
         records, scene["root"], scene["features"], scene["matches"], scene["pairs"], conf, tmp_path / "sfm", seed=3

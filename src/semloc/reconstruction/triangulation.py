@@ -26,10 +26,10 @@ from semloc.geometry import Pose
 from semloc.io.colmap_logging import capture_colmap_log
 from semloc.io.identity import IDENTITY_FILE, claim_folder, make_identity
 from semloc.io.pairs import read_pairs, write_pairs
-from semloc.mapping.config import MappingConfig
-from semloc.mapping.database import DatabaseIndex, write_database
-from semloc.mapping.stats import model_stats, read_stats, write_stats
-from semloc.threads import pycolmap_threads
+from semloc.reconstruction.config import MappingConfig
+from semloc.reconstruction.database import DatabaseIndex, write_database
+from semloc.reconstruction.stats import model_stats, read_stats, write_stats
+from semloc.runtime.threads import pycolmap_threads
 
 logger = logging.getLogger(__name__)
 
