@@ -119,7 +119,7 @@ def recall_table(run: Path, dataset, conf) -> str:
     import dataclasses
 
     from semloc.evaluation.evaluate import evaluate, format_recall_table
-    from semloc.localization import localize, read_log
+    from semloc.pipeline.localize import localize, read_log
     from semloc.pipeline.progressive import OnDemandMatcher
 
     def one(stage: str, name: str) -> Path:

@@ -61,7 +61,8 @@ def instrument() -> None:
 
     fbase = importlib.import_module("semloc.features.base")
     fextract = importlib.import_module("semloc.features.extract")
-    loc = importlib.import_module("semloc.localization.localize")  # the package exports a function of that name
+    loc = importlib.import_module("semloc.localization.core")
+    stage = importlib.import_module("semloc.pipeline.localize")
     tri = importlib.import_module("semloc.reconstruction.triangulation")
     mbase = importlib.import_module("semloc.matching.base")
     mmatch = importlib.import_module("semloc.matching.match")
@@ -75,7 +76,7 @@ def instrument() -> None:
     _patch(h5.H5Store, "commit", "io: HDF5 commit")
     _patch(loc, "gather_correspondences", "localize: gather 2D-3D")
     _patch(loc, "estimate_pose", "localize: PnP LO-RANSAC (pycolmap)")
-    _patch(loc, "ReferenceModel", "localize: open model")
+    _patch(stage, "ReferenceModel", "localize: open model")
     import pycolmap
 
     _patch(pycolmap, "triangulate_points", "mapping: pycolmap triangulate_points")

@@ -111,12 +111,12 @@ def main(argv: list[str] | None = None) -> int:
     from semloc.evaluation.evaluate import evaluate
     from semloc.evaluation.thresholds import parse_thresholds
     from semloc.io.pairs import read_pairs
-    from semloc.localization import localize, read_log
     from semloc.matching.guided import pose_geometry
     from semloc.matching.match import match
     from semloc.pairs.config import PairsConfig
     from semloc.pairs.generate import make_pairs
     from semloc.pipeline.config import PipelineConfig
+    from semloc.pipeline.localize import localize, read_log
     from semloc.reconstruction.sfm import build_model
 
     result = json.loads(args.result.read_text())

@@ -14,7 +14,7 @@ DOC = Path(__file__).resolve().parents[1] / "docs" / "api.md"
 
 def _example() -> str:
     blocks = re.findall(r"```python\n(.*?)```", DOC.read_text(), flags=re.S)
-    example = next(b for b in blocks if "sys.argv" in b)
+    example = next(b for b in blocks if "semloc.extract(" in b)
     assert len([line for line in example.splitlines() if line.strip()]) <= 26  # "in 20 lines" (+ imports)
     return example
 

@@ -7,7 +7,6 @@ import os
 
 import numpy as np
 import pytest
-from test_mapping import look_at, synthetic_scene
 
 from semloc.datasets.base import ImageRecord
 from semloc.features.base import Features
@@ -16,9 +15,10 @@ from semloc.geometry import Camera, Pose, pose_error, project
 from semloc.io.h5 import H5Store, names_to_pair
 from semloc.io.pairs import write_pairs
 from semloc.io.poses import read_submission
-from semloc.localization import LocalizationConfig, localize, read_log
-from semloc.localization.localize import covisibility_clusters
+from semloc.localization import LocalizationConfig, covisibility_clusters
+from semloc.pipeline.localize import localize, read_log
 from semloc.reconstruction import MappingConfig, triangulate
+from test_reconstruction import look_at, synthetic_scene
 
 
 @pytest.fixture(scope="module")

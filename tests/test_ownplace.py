@@ -480,6 +480,61 @@ def test_localize_never_modifies_the_map(fast_map, tmp_path):
 
 
 @pytest.mark.slow  # the shared SIFT map takes ~15 s to build (~60 s on a loaded machine)
+def test_map_localizes_in_memory_from_several_threads_and_writes_no_file(fast_map, tmp_path, monkeypatch):
+    """One photo goes through no temporary file, and concurrent localizations give the serial answers."""
+    import tempfile
+    from concurrent.futures import ThreadPoolExecutor
+
+    from semloc.map import Map
+
+    temp = tmp_path / "tmp"
+    temp.mkdir()
+    monkeypatch.setenv("TMPDIR", str(temp))
+    monkeypatch.setattr(tempfile, "tempdir", str(temp))
+    before = _tree_state(fast_map)
+    the_map = Map.load(fast_map)
+    photos = [LUND_IMAGES / n for n in ("DSC_0005.JPG", "DSC_0001.JPG", "DSC_0009.JPG")]
+
+    def record(photo: Path) -> dict:
+        rec = the_map.localize(photo).to_dict()
+        del rec["timings"]
+        return rec
+
+    serial = [record(p) for p in photos]
+    with ThreadPoolExecutor(3) as pool:
+        concurrent = list(pool.map(record, photos * 2))
+    assert concurrent == serial * 2
+    assert all(r["success"] and 0 < len(r["inliers"]) <= r["num_inliers"] for r in serial)
+    assert sorted(p.name for p in temp.rglob("*")) == []
+    assert _tree_state(fast_map) == before
+
+
+@pytest.mark.slow  # the shared SIFT map takes ~15 s to build (~60 s on a loaded machine)
+def test_api_in_memory_example_localizes_a_held_out_photo(fast_map, tmp_path):
+    """docs/api.md opens with the in-memory example (image array → pose, under 15 lines); it runs as written."""
+    import re
+
+    doc = Path(__file__).resolve().parents[1] / "docs" / "api.md"
+    blocks = re.findall(r"```python\n(.*?)```", doc.read_text(), flags=re.S)
+    example = next(b for b in blocks if "localize_query(" in b)
+    assert len([line for line in example.splitlines() if line.strip()]) <= 15
+    script = tmp_path / "example.py"
+    script.write_text(example)
+    proc = subprocess.run(
+        [sys.executable, str(script), str(fast_map), str(LUND_IMAGES / "DSC_0005.JPG")],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    inliers = int(proc.stdout.split()[0])
+    assert inliers >= 30, proc.stdout
+    centre = np.array([float(v) for v in re.search(r"\[([^\]]+)\]", proc.stdout).group(1).split()])
+    truth = gt_poses()["DSC_0005.JPG"].center
+    assert np.linalg.norm(centre - truth) < 0.05 * median_spacing(gt_poses()), proc.stdout
+
+
+@pytest.mark.slow  # the shared SIFT map takes ~15 s to build (~60 s on a loaded machine)
 def test_map_from_another_version_or_feature_model(fast_map, tmp_path):
     import yaml
 

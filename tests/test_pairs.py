@@ -57,9 +57,8 @@ def test_pairs_from_poses_need_poses(tmp_path):
 
 
 def test_covisibility_pairs_from_a_model(tmp_path):
-    from test_mapping import synthetic_scene
-
     from semloc.reconstruction import MappingConfig, triangulate
+    from test_reconstruction import synthetic_scene
 
     scene = synthetic_scene(tmp_path, num_images=5, num_points=300, seed=3)
     model = triangulate(

@@ -125,8 +125,8 @@ def test_ray_pipeline_matches_local_run(ray_cluster, tiny_benchmark, tmp_path):
     """The whole tiny pipeline (SIFT + NN) on 2 Ray workers, in chunks of 3 (so units finish out
     of order): the same features, matches, poses and localization log as in this process."""
     from semloc.datasets.synth import load_synth_dataset
-    from semloc.localization.localize import read_log
     from semloc.pipeline import run_pipeline
+    from semloc.pipeline.localize import read_log
     from semloc.pipeline.presets import pipeline_preset
 
     dataset = load_synth_dataset(tiny_benchmark)

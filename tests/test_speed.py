@@ -63,7 +63,7 @@ def test_thread_policy_honours_threads_option():
 
 
 def test_requested_threads_rules(monkeypatch):
-    from semloc import threads
+    from semloc.runtime import threads
 
     monkeypatch.setattr(threads, "available_cpus", lambda: 4)
     for var in ("OMP_NUM_THREADS", "SEMLOC_THREADS"):
@@ -197,13 +197,11 @@ def _progressive_conf(**kw):
 def test_progressive_localization_early_and_fallback(tmp_path):
     """A synthetic scene: an easy query (every visible point, 10 % outliers) stops after its first
     reference; a hard one (70 % outliers) never passes the rule and matches the full top-n."""
-    from test_mapping import look_at, synthetic_scene
-
     from semloc.geometry import pose_error
-    from semloc.localization import localize, read_log
-    from semloc.localization.localize import INLIERS_FILE
+    from semloc.pipeline.localize import INLIERS_FILE, localize, read_log
     from semloc.reconstruction import MappingConfig, triangulate
     from test_localization import write_query
+    from test_reconstruction import look_at, synthetic_scene
 
     scene = synthetic_scene(tmp_path, num_images=6, num_points=500, outlier_ratio=0.1, seed=2)
     scene["model"] = triangulate(
@@ -256,7 +254,7 @@ def test_progressive_on_tiny_benchmark(tiny_pipeline_run, tmp_path):
     """On the rendered benchmark with on-demand mutual-NN matching: queries that pass the rule
     stop before their full top-n, the others match all of it, and poses match the full run's."""
     from semloc.geometry import pose_error
-    from semloc.localization import localize, read_log
+    from semloc.pipeline.localize import localize, read_log
     from semloc.pipeline.progressive import OnDemandMatcher
 
     run, conf, dataset, feats, model, pairs, loc_conf = _tiny_progressive(tiny_pipeline_run)
@@ -285,7 +283,7 @@ def test_progressive_localization_on_worker_processes_is_the_local_one(tiny_pipe
     driver reading the features and storing what the workers matched) gives the local run's log:
     the same references matched per query, the same stop, the same pose; and the same matches file."""
     from semloc.io.h5 import iter_entries
-    from semloc.localization import localize, read_log
+    from semloc.pipeline.localize import localize, read_log
     from semloc.pipeline.progressive import OnDemandMatcher
     from semloc.runtime.executor import ExecutorConfig
 
@@ -327,8 +325,9 @@ def test_progressive_localization_on_worker_processes_is_the_local_one(tiny_pipe
 def test_bf16_and_float32_give_the_same_poses_on_tiny(tiny_pipeline_run, tmp_path):
     """LightGlue (pruning on) in bf16 and in float32 on the rendered benchmark's day queries (top 2
     retrieved images each): the same queries are localized, at the same poses within a few centimetres."""
-    from semloc.localization import LocalizationConfig, localize, read_log
+    from semloc.localization import LocalizationConfig
     from semloc.matching.base import MatcherConfig
+    from semloc.pipeline.localize import localize, read_log
     from semloc.pipeline.progressive import OnDemandMatcher
 
     run, conf, dataset = tiny_pipeline_run["result"], tiny_pipeline_run["conf"], tiny_pipeline_run["dataset"]
@@ -338,7 +337,7 @@ def test_bf16_and_float32_give_the_same_poses_on_tiny(tiny_pipeline_run, tmp_pat
     queries = [q for q in dataset.queries if q.condition == "day"]
     assert queries
     from semloc.io.pairs import write_pairs
-    from semloc.localization.localize import retrieved_by_query
+    from semloc.pipeline.localize import retrieved_by_query
 
     retrieved = retrieved_by_query(pairs)  # the top 2 retrieved images of each query keep it affordable
     pairs = write_pairs(tmp_path / "pairs.txt", [(q.name, r) for q in queries for r in retrieved[q.name][:2]])
@@ -378,10 +377,9 @@ def test_bf16_and_float32_give_the_same_poses_on_tiny(tiny_pipeline_run, tmp_pat
 def _two_views(seed: int = 0, desc_noise: float = 1.2):
     """Two cameras 1 m apart looking at a block of points; descriptors = a per-point code plus
     strong noise, so plain nearest neighbours often pick a wrong point."""
-    from test_mapping import look_at
-
     from semloc.features.base import Features
     from semloc.geometry import Camera, project
+    from test_reconstruction import look_at
 
     rng = np.random.default_rng(seed)
     pts = np.stack([rng.uniform(-4, 4, 800), rng.uniform(8, 11, 800), rng.uniform(0, 4, 800)], 1)
@@ -439,13 +437,12 @@ def test_guided_matcher_options_are_checked():
 
 
 def test_frustum_pairs_follow_view_overlap(tmp_path):
-    from test_mapping import look_at
-
     from semloc.datasets.base import ImageRecord
     from semloc.geometry import Camera
     from semloc.io.pairs import read_pairs
     from semloc.pairs import PairsConfig, make_pairs
     from semloc.pairs.generate import frustum_overlap
+    from test_reconstruction import look_at
 
     cam = Camera.pinhole(300.0, 300.0, 160.0, 120.0, 320, 240)
     fwd = [
@@ -489,7 +486,8 @@ def test_workers_sharing_the_filesystem_get_the_model_path_others_its_files(tiny
     """Localization passes the reference model to workers as its folder's path where they see the
     driver's files (processes, Ray started locally) and as the files' bytes elsewhere; both give the
     local run's poses."""
-    from semloc.localization import LocalizationConfig, localize, read_log
+    from semloc.localization import LocalizationConfig
+    from semloc.pipeline.localize import localize, read_log
 
     run, conf, dataset = tiny_pipeline_run["result"], tiny_pipeline_run["conf"], tiny_pipeline_run["dataset"]
     st = run.stages

@@ -1,7 +1,15 @@
 """semloc: long-term visual localization with semantic segmentation.
 
-The steps are plain functions with one argument order — inputs, then config, then output — and
-return what they wrote (docs/api.md)::
+In memory, one photo (docs/api.md)::
+
+    import semloc
+    the_map = semloc.Map.load("maps/door")
+    features = the_map.extractor(semloc.read_image("new.jpg"))           # Features (arrays)
+    matches = {r: the_map.match(features, r) for r in the_map.retrieve(features)}
+    result, inliers = semloc.localize_query(features, camera, matches, the_map.model, the_map.loc_conf)
+
+The pipeline steps are plain functions with one argument order — inputs, then config, then output —
+and return what they wrote::
 
     import semloc
     feats = semloc.extract("images/", semloc.extractor_preset("aliked-n16"), "feats.h5")
@@ -23,6 +31,18 @@ from semloc.io.colmap_logging import configure_environment as _configure_colmap_
 _configure_colmap_logging()
 
 _LAZY = {
+    # the in-memory core: arrays in, arrays out
+    "read_image": ("semloc.io.images", "read_image"),
+    "Features": ("semloc.io.features", "Features"),
+    "Camera": ("semloc.geometry", "Camera"),
+    "Pose": ("semloc.geometry", "Pose"),
+    "build_extractor": ("semloc.features.base", "build_extractor"),
+    "build_matcher": ("semloc.matching.base", "build_matcher"),
+    "matches_as_pairs": ("semloc.localization.core", "matches_as_pairs"),
+    "localize_query": ("semloc.localization.core", "localize_query"),
+    "ReferenceModel": ("semloc.localization.model", "ReferenceModel"),
+    "Map": ("semloc.map.api", "Map"),
+    # pipeline steps on files
     "extract": ("semloc.features.extract", "extract"),
     "read_features": ("semloc.features.extract", "read_features"),
     "ExtractorConfig": ("semloc.features.base", "ExtractorConfig"),
@@ -34,7 +54,7 @@ _LAZY = {
     "read_matches": ("semloc.io.h5", "read_matches"),
     "read_pairs": ("semloc.io.pairs", "read_pairs"),
     "write_pairs": ("semloc.io.pairs", "write_pairs"),
-    "localize": ("semloc.localization.localize", "localize"),
+    "localize": ("semloc.pipeline.localize", "localize"),
     "LocalizationConfig": ("semloc.localization.config", "LocalizationConfig"),
     "load_dataset": ("semloc.datasets", "load_dataset"),
     "run_pipeline": ("semloc.pipeline.run", "run_pipeline"),

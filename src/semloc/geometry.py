@@ -14,6 +14,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+#: offset from semloc pixel coordinates (centre of the top-left pixel at 0) to COLMAP's (0.5)
+COLMAP_PIXEL_OFFSET = 0.5
+
 
 def qvec_to_rotmat(q: np.ndarray) -> np.ndarray:
     """Unit quaternion (w, x, y, z) → 3×3 rotation matrix."""

@@ -80,7 +80,7 @@ def run_variant(
     dataset: LocalizationDataset, conf, variant: str, masks: Path, pipeline_dir: Path, groups: Sequence[str]
 ):
     from semloc.io.poses import read_submission
-    from semloc.localization.localize import retrieved_by_query
+    from semloc.pipeline.localize import retrieved_by_query
     from semloc.pipeline.run import run_pipeline
     from semloc.semantics.dynamic_counts import dynamic_inliers, dynamic_points
     from semloc.semantics.filtering import dynamic_labels

@@ -63,7 +63,7 @@ def outcomes(metrics: Mapping[str, Any], log_path: Path | None, dataset: Any | N
     dataset: also the rank of the first retrieved reference near the query, ``retrieval_hit``)."""
     log = {}
     if log_path is not None and Path(log_path).exists():
-        from semloc.localization.localize import read_log
+        from semloc.pipeline.localize import read_log
 
         log = read_log(log_path)
     hits = retrieval_hits(dataset, log) if dataset is not None else {}

@@ -58,6 +58,13 @@ def features_to_arrays(feats: Features, as_half: bool) -> dict[str, np.ndarray]:
     }
 
 
+def as_stored(feats: Features, as_half: bool) -> Features:
+    """``feats`` as a features file would give them back (descriptors through float16 when
+    ``as_half``): an image localized in memory sees exactly what the pipeline reads from its files."""
+    arrays = features_to_arrays(feats, as_half)
+    return Features(arrays["keypoints"], arrays["scores"], arrays["descriptors"].astype(np.float32).T, feats.image_size)
+
+
 def read_features(path: str | Path, name: str) -> Features:
     """Load one image's features from a features file (descriptors returned N×D float32)."""
     with h5py.File(path, "r") as fh:

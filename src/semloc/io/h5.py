@@ -38,7 +38,7 @@ import logging
 import os
 import shutil
 import zipfile
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any, Self
 
@@ -591,6 +591,19 @@ def remove_store(path: str | Path) -> None:
         shutil.rmtree(staging)
     path.with_name(path.name + ".lock").unlink(missing_ok=True)
     os.sync()
+
+
+def matches_file_reader(path: str | Path) -> Callable[[str, str], np.ndarray]:
+    """A match function ``(name0, name1) -> (M, 2)`` reading a matches file; a pair that is not in
+    it has no matches."""
+
+    def read(name0: str, name1: str) -> np.ndarray:
+        try:
+            return read_matches(path, name0, name1)[0]
+        except MissingEntryError:
+            return np.zeros((0, 2), np.int64)
+
+    return read
 
 
 def read_matches(path: str | Path, name0: str, name1: str) -> tuple[np.ndarray, np.ndarray]:

@@ -1,15 +1,36 @@
-"""Localization: 2D–3D correspondences, covisibility clustering, seeded (weighted) PnP-RANSAC."""
+"""Localization in memory: 2D–3D correspondences, covisibility clustering, seeded (weighted)
+PnP-RANSAC and the progressive early-stop rule (:mod:`semloc.localization.core`). Running it over a
+dataset — logs, resume, workers — is the pipeline's (:mod:`semloc.pipeline.localize`)."""
 
 from semloc.localization.config import LocalizationConfig
-from semloc.localization.localize import QueryResult, localize, localize_query, read_log
+from semloc.localization.core import (
+    Correspondences,
+    LocalizedQuery,
+    MatchFn,
+    QueryResult,
+    covisibility_clusters,
+    gather_correspondences,
+    localize_query,
+    matches_as_pairs,
+    passes_early_stop,
+    query_seed,
+)
+from semloc.localization.model import ReferenceModel
 from semloc.localization.ransac import estimate_pose, weighted_ransac
 
 __all__ = [
+    "Correspondences",
     "LocalizationConfig",
+    "LocalizedQuery",
+    "MatchFn",
     "QueryResult",
+    "ReferenceModel",
+    "covisibility_clusters",
     "estimate_pose",
-    "localize",
+    "gather_correspondences",
     "localize_query",
-    "read_log",
+    "matches_as_pairs",
+    "passes_early_stop",
+    "query_seed",
     "weighted_ransac",
 ]

@@ -5,9 +5,9 @@
     res = m.localize("new.jpg")                # or an H×W×3 uint8 RGB array, or encoded image bytes
     res.to_dict()                              # the JSON record of `semloc localize`
 
-A localization writes its query features and matches into a private temporary folder that is removed
-afterwards; the map folder is only read. One localization runs at a time per ``Map`` (a lock): the
-models are not shared between threads.
+A localization runs in memory — extract, describe, retrieve, match, PnP-RANSAC — and writes no file;
+the map folder is only read. ``Map.localize`` may be called from several threads at once: the models
+run inference only, the reference features are read through one locked, cached reader.
 """
 
 from __future__ import annotations
@@ -16,9 +16,9 @@ import json
 import logging
 import math
 import re
-import tempfile
 import threading
 import time
+from collections import OrderedDict
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -27,17 +27,15 @@ import numpy as np
 
 from semloc import __version__
 from semloc.config import from_dict, read_yaml, to_dict
-from semloc.datasets.base import ImageRecord
 from semloc.datasets.common import CAMERA_MODEL_PARAMS
 from semloc.errors import SemlocError
 from semloc.features.base import build_extractor
-from semloc.features.extract import features_info, features_to_arrays
+from semloc.features.extract import features_info
 from semloc.geometry import Camera, Pose
 from semloc.io.exif import ExifInfo, decode_image, default_camera, exif_camera, read_exif
-from semloc.io.h5 import H5Store
+from semloc.io.features import Features, FeaturesFile, as_stored, features_producer
 from semloc.io.images import ImageReadError, read_image
-from semloc.localization import LocalizationConfig, localize_query
-from semloc.localization.localize import gather_correspondences
+from semloc.localization import LocalizationConfig, LocalizedQuery, localize_query, matches_as_pairs
 from semloc.localization.model import ReferenceModel
 from semloc.map.store import (
     CONFIG,
@@ -52,23 +50,20 @@ from semloc.map.store import (
     thumbnail_name,
 )
 from semloc.matching.base import build_matcher
-from semloc.matching.match import match
 from semloc.pipeline.config import PipelineConfig
-from semloc.pipeline.progressive import OnDemandMatcher
 from semloc.pipeline.stages import effective_localization
-from semloc.reconstruction.database import COLMAP_PIXEL_OFFSET
-from semloc.retrieval.retrieve import describe_new_image, read_global_descriptors, top_k
+from semloc.retrieval.retrieve import QueryDescriber, read_global_descriptors, top_k
 
 logger = logging.getLogger(__name__)
 
-#: the key a query is stored under in its temporary files when its name is not a plain relative path
+#: the name a query's RANSAC seed is keyed by when its name is not a plain relative path
 QUERY_KEY = "query"
 _SAFE_NAME = re.compile(r"[A-Za-z0-9_.\-]+(/[A-Za-z0-9_.\-]+)*")
 
 
 def query_key(name: str) -> str:
-    """The key of a query in its temporary files: its name when that is a plain relative path (the
-    RANSAC seed derives from it, as in ``semloc run``), else :data:`QUERY_KEY`."""
+    """The name a query is localized under: its name when that is a plain relative path (the RANSAC
+    seed derives from it, as in ``semloc run``), else :data:`QUERY_KEY`."""
     if _SAFE_NAME.fullmatch(name) and ".." not in name.split("/"):
         return name
     return QUERY_KEY
@@ -88,8 +83,8 @@ class LocalizationResult:
     ``qvec`` (w, x, y, z) and ``tvec`` map world to camera; ``center`` is the camera centre in world
     coordinates. ``camera`` is the camera used (COLMAP model and parameters, upright image pixels) and
     ``camera_source`` where it came from (``exif`` | ``given`` | ``default-fov``). ``inliers`` are the
-    inlier keypoints ``[[x, y], ...]`` in image pixels (pixel centres at integer coordinates, upright
-    image). ``timings`` are seconds per step. On failure ``success`` is false, the pose fields are
+    query keypoints of the accepted pose's RANSAC inliers ``[[x, y], ...]`` in image pixels (pixel
+    centres at integer coordinates, upright image). ``timings`` are seconds per step. On failure ``success`` is false, the pose fields are
     None and ``reason`` says why.
     """
 
@@ -192,6 +187,74 @@ def _load_image(image: Any) -> tuple[np.ndarray, ExifInfo | None, str]:
     raise TypeError(f"localize() takes a path, image bytes or an H×W×3 array, got {type(image).__name__}")
 
 
+class _Clock:
+    """Seconds per step of one localization (``timings``)."""
+
+    def __init__(self) -> None:
+        self.start = self.last = time.perf_counter()
+        self.timings: dict[str, float] = {}
+
+    def lap(self, step: str, excluding: tuple[str, float] | None = None) -> None:
+        """Time since the last lap as ``step``; ``excluding=(other, seconds)`` books that part of it
+        as ``other`` instead."""
+        now = time.perf_counter()
+        spent = now - self.last
+        if excluding is not None:
+            self.timings[excluding[0]] = round(excluding[1], 4)
+            spent -= excluding[1]
+        self.timings[step] = round(spent, 4)
+        self.last = now
+
+    def finish(self) -> dict[str, float]:
+        return {**self.timings, "total": round(time.perf_counter() - self.start, 4)}
+
+
+def _fill(result: LocalizationResult, located: LocalizedQuery, feats: Features) -> None:
+    """Copy a localization's statistics, pose and inlier keypoints into the record."""
+    res, inliers = located
+    result.matched = list(res.matched)
+    result.seed = res.seed
+    result.num_matches = res.num_matches
+    result.num_correspondences = res.num_correspondences
+    result.num_inliers = res.num_inliers
+    if res.fallback:
+        result.reason = res.reason
+        return
+    pose = res.pose
+    result.success = True
+    result.qvec = [float(v) for v in pose.qvec]
+    result.tvec = [float(v) for v in pose.t]
+    result.center = [float(v) for v in pose.center]
+    pts = np.asarray(feats.keypoints, np.float64)[np.unique(inliers.keypoint)]
+    result.inliers = [[round(float(x), 2), round(float(y), 2)] for x, y in pts]
+
+
+class ReferenceFeatures:
+    """The map's reference features, read through one open file and kept in a bounded LRU cache;
+    safe to use from several threads (one lock around the file and the cache)."""
+
+    def __init__(self, path: Path, cache_size: int = 256):
+        self._file = FeaturesFile(path)
+        self._cache: OrderedDict[str, Features] = OrderedDict()
+        self._size = cache_size
+        self._lock = threading.Lock()
+
+    def __call__(self, name: str) -> Features:
+        with self._lock:
+            if name in self._cache:
+                self._cache.move_to_end(name)
+                return self._cache[name]
+            feats = self._file.read(name)
+            self._cache[name] = feats
+            if len(self._cache) > self._size:
+                self._cache.popitem(last=False)
+            return feats
+
+    def close(self) -> None:
+        with self._lock:
+            self._file.close()
+
+
 class Map:
     """A map folder opened for localization (see :mod:`semloc.map.store` for the layout)."""
 
@@ -208,23 +271,25 @@ class Map:
             self.global_dir / str(self.retrieval_meta["global_descriptors"]), self.reference_names
         )
         self.loc_conf = from_dict(LocalizationConfig, effective_localization(conf))
-        self._lock = threading.Lock()
         stored = features_info(self.features_path)
         try:
             self.extractor = build_extractor(conf.features)
             self.matcher = build_matcher(conf.matching)
+            self.describer = QueryDescriber(conf.retrieval, self.retrieval_meta, self.global_dir)
         except (OSError, KeyError, ValueError, RuntimeError) as err:
             raise MapError(f"{path}: cannot load the map's feature model {conf.features.model}: {err}") from None
+        # the store's own identity rule (features_producer), less the precision it ran in: features
+        # made in bf16 on another CPU still match this machine's float32 ones
         info = json.loads(json.dumps(self.extractor.info(), default=str))
-        ignored = ("device",)
-        want = {k: v for k, v in info["conf"].items() if k not in ignored}
-        have = {k: v for k, v in (stored.get("conf") or {}).items() if k not in ignored}
-        if stored.get("extractor") != info["extractor"] or want != have:
+        want, have = ({k: v for k, v in features_producer(i).items() if k != "precision"} for i in (info, stored))
+        if want != have:
             raise MapError(
                 f"{path}: features.h5 was made with another feature model ({stored.get('extractor')} "
                 f"{stored.get('variant', '')}) than the map's config ({info['extractor']} {info['variant']}); rebuild the map"
             )
         self.matcher.check(stored)
+        self.matcher.load()  # now, once: not by the first of several concurrent localizations
+        self.reference_features = ReferenceFeatures(self.features_path)
 
     @classmethod
     def load(cls, path: str | Path, device: str | None = None) -> Map:
@@ -301,26 +366,16 @@ class Map:
     def localize(
         self, image: Any, intrinsics: dict[str, Any] | Camera | None = None, name: str | None = None
     ) -> LocalizationResult:
-        """Localize one photo (path, encoded bytes or H×W×3 RGB array) against the map."""
-        with self._lock:
-            return self._localize(image, intrinsics, name)
-
-    def _localize(self, image: Any, intrinsics: Any, name: str | None) -> LocalizationResult:
-        t_start = time.perf_counter()
-        timings: dict[str, float] = {}
-
-        def lap(step: str, since: float) -> float:
-            now = time.perf_counter()
-            timings[step] = round(now - since, 4)
-            return now
-
+        """Localize one photo (path, encoded bytes or H×W×3 RGB array) against the map, in memory.
+        Thread-safe: several photos may be localized at once."""
+        clock = _Clock()
         arr, exif, default_name = _load_image(image)
         h, w = arr.shape[:2]
         name = name or default_name
         camera, source, rule = self.camera_for(w, h, intrinsics, exif)
         if source == "default-fov":
             logger.warning("%s: no intrinsics given and none in EXIF; assuming the default field of view", name)
-        t = lap("decode", t_start)
+        clock.lap("decode")
         result = LocalizationResult(
             name=name,
             success=False,
@@ -330,98 +385,55 @@ class Map:
             image_size=[int(w), int(h)],
             map=str(self.manifest.get("content_hash", "")),
         )
-        with tempfile.TemporaryDirectory(prefix="semloc-localize-") as tmp_dir:
-            tmp = Path(tmp_dir)
-            feats = self.extractor(arr)
-            result.num_keypoints = len(feats)
-            key = query_key(name)
-            query_features = tmp / "query-features.h5"
-            with H5Store(query_features, attrs={"semloc_features": self.extractor.info()}) as store:
-                store.put(key, features_to_arrays(feats, self.conf.features.as_half))
-            t = lap("features", t)
-            if len(feats) == 0:
-                result.reason = "no keypoints detected in the photo"
-                result.timings = {**timings, "total": round(time.perf_counter() - t_start, 4)}
-                return result
-            desc = describe_new_image(query_features, key, self.conf.retrieval, self.retrieval_meta, self.global_dir)
-            k = min(self.conf.retrieval.num_loc, len(self.reference_names))
-            # rank every reference (top_k skips a reference named like the query: rank under a neutral key)
-            ranked = top_k(desc[None].astype(np.float32), self.reference_descriptors, k, [""], self.reference_names)
-            pairs = [(key, r) for _, r in ranked]
-            retrieved = [r for _, r in pairs]
-            result.retrieved = retrieved
-            t = lap("retrieval", t)
-            record = ImageRecord(key, camera)
-            matches = tmp / "matches.h5"
-            if self.loc_conf.progressive:  # match the retrieved images in rank order, only as many as needed
-                spent = [0.0]
-                with OnDemandMatcher(
-                    self.conf.matching, query_features, self.features_path, matches, matcher=self.matcher
-                ) as on_demand:
-
-                    def match_fn(query: str, reference: str) -> np.ndarray:
-                        t0 = time.perf_counter()
-                        try:
-                            return on_demand(query, reference)
-                        finally:
-                            spent[0] += time.perf_counter() - t0
-
-                    res = localize_query(
-                        record, retrieved, self.model, query_features, match_fn, self.loc_conf, self.conf.seed
-                    )
-                timings["matching"] = round(spent[0], 4)
-                result.matched = list(res.matched)
-                t += spent[0]  # "pose" below: the localization's own time, without the matching in it
-            else:
-                match(
-                    pairs,
-                    query_features,
-                    self.conf.matching,
-                    matches,
-                    features_ref=self.features_path,
-                    matcher=self.matcher,
-                )
-                t = lap("matching", t)
-                res = localize_query(
-                    record, retrieved, self.model, query_features, matches, self.loc_conf, self.conf.seed
-                )
-                result.matched = list(retrieved)
-            result.seed = res.seed
-            result.num_matches = res.num_matches
-            result.num_correspondences = res.num_correspondences
-            result.num_inliers = res.num_inliers
-            if res.fallback:
-                result.reason = res.reason
-            else:
-                pose = res.pose
-                result.success = True
-                result.qvec = [float(v) for v in pose.qvec]
-                result.tvec = [float(v) for v in pose.t]
-                result.center = [float(v) for v in pose.center]
-                result.inliers = self._inliers(key, retrieved, feats.keypoints, matches, camera, pose)
-            lap("pose", t)
-        result.timings = {**timings, "total": round(time.perf_counter() - t_start, 4)}
+        feats = as_stored(self.extractor(arr), self.conf.features.as_half)
+        result.num_keypoints = len(feats)
+        clock.lap("features")
+        if len(feats) == 0:
+            result.reason = "no keypoints detected in the photo"
+        else:
+            result.retrieved = self.retrieve(feats)
+            clock.lap("retrieval")
+            located = self._match_and_localize(query_key(name), feats, camera, result.retrieved, clock)
+            _fill(result, located, feats)
+        result.timings = clock.finish()
         return result
 
-    def _inliers(
-        self, key: str, retrieved: list[str], keypoints: np.ndarray, matches: Path, camera: Camera, pose: Pose
-    ) -> list[list[float]]:
-        """Query keypoints whose 3D point reprojects within the RANSAC threshold under the final pose."""
-        corr = gather_correspondences(key, [r for r in retrieved if r in self.model], self.model, matches)
-        if not len(corr):
-            return []
-        kp = np.asarray(keypoints, np.float64)[corr.keypoint]
-        xyz = self.model.xyz(corr.point3D)
-        cam = camera.to_pycolmap()
-        xc = pose.transform(xyz)
-        front = xc[:, 2] > 1e-9
-        proj = np.full((len(xc), 2), np.inf)
-        if front.any():
-            proj[front] = np.asarray(cam.img_from_cam(np.ascontiguousarray(xc[front], np.float64)))[:, :2]
-        err = np.linalg.norm(proj - (kp + COLMAP_PIXEL_OFFSET), axis=1)
-        keep = np.unique(corr.keypoint[err <= self.loc_conf.ransac_max_error])
-        pts = np.asarray(keypoints, np.float64)[keep]
-        return [[round(float(x), 2), round(float(y), 2)] for x, y in pts]
+    def retrieve(self, feats: Features) -> list[str]:
+        """The map images most similar to a photo's features, best first (``retrieval.num_loc``)."""
+        desc = self.describer(feats.descriptors, feats.scores)
+        k = min(self.conf.retrieval.num_loc, len(self.reference_names))
+        # rank every reference (top_k skips a reference named like the query: rank under a neutral key)
+        ranked = top_k(desc[None].astype(np.float32), self.reference_descriptors, k, [""], self.reference_names)
+        return [r for _, r in ranked]
+
+    def match(self, feats: Features, reference: str) -> np.ndarray:
+        """(K, 2) matches (photo keypoint, reference keypoint) of a photo's features to a map image."""
+        m0, _ = self.matcher(feats, self.reference_features(reference))
+        return matches_as_pairs(m0)
+
+    def _match_and_localize(
+        self, key: str, feats: Features, camera: Camera, retrieved: list[str], clock: _Clock
+    ) -> LocalizedQuery:
+        """Match the retrieved images (all, or with ``localization.progressive`` in rank order until
+        the early-stop rule passes) and localize; the matching time is lapped on its own."""
+        spent = [0.0]
+
+        def match_fn(query: str, reference: str) -> np.ndarray:
+            t0 = time.perf_counter()
+            try:
+                return self.match(feats, reference)
+            finally:
+                spent[0] += time.perf_counter() - t0
+
+        if self.loc_conf.progressive:
+            located = localize_query(
+                feats, camera, match_fn, self.model, self.loc_conf, name=key, retrieved=retrieved, seed=self.conf.seed
+            )
+        else:
+            matches = {r: match_fn(key, r) for r in retrieved}
+            located = localize_query(feats, camera, matches, self.model, self.loc_conf, name=key, seed=self.conf.seed)
+        clock.lap("pose", excluding=("matching", spent[0]))
+        return located
 
     def info(self) -> dict[str, Any]:
         """The manifest plus what is checked at load time (for ``semloc map info``)."""

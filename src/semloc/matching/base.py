@@ -90,6 +90,10 @@ class Matcher(abc.ABC):
         that wraps another adds the inner one's)."""
         return cls.uses
 
+    def load(self) -> None:
+        """Load the model's weights now (matchers that build their network lazily); idempotent."""
+        return None
+
     def info(self) -> dict[str, Any]:
         """What is recorded in a matches file about the matcher that wrote it."""
         return {"matcher": self.name, "precision": self.precision}

@@ -5,7 +5,7 @@ The query's features are read once and reused for all its retrieved images; refe
 are cached. Every pair that is matched is also written to ``<localization dir>/matches.h5`` (the
 usual matches layout), so a report can show the matches that were actually used.
 
-It is a :class:`~semloc.localization.localize.DistributableMatchFn`: with ``executor.kind``
+It is a :class:`~semloc.pipeline.localize.DistributableMatchFn`: with ``executor.kind``
 ``processes`` or ``ray`` each worker builds its own matcher from the config
 (:func:`make_worker_matcher`), the driver reads each query's features and those of its retrieved
 references, and stores the pairs the workers matched.
@@ -26,7 +26,7 @@ from semloc.matching.base import Matcher, MatcherConfig, build_matcher
 
 
 class OnDemandMatcher:
-    """A :data:`semloc.localization.localize.MatchFn`: ``(query, reference) -> (K, 2)`` matches
+    """A :data:`semloc.pipeline.localize.MatchFn`: ``(query, reference) -> (K, 2)`` matches
     (query keypoint, reference keypoint) with ``matcher``; see the module docstring.
 
     Use as a context manager (the matches store is committed on exit)."""

@@ -47,7 +47,6 @@ from semloc.io.h5 import StoreError, check_store
 from semloc.io.identity import file_stamp as stamp_of
 from semloc.io.inliers import INLIERS_FILE
 from semloc.io.locks import folder_lock
-from semloc.localization import localize
 from semloc.localization.config import LocalizationConfig
 from semloc.localization.model import ReferenceModel
 from semloc.matching.base import MATCHERS, matcher_key
@@ -55,6 +54,7 @@ from semloc.matching.guided import pose_geometry
 from semloc.matching.match import match
 from semloc.pairs import make_pairs, pairs_exhaustive, query_pairs_from_poses
 from semloc.pipeline.config import PipelineConfig
+from semloc.pipeline.localize import localize
 from semloc.pipeline.progressive import OnDemandMatcher
 from semloc.reconstruction import build_model
 from semloc.retrieval import retrieve

@@ -18,13 +18,10 @@ from tqdm import tqdm
 
 from semloc.datasets.base import ImageRecord
 from semloc.features.extract import read_features
-from semloc.geometry import Camera
+from semloc.geometry import COLMAP_PIXEL_OFFSET, Camera
 from semloc.io.h5 import read_matches
 
 logger = logging.getLogger(__name__)
-
-#: offset from semloc pixel coordinates (centre of the top-left pixel at 0) to COLMAP's (0.5)
-COLMAP_PIXEL_OFFSET = 0.5
 
 
 @dataclass

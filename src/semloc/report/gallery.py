@@ -196,7 +196,7 @@ def collect_entries(record: RunRecord, n_worst: int = 6, top_k: int = 3) -> list
     from semloc.features.extract import read_features
     from semloc.geometry import Pose, project
     from semloc.io.h5 import read_matches
-    from semloc.localization.localize import read_log
+    from semloc.pipeline.localize import read_log
 
     log = read_log(art["log"])
     cameras = _load_cameras(art.get("cameras"))
@@ -271,7 +271,7 @@ def failure_reasons(record: RunRecord) -> dict[str, dict[str, int]]:
     reasons: dict[str, str] = {}
     log_path = record.artifacts.get("log")
     if log_path and Path(log_path).exists():
-        from semloc.localization.localize import read_log
+        from semloc.pipeline.localize import read_log
 
         reasons = {n: (r.reason or ("fallback" if r.fallback else "")) for n, r in read_log(log_path).items()}
     out: dict[str, dict[str, int]] = {}

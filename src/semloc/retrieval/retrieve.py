@@ -73,15 +73,22 @@ class LocalDescriptors:
             raise RetrievalError(f"image {name!r} has no descriptors in features file {self.path}")
         desc = self._entries.array(name, "descriptors").astype(np.float32).T  # stored D×N (hloc layout)
         cap = self.conf.max_descriptors_per_image
-        if cap > 0 and desc.shape[0] > cap:
-            scores = (
-                self._entries.array(name, "scores")
-                if self._entries.has(name, "scores")
-                else np.zeros(desc.shape[0], np.float32)
-            )
-            keep = np.sort(np.argsort(-scores, kind="stable")[:cap])
-            desc = desc[keep]
-        return normalize_local(desc, self.conf.local_norm)
+        scores = None
+        if cap > 0 and desc.shape[0] > cap and self._entries.has(name, "scores"):
+            scores = self._entries.array(name, "scores")
+        return select_local(desc, scores, self.conf)
+
+
+def select_local(desc: np.ndarray, scores: np.ndarray | None, conf: RetrievalConfig) -> np.ndarray:
+    """The local descriptors (N×D float32) that enter an image's global descriptor: at most
+    ``max_descriptors_per_image`` of them (best scores; none given = the first ones), normalised."""
+    cap = conf.max_descriptors_per_image
+    if cap > 0 and desc.shape[0] > cap:
+        if scores is None:
+            scores = np.zeros(desc.shape[0], np.float32)
+        keep = np.sort(np.argsort(-scores, kind="stable")[:cap])
+        desc = desc[keep]
+    return normalize_local(desc, conf.local_norm)
 
 
 def _features_fingerprint(path: Path) -> dict:
@@ -461,12 +468,16 @@ def _apply_pca(
 # -- one new image against stored descriptors (persistent maps) ----------------------------------
 
 
-def describe_new_image(features: Path, name: str, conf: RetrievalConfig, meta: dict, retrieval_dir: Path) -> np.ndarray:
-    """The global descriptor of image ``name`` of ``features`` made exactly like the references'
-    descriptors of an earlier :func:`retrieve` run (``meta``: its ``pairs-query-*.json``, in
-    ``retrieval_dir`` with the vocabulary / PCA files). Nothing is written."""
-    features, retrieval_dir = Path(features), Path(retrieval_dir)
-    with LocalDescriptors(features, conf) as read:
+class QueryDescriber:
+    """Global descriptors of new images made exactly like the references' of an earlier
+    :func:`retrieve` run (``meta``: its ``pairs-query-*.json``, in ``retrieval_dir`` with the
+    vocabulary / PCA files), from features in memory. The vocabulary and PCA are read once; nothing
+    is written. Safe to call from several threads."""
+
+    def __init__(self, conf: RetrievalConfig, meta: dict, retrieval_dir: Path):
+        self.conf = conf
+        retrieval_dir = Path(retrieval_dir)
+        identity: Callable = lambda desc: desc  # the describers take the local descriptors themselves
         if conf.method in ("vlad", "netvlad"):
             vocab = retrieval_dir / str(meta["vocabulary"])
             if not vocab.exists():
@@ -474,17 +485,22 @@ def describe_new_image(features: Path, name: str, conf: RetrievalConfig, meta: d
             with np.load(vocab) as data:
                 centroids, alpha = data["centroids"], float(data["alpha"])
             if conf.method == "vlad":
-                describe = _vlad_describer(read, centroids, conf)
+                self._describe = _vlad_describer(identity, centroids, conf)  # type: ignore[arg-type]
             else:
-                describe = _netvlad_describer(read, centroids, float(meta.get("alpha") or alpha), conf)
+                alpha = float(meta.get("alpha") or alpha)
+                self._describe = _netvlad_describer(identity, centroids, alpha, conf)  # type: ignore[arg-type]
         else:
             if conf.checkpoint_input != "descriptors":
                 raise RetrievalError("image-input retrieval checkpoints are not supported for single new images")
-            describe = _checkpoint_describer(read, conf, None)
-        with single_torch_thread(conf.method == "netvlad" and conf.device == "cpu"):
-            desc = describe(name).astype(np.float32)
-    pca_name = read_attrs(retrieval_dir / str(meta["global_descriptors"])).get("pca")
-    if pca_name:
-        with np.load(retrieval_dir / str(pca_name)) as data:
-            desc = PCAWhitening.from_arrays(data)(desc).astype(np.float32)
-    return desc
+            self._describe = _checkpoint_describer(identity, conf, None)  # type: ignore[arg-type]
+        self.pca: PCAWhitening | None = None
+        pca_name = read_attrs(retrieval_dir / str(meta["global_descriptors"])).get("pca")
+        if pca_name:
+            with np.load(retrieval_dir / str(pca_name)) as data:
+                self.pca = PCAWhitening.from_arrays(data)
+
+    def __call__(self, descriptors: np.ndarray, scores: np.ndarray | None = None) -> np.ndarray:
+        """The global descriptor of one image from its (N, D) local descriptors (as stored)."""
+        local = select_local(np.asarray(descriptors, np.float32), scores, self.conf)
+        desc = np.asarray(self._describe(local), np.float32)  # type: ignore[arg-type]
+        return desc if self.pca is None else self.pca(desc).astype(np.float32)

@@ -51,11 +51,13 @@ def dynamic_inliers(
     margin: int = 0,
 ) -> list[InlierCounts]:
     """Correspondence and inlier counts (total / on dynamic objects) of every query with a pose."""
-    from semloc.localization.localize import gather_correspondences
+    from semloc.io.h5 import matches_file_reader
+    from semloc.localization import gather_correspondences
     from semloc.localization.model import ReferenceModel
 
     groups = list(groups)
     model = ReferenceModel(model_path)
+    match_fn = matches_file_reader(matches)
     out = []
     with MaskReader(masks_path) as masks:
         for q in queries:
@@ -64,7 +66,7 @@ def dynamic_inliers(
             refs = [r for r in retrieved.get(q.name, []) if r in model]
             if q.name not in poses or not refs:
                 continue
-            corr = gather_correspondences(q.name, refs, model, matches)
+            corr = gather_correspondences(q.name, refs, model, match_fn)
             if not len(corr):
                 continue
             entry = read_entry(features, q.name)

@@ -354,7 +354,7 @@ def reference_point_weights(model, features_path: str | Path, references: Iterab
     :class:`~semloc.localization.model.ReferenceModel`) is the smallest ``weights`` value of the
     reference keypoints observing it (a point seen on a dynamic object anywhere is down-weighted).
     Points of images without ``weights`` keep weight 1 (absent from the dict). The result is what
-    :func:`semloc.localization.localize` takes as ``point_weights``."""
+    :func:`semloc.pipeline.localize` takes as ``point_weights``."""
     out: dict[int, float] = {}
     with FeaturesFile(features_path) as fh:
         for name in references:

@@ -173,7 +173,7 @@ def create_app(
             Path(temp_parent).mkdir(parents=True, exist_ok=True)
         temp_dir = Path(tempfile.mkdtemp(prefix="semloc-serve-", dir=temp_parent))
         executor: ThreadPoolExecutor | None = None
-        previous_tempdir = _route_temp_files(temp_dir)
+        _route_colmap_logs(temp_dir)
         try:
             threads = plan_threads(max_concurrent, torch_threads)
             _set_threads(threads)
@@ -206,7 +206,6 @@ def create_app(
         finally:
             if executor is not None:
                 executor.shutdown(wait=True, cancel_futures=True)
-            tempfile.tempdir = previous_tempdir
             shutil.rmtree(temp_dir, ignore_errors=True)
             logger.info("temporary area %s removed", temp_dir)
 
@@ -410,13 +409,10 @@ def _localize_job(state: ServiceState, path: Path, intrinsics: dict | None, name
     return json_safe(result.to_dict()), t_started
 
 
-def _route_temp_files(temp_dir: Path) -> str | None:
-    """Send this process's temporary files into the service's temp area: Python's ``tempfile`` (the
-    map's per-query feature and match files) and pycolmap's glog files. Returns the old tempdir."""
-    previous = tempfile.tempdir
-    tempfile.tempdir = str(temp_dir)
+def _route_colmap_logs(temp_dir: Path) -> None:
+    """Send pycolmap's glog files into the service's temp area (localization itself writes no file;
+    uploads are written there by the service)."""
     pycolmap.logging.log_dir = str(temp_dir)
-    return previous
 
 
 def _set_threads(threads: int) -> None:

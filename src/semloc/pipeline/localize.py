@@ -1,5 +1,5 @@
-"""The localization stage: for each query, 2D–3D correspondences through the matched reference
-keypoints' 3D points, then seeded PnP-RANSAC; a failure falls back to the top retrieved image's pose.
+"""The localization stage: every query of a dataset localized with :func:`semloc.localization.localize_query`,
+logged, resumable and runnable on an executor's workers.
 
 Output folder layout::
 
@@ -9,15 +9,9 @@ Output folder layout::
     <output>/summary.json   counts, fallbacks, seed, timing
 
 Matches come from a matches file or from a *match function* ``match_fn(query, reference) -> (K, 2)``
-(query keypoint, reference keypoint) that matches on demand. With ``progressive`` on, the retrieved
-references are matched in rank order, PnP runs as soon as enough correspondences exist, and matching
-stops when a pose passes the early-stop rule (``early_stop_inliers`` and ``early_stop_inlier_ratio``);
-otherwise every retrieved image is matched (the fallback). The log records which references were
-matched (``matched``) and why matching stopped (``stop``: ``early`` | ``fallback``; empty when not
-progressive).
-
-Every RANSAC is seeded with :func:`query_seed` (from the stage seed and the query name, so a query's
-pose does not depend on which other queries are localized); the seed is in the log.
+that matches on demand (``localization.progressive``). The algorithm itself — correspondences,
+clusters, PnP, the early-stop rule — is :mod:`semloc.localization.core`; this module reads its
+inputs, hands queries to workers and writes what comes back.
 """
 
 from __future__ import annotations
@@ -27,10 +21,9 @@ import logging
 import shutil
 import tempfile
 import time
-import zlib
 from collections import defaultdict
 from collections.abc import Callable, Iterator, Mapping, Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict
 from pathlib import Path
 from typing import Any, Protocol, TypeGuard, runtime_checkable
 
@@ -39,17 +32,15 @@ from tqdm import tqdm
 
 from semloc.config import to_dict
 from semloc.datasets.base import ImageRecord
-from semloc.geometry import Pose
 from semloc.io.atomic import atomic_write_text
-from semloc.io.h5 import read_attrs, read_entry, read_matches
+from semloc.io.h5 import matches_file_reader, read_attrs, read_entry, read_matches
 from semloc.io.identity import claim_folder, make_identity
 from semloc.io.inliers import INLIERS_FILE, QueryInliers, write_inliers
 from semloc.io.pairs import read_pairs
 from semloc.io.poses import write_submission
 from semloc.localization.config import LocalizationConfig
-from semloc.localization.model import NO_POINT, ReferenceModel
-from semloc.localization.ransac import PoseEstimate, estimate_pose, weighted_ransac
-from semloc.reconstruction.database import COLMAP_PIXEL_OFFSET
+from semloc.localization.core import LocalizedQuery, MatchFn, PairMatches, QueryResult, localize_query
+from semloc.localization.model import ReferenceModel
 from semloc.runtime.executor import (
     Executor,
     ExecutorConfig,
@@ -66,9 +57,6 @@ logger = logging.getLogger(__name__)
 LOG_FILE = "log.jsonl"
 POSES_FILE = "poses.txt"
 SUMMARY_FILE = "summary.json"
-
-#: ``match_fn(query, reference) -> (K, 2)`` int matches (query keypoint index, reference keypoint index)
-MatchFn = Callable[[str, str], np.ndarray]
 
 #: queries per work unit when the executor config does not say
 LOCALIZE_CHUNK = 4
@@ -103,55 +91,8 @@ class DistributableMatchFn(Protocol):
     def record(self, records: Sequence[MatchRecord]) -> None: ...
 
 
-#: a query's matches to its retrieved references, read by the driver: reference name → M×2 (query, ref) indices
-PairMatches = dict[str, np.ndarray]
-
-
-@dataclass
-class QueryResult:
-    """What happened to one query (one line of ``log.jsonl``)."""
-
-    name: str
-    qvec: list[float]  # world → camera, (w, x, y, z)
-    tvec: list[float]
-    fallback: bool
-    reason: str = ""
-    retrieved: list[str] = field(default_factory=list)
-    num_matches: int = 0
-    num_correspondences: int = 0
-    num_inliers: int = 0
-    num_clusters: int = 0
-    cluster: int = -1
-    seed: int = 0
-    method: str = ""
-    time_s: float = 0.0
-    precision: str = ""  # precision of the matcher whose matches were used
-    matched: list[str] = field(default_factory=list)  # references whose matches were used, in rank order
-    stop: str = ""  # progressive: early (the early-stop rule passed) | fallback (full top-n); "" = not progressive
-    stop_reason: str = ""
-    num_pnp: int = 0  # PnP-RANSAC runs
-
-    @property
-    def pose(self) -> Pose:
-        return Pose.from_qt(self.qvec, self.tvec)
-
-
-@dataclass
-class Correspondences:
-    """2D–3D correspondences of a query: query keypoint index, 3D point id, reference image."""
-
-    keypoint: np.ndarray
-    point3D: np.ndarray
-    reference: np.ndarray  # index into the list of reference names used
-    num_matches: int
-
-    def __len__(self) -> int:
-        return len(self.keypoint)
-
-
-def query_seed(seed: int, name: str) -> int:
-    """Per-query RANSAC seed from the stage seed and the query's name (order independent)."""
-    return int((int(seed) * 1_000_003 + zlib.crc32(name.encode())) % (2**31 - 1))
+#: a query's keypoints (and keypoint weights), read by the driver
+QueryFeatures = tuple[np.ndarray, np.ndarray | None]
 
 
 def is_finished(output: str | Path) -> bool:
@@ -159,336 +100,36 @@ def is_finished(output: str | Path) -> bool:
     return (output / POSES_FILE).exists() and (output / SUMMARY_FILE).exists()
 
 
-def matches_file_reader(matches: str | Path) -> MatchFn:
-    """A :data:`MatchFn` reading a matches file; a pair that is not in it has no matches."""
-
-    def read(query: str, reference: str) -> np.ndarray:
-        try:
-            m, _ = read_matches(matches, query, reference)
-        except KeyError:
-            return np.zeros((0, 2), np.int64)
-        return m
-
-    return read
-
-
-def _to_match_fn(matches: str | Path | MatchFn | PairMatches) -> MatchFn:
-    if isinstance(matches, dict):  # already read by the driver (a worker's input)
-        pair_matches = matches
-        return lambda query, reference: pair_matches.get(reference, np.zeros((0, 2), np.int64))
-    return matches if callable(matches) else matches_file_reader(matches)
-
-
-def correspondences_from_matches(
-    query: str, matches_by_ref: Sequence[tuple[str, np.ndarray]], model: ReferenceModel
-) -> Correspondences:
-    """2D–3D correspondences from (reference, matches) lists; ``reference`` indexes that list and
-    a (keypoint, 3D point) pair seen through several references is kept once (first reference)."""
-    kps, pts, refs = [], [], []
-    num_matches = 0
-    for r_idx, (ref, m) in enumerate(matches_by_ref):
-        num_matches += len(m)
-        if not len(m):
-            continue
-        ids = model.point_ids(ref)
-        if m[:, 1].max() >= len(ids):
-            raise ValueError(
-                f"matches of ({query}, {ref}) index keypoint {m[:, 1].max()} but the model image has "
-                f"{len(ids)}: the reference features differ from those the model was built with"
-            )
-        p3d = ids[m[:, 1]]
-        ok = p3d != NO_POINT
-        kps.append(m[ok, 0])
-        pts.append(p3d[ok])
-        refs.append(np.full(int(ok.sum()), r_idx))
-    if not kps:
-        empty = np.zeros(0, np.int64)
-        return Correspondences(empty, empty, empty, num_matches)
-    kp, pt, rf = np.concatenate(kps), np.concatenate(pts), np.concatenate(refs)
-    _, first = np.unique(np.stack([kp, pt], 1), axis=0, return_index=True)
-    first = np.sort(first)
-    return Correspondences(kp[first], pt[first], rf[first], num_matches)
-
-
-def gather_correspondences(
-    query: str, references: Sequence[str], model: ReferenceModel, matches: str | Path | MatchFn
-) -> Correspondences:
-    """Query keypoint → 3D point pairs through the matches to each reference image (a pair seen
-    through several references is kept once). ``matches``: a matches file or a :data:`MatchFn`."""
-    match_fn = _to_match_fn(matches)
-    return correspondences_from_matches(query, [(ref, match_fn(query, ref)) for ref in references], model)
-
-
-def covisibility_clusters(references: Sequence[str], model: ReferenceModel) -> list[list[str]]:
-    """Connected components of the references through shared 3D points, largest first (ties: by
-    the rank of their best retrieved image)."""
-    sets = [set(model.point_ids(r)[model.point_ids(r) != NO_POINT].tolist()) for r in references]
-    parent = list(range(len(references)))
-
-    def root(i: int) -> int:
-        while parent[i] != i:
-            parent[i] = parent[parent[i]]
-            i = parent[i]
-        return i
-
-    for i in range(len(references)):
-        for j in range(i + 1, len(references)):
-            if sets[i] & sets[j]:
-                parent[root(j)] = root(i)
-    groups: dict[int, list[int]] = defaultdict(list)
-    for i in range(len(references)):
-        groups[root(i)].append(i)
-    ordered = sorted(groups.values(), key=lambda g: (-len(g), g[0]))
-    return [[references[i] for i in g] for g in ordered]
-
-
-#: a query's keypoints (and keypoint weights), read by the driver
-QueryFeatures = tuple[np.ndarray, np.ndarray | None]
-
-
-def _query_inputs(features: Path | QueryFeatures, name: str, want_weights: bool) -> QueryFeatures:
-    if isinstance(features, tuple):
-        return features
+def _query_inputs(features: Path, name: str, want_weights: bool) -> QueryFeatures:
     entry = read_entry(features, name)
     weights = entry.get("weights") if want_weights else None
     return entry["keypoints"].astype(np.float64), (None if weights is None else weights.astype(np.float64))
 
 
-def _solve(
-    corr: Correspondences,
-    keypoints: np.ndarray,
-    weights: np.ndarray | None,
-    model: ReferenceModel,
-    camera,
-    conf: LocalizationConfig,
-    seed: int,
-    point_weights: dict[int, float] | None = None,
-) -> PoseEstimate | None:
-    if len(corr) == 0:
-        return None
-    if corr.keypoint.max() >= len(keypoints):
-        raise ValueError(f"matches index query keypoint {corr.keypoint.max()} of {len(keypoints)}")
-    p2d = keypoints[corr.keypoint] + COLMAP_PIXEL_OFFSET
-    p3d = model.xyz(corr.point3D)
-    if weights is not None:
-        w = weights[corr.keypoint]
-        if point_weights:  # reference-side weight mode: 3D points seen on dynamic objects
-            w = w * np.array([point_weights.get(int(p), 1.0) for p in corr.point3D])
-        return weighted_ransac(p2d, p3d, w, camera, conf, seed)
-    return estimate_pose(p2d, p3d, camera, conf, seed)
-
-
-def _inliers(query: str, references: Sequence[str], corr: Correspondences, mask: np.ndarray) -> QueryInliers:
-    used = sorted(set(corr.reference[mask].tolist()))
-    remap = {old: new for new, old in enumerate(used)}
-    return QueryInliers(
-        query,
-        [references[i] for i in used],
-        corr.keypoint[mask],
-        corr.point3D[mask],
-        np.array([remap[int(i)] for i in corr.reference[mask]], np.int64),
-    )
-
-
-def _finish(
-    result: QueryResult,
-    best: tuple[PoseEstimate, int, Correspondences, list[str]] | None,
-    refs: list[str],
-    retrieved: Sequence[str],
-    model: ReferenceModel,
-    conf: LocalizationConfig,
-    t0: float,
-) -> tuple[QueryResult, QueryInliers]:
-    """Accept the best estimate or fall back to the top retrieved image's pose; the inliers."""
-    inliers = QueryInliers(result.name)
-    if best is not None and best[0].num_inliers >= conf.min_inliers:
-        est, c_idx, corr, names = best
-        result.num_inliers, result.cluster = est.num_inliers, c_idx
-        pose = est.pose
-        inliers = _inliers(result.name, names, corr, est.inlier_mask)
-    else:
-        result.fallback = True
-        result.num_inliers = best[0].num_inliers if best is not None else 0
-        if not retrieved:
-            result.reason = "no retrieved reference images"
-        elif not refs:
-            result.reason = "no retrieved image is in the reference model"
-        elif result.num_correspondences == 0:
-            result.reason = "no 2D-3D correspondences"
-        elif best is None:
-            result.reason = "RANSAC found no pose"
-        else:
-            result.reason = f"{result.num_inliers} inliers < min_inliers={conf.min_inliers}"
-        pose = model.pose(refs[0]) if refs else Pose.identity()
-    result.qvec, result.tvec = [float(v) for v in pose.qvec], [float(v) for v in pose.t]
-    result.time_s = round(time.perf_counter() - t0, 4)
-    return result, inliers
-
-
-def _prepare(
+def localize_record(
     query: ImageRecord,
-    model: ReferenceModel,
-    features: str | Path | QueryFeatures,
-    conf: LocalizationConfig,
-    point_weights: dict[int, float] | None,
-) -> tuple[np.ndarray, np.ndarray | None]:
-    keypoints, weights = _query_inputs(
-        features if isinstance(features, tuple) else Path(features), query.name, conf.weighted
-    )
-    if conf.weighted and weights is None:
-        if not point_weights:
-            logger.warning("%s: no 'weights' in the features file; weighted RANSAC uses uniform weights", query.name)
-        weights = np.ones(len(keypoints))
-    return keypoints, weights
-
-
-def _pending_result(
-    name: str,
     retrieved: Sequence[str],
-    num_matches: int,
-    num_correspondences: int,
-    num_clusters: int,
+    model: ReferenceModel,
+    features: QueryFeatures,
+    matches: PairMatches | MatchFn,
+    conf: LocalizationConfig,
     seed: int,
-    weights: np.ndarray | None,
-    matched: Sequence[str],
-    num_pnp: int,
-) -> QueryResult:
-    """A query's log entry before :func:`_finish` fills in the pose (or the fallback)."""
-    return QueryResult(
-        name=name,
-        qvec=[],
-        tvec=[],
-        fallback=False,
-        retrieved=list(retrieved),
-        num_matches=int(num_matches),
-        num_correspondences=int(num_correspondences),
-        num_clusters=int(num_clusters),
+    point_weights: Mapping[int, float] | None = None,
+) -> LocalizedQuery:
+    """:func:`~semloc.localization.localize_query` for a dataset's query record and its read inputs."""
+    keypoints, weights = features
+    return localize_query(
+        keypoints,
+        query.camera,
+        matches,
+        model,
+        conf,
+        name=query.name,
+        retrieved=retrieved,
         seed=seed,
-        method="weighted-ransac" if weights is not None else "pycolmap-lo-ransac",
-        matched=list(matched),
-        num_pnp=int(num_pnp),
+        weights=weights,
+        point_weights=point_weights,
     )
-
-
-def passes_early_stop(est: PoseEstimate | None, num_correspondences: int, conf: LocalizationConfig) -> bool:
-    """The progressive confidence rule: enough inliers and a high enough inlier ratio."""
-    if est is None or num_correspondences == 0:
-        return False
-    return (
-        est.num_inliers >= max(conf.early_stop_inliers, conf.min_inliers)
-        and est.num_inliers / num_correspondences >= conf.early_stop_inlier_ratio
-    )
-
-
-def localize_query_progressive(
-    query: ImageRecord,
-    retrieved: Sequence[str],
-    model: ReferenceModel,
-    keypoints: np.ndarray,
-    match_fn: MatchFn,
-    conf: LocalizationConfig,
-    seed: int,
-    weights: np.ndarray | None = None,
-    point_weights: dict[int, float] | None = None,
-) -> tuple[QueryResult, QueryInliers]:
-    """Localize one query matching its retrieved references one at a time, in rank order.
-
-    ``match_fn(query, reference)`` is called only for the references that are needed (the caller
-    keeps the query's features loaded across calls). After each reference, once at least
-    ``progressive_min_correspondences`` 2D–3D correspondences exist, PnP-RANSAC runs on all of
-    them; matching stops as soon as the estimate passes :func:`passes_early_stop` (``stop`` =
-    ``early``). Otherwise every retrieved reference is matched (``stop`` = ``fallback``) and the
-    last estimate — on all correspondences — is the answer. Never raises for a hard query."""
-    t0 = time.perf_counter()
-    qseed = query_seed(seed, query.name)
-    refs = [r for r in retrieved if r in model]
-    camera = query.camera.to_pycolmap()
-    matched: list[tuple[str, np.ndarray]] = []
-    est: PoseEstimate | None = None
-    corr = correspondences_from_matches(query.name, [], model)
-    solved_at = -1  # number of references the current estimate was computed with
-    num_pnp = 0
-    stop, stop_reason = "fallback", ""
-    for ref in refs:
-        matched.append((ref, np.asarray(match_fn(query.name, ref)).reshape(-1, 2)))
-        corr = correspondences_from_matches(query.name, matched, model)
-        if len(corr) < conf.progressive_min_correspondences:
-            continue
-        est = _solve(corr, keypoints, weights, model, camera, conf, qseed, point_weights)
-        num_pnp, solved_at = num_pnp + 1, len(matched)
-        if est is not None and passes_early_stop(est, len(corr), conf):
-            stop = "early"
-            stop_reason = (
-                f"{est.num_inliers} inliers ({est.num_inliers / len(corr):.2f} of {len(corr)}) after "
-                f"{len(matched)} of {len(refs)} references"
-            )
-            break
-    if stop == "fallback":
-        if 0 < len(corr) and solved_at != len(matched):  # the last references added too few to solve before
-            est = _solve(corr, keypoints, weights, model, camera, conf, qseed, point_weights)
-            num_pnp += 1
-        got = f"{est.num_inliers} inliers of {len(corr)}" if est is not None else f"no pose from {len(corr)}"
-        stop_reason = (
-            f"all {len(refs)} references matched; {got} (rule: >= {conf.early_stop_inliers} inliers, "
-            f"ratio >= {conf.early_stop_inlier_ratio})"
-        )
-    result = _pending_result(
-        query.name, retrieved, corr.num_matches, len(corr), 1, qseed, weights, [r for r, _ in matched], num_pnp
-    )
-    result.stop, result.stop_reason = stop, stop_reason
-    best = (est, 0, corr, [r for r, _ in matched]) if est is not None else None
-    return _finish(result, best, refs, retrieved, model, conf, t0)
-
-
-def _localize_query(
-    query: ImageRecord,
-    retrieved: Sequence[str],
-    model: ReferenceModel,
-    features: str | Path | QueryFeatures,
-    matches: str | Path | MatchFn | PairMatches,
-    conf: LocalizationConfig,
-    seed: int,
-    point_weights: dict[int, float] | None = None,
-) -> tuple[QueryResult, QueryInliers]:
-    keypoints, weights = _prepare(query, model, features, conf, point_weights)
-    match_fn = _to_match_fn(matches)
-    if conf.progressive:
-        return localize_query_progressive(
-            query, retrieved, model, keypoints, match_fn, conf, seed, weights, point_weights
-        )
-    t0 = time.perf_counter()
-    qseed = query_seed(seed, query.name)
-    refs = [r for r in retrieved if r in model]
-    camera = query.camera.to_pycolmap()
-    clusters = covisibility_clusters(refs, model) if (conf.covisibility_clustering and refs) else [refs]
-    best: tuple[PoseEstimate, int, Correspondences, list[str]] | None = None
-    num_matches = num_corr = num_pnp = 0
-    for c_idx, cluster in enumerate(clusters):
-        corr = gather_correspondences(query.name, cluster, model, match_fn)
-        num_matches += corr.num_matches
-        num_corr += len(corr)
-        est = _solve(corr, keypoints, weights, model, camera, conf, qseed, point_weights)
-        num_pnp += int(len(corr) > 0)
-        if est is not None and (best is None or est.num_inliers > best[0].num_inliers):
-            best = (est, c_idx, corr, list(cluster))
-    result = _pending_result(query.name, retrieved, num_matches, num_corr, len(clusters), qseed, weights, refs, num_pnp)
-    return _finish(result, best, refs, retrieved, model, conf, t0)
-
-
-def localize_query(
-    query: ImageRecord,
-    retrieved: Sequence[str],
-    model: ReferenceModel,
-    features: str | Path | QueryFeatures,
-    matches: str | Path | MatchFn | PairMatches,
-    conf: LocalizationConfig,
-    seed: int,
-    point_weights: dict[int, float] | None = None,
-) -> QueryResult:
-    """Localize one query against its retrieved reference images (all of them, or progressively
-    with ``conf.progressive``); never raises for a query without matches or with a degenerate
-    (e.g. planar) configuration — that is a fallback. ``matches``: a matches file or a :data:`MatchFn`."""
-    return _localize_query(query, retrieved, model, features, matches, conf, seed, point_weights)[0]
 
 
 def read_query_inputs(
@@ -496,7 +137,7 @@ def read_query_inputs(
 ) -> tuple[QueryFeatures, PairMatches]:
     """What a worker needs from the files to localize ``query``: its keypoints (and weights) and its
     matches to each retrieved reference that has any."""
-    pair_matches: PairMatches = {}
+    pair_matches: dict[str, np.ndarray] = {}
     for ref in dict.fromkeys(retrieved):
         try:
             pair_matches[ref] = read_matches(matches, query, ref)[0]
@@ -527,7 +168,7 @@ class LocalizeWorker:
         self, payload: list[tuple[ImageRecord, list[str], QueryFeatures, PairMatches]]
     ) -> list[tuple[QueryResult, QueryInliers]]:
         return [
-            _localize_query(q, retrieved, self.model, feats, matches, self.conf, self.seed, self.point_weights)
+            localize_record(q, retrieved, self.model, feats, matches, self.conf, self.seed, self.point_weights)
             for q, retrieved, feats, matches in payload
         ]
 
@@ -571,7 +212,7 @@ class ProgressiveLocalizeWorker:
         out = []
         for query, retrieved, feats, inputs in payload:
             fn = self.matcher.bind(inputs)
-            res, inl = _localize_query(
+            res, inl = localize_record(
                 query, retrieved, self.model, feats, fn, self.conf, self.seed, self.point_weights
             )
             out.append((res, inl, self.matcher.take_records()))
@@ -614,9 +255,11 @@ def _localize_all(
         )
         return
     if callable(source) or matches is None:
+        match_fn = source if callable(source) else matches_file_reader(source)
         for query in tqdm(todo, desc="localize", unit="query", disable=None):
-            yield _localize_query(
-                query, retrieval.get(query.name, []), ref_model, features, source, conf, seed, point_weights
+            feats = _query_inputs(features, query.name, conf.weighted)
+            yield localize_record(
+                query, retrieval.get(query.name, []), ref_model, feats, match_fn, conf, seed, point_weights
             )
         return
     matches_path = Path(matches)
@@ -768,6 +411,9 @@ def localize(
         logger.info("localization %s exists, skipping", output)
         return poses_path
     ref_model = ReferenceModel(model)
+    if conf.weighted and not point_weights and queries:
+        if _query_inputs(Path(features), queries[0].name, True)[1] is None:
+            logger.warning("%s: no 'weights' in the features file; weighted RANSAC uses uniform weights", features)
     retrieval = retrieved_by_query(pairs)
     source: str | Path | MatchFn = match_fn if match_fn is not None else matches  # type: ignore[assignment]
     log_path = output / LOG_FILE

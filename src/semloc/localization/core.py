@@ -1,0 +1,393 @@
+"""Localize one query in memory: 2D–3D correspondences, covisibility clusters, seeded PnP-RANSAC.
+
+    from semloc.localization import localize_query
+    result, inliers = localize_query(keypoints, camera, {"ref1.jpg": m1, "ref2.jpg": m2}, model, conf, name="q.jpg")
+
+``matches`` maps each retrieved reference, in rank order, to its (K, 2) matches (query keypoint
+index, reference keypoint index), or is a *match function* ``match_fn(query, reference) -> (K, 2)``
+that matches on demand (then ``retrieved`` lists the references in rank order). With
+``conf.progressive`` the references are matched in rank order, PnP runs as soon as enough
+correspondences exist, and matching stops when a pose passes the early-stop rule
+(:func:`passes_early_stop`); otherwise every retrieved image is used, optionally per covisibility
+cluster. A query without a pose falls back to the top retrieved reference's pose (``fallback``).
+
+Every RANSAC is seeded with :func:`query_seed` (from the seed and the query's name, so a query's
+pose does not depend on which other queries are localized). Nothing here reads or writes a file,
+logs progress or knows about executors: that is the orchestrator's (:mod:`semloc.pipeline.localize`).
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+import zlib
+from collections import defaultdict
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import NamedTuple
+
+import numpy as np
+
+from semloc.geometry import COLMAP_PIXEL_OFFSET, Camera, Pose
+from semloc.io.features import Features
+from semloc.io.inliers import QueryInliers
+from semloc.localization.config import LocalizationConfig
+from semloc.localization.model import NO_POINT, ReferenceModel
+from semloc.localization.ransac import PoseEstimate, estimate_pose, weighted_ransac
+
+logger = logging.getLogger(__name__)
+
+#: ``match_fn(query, reference) -> (K, 2)`` int matches (query keypoint index, reference keypoint index)
+MatchFn = Callable[[str, str], np.ndarray]
+
+#: a query's matches to its retrieved references: reference name → (K, 2) (query, reference) indices
+PairMatches = Mapping[str, np.ndarray]
+
+_NO_MATCHES = np.zeros((0, 2), np.int64)
+
+
+@dataclass
+class QueryResult:
+    """What happened to one query (one line of a localization log)."""
+
+    name: str
+    qvec: list[float]  # world → camera, (w, x, y, z)
+    tvec: list[float]
+    fallback: bool
+    reason: str = ""
+    retrieved: list[str] = field(default_factory=list)
+    num_matches: int = 0
+    num_correspondences: int = 0
+    num_inliers: int = 0
+    num_clusters: int = 0
+    cluster: int = -1
+    seed: int = 0
+    method: str = ""
+    time_s: float = 0.0
+    precision: str = ""  # precision of the matcher whose matches were used
+    matched: list[str] = field(default_factory=list)  # references whose matches were used, in rank order
+    stop: str = ""  # progressive: early (the early-stop rule passed) | fallback (full top-n); "" = not progressive
+    stop_reason: str = ""
+    num_pnp: int = 0  # PnP-RANSAC runs
+
+    @property
+    def pose(self) -> Pose:
+        return Pose.from_qt(self.qvec, self.tvec)
+
+
+class LocalizedQuery(NamedTuple):
+    """The result of :func:`localize_query`: the log entry and the accepted pose's RANSAC inliers."""
+
+    result: QueryResult
+    inliers: QueryInliers
+
+
+@dataclass
+class Correspondences:
+    """2D–3D correspondences of a query: query keypoint index, 3D point id, reference image."""
+
+    keypoint: np.ndarray
+    point3D: np.ndarray
+    reference: np.ndarray  # index into the list of reference names used
+    num_matches: int
+
+    def __len__(self) -> int:
+        return len(self.keypoint)
+
+
+def query_seed(seed: int, name: str) -> int:
+    """Per-query RANSAC seed from the stage seed and the query's name (order independent)."""
+    return int((int(seed) * 1_000_003 + zlib.crc32(name.encode())) % (2**31 - 1))
+
+
+def as_match_fn(matches: PairMatches | MatchFn) -> MatchFn:
+    """A :data:`MatchFn` for matches given either way (a reference without matches has none)."""
+    if callable(matches):
+        return matches
+    pair_matches = matches
+    return lambda query, reference: pair_matches.get(reference, _NO_MATCHES)
+
+
+def matches_as_pairs(m0: np.ndarray) -> np.ndarray:
+    """``matches0`` (reference index or -1 per query keypoint) → (K, 2) (query, reference) indices."""
+    valid = np.flatnonzero(m0 >= 0)
+    return np.stack([valid, m0[valid]], 1).astype(np.int64)
+
+
+def correspondences_from_matches(
+    query: str, matches_by_ref: Sequence[tuple[str, np.ndarray]], model: ReferenceModel
+) -> Correspondences:
+    """2D–3D correspondences from (reference, matches) lists; ``reference`` indexes that list and
+    a (keypoint, 3D point) pair seen through several references is kept once (first reference)."""
+    kps, pts, refs = [], [], []
+    num_matches = 0
+    for r_idx, (ref, m) in enumerate(matches_by_ref):
+        num_matches += len(m)
+        if not len(m):
+            continue
+        ids = model.point_ids(ref)
+        if m[:, 1].max() >= len(ids):
+            raise ValueError(
+                f"matches of ({query}, {ref}) index keypoint {m[:, 1].max()} but the model image has "
+                f"{len(ids)}: the reference features differ from those the model was built with"
+            )
+        p3d = ids[m[:, 1]]
+        ok = p3d != NO_POINT
+        kps.append(m[ok, 0])
+        pts.append(p3d[ok])
+        refs.append(np.full(int(ok.sum()), r_idx))
+    if not kps:
+        empty = np.zeros(0, np.int64)
+        return Correspondences(empty, empty, empty, num_matches)
+    kp, pt, rf = np.concatenate(kps), np.concatenate(pts), np.concatenate(refs)
+    _, first = np.unique(np.stack([kp, pt], 1), axis=0, return_index=True)
+    first = np.sort(first)
+    return Correspondences(kp[first], pt[first], rf[first], num_matches)
+
+
+def gather_correspondences(
+    query: str, references: Sequence[str], model: ReferenceModel, matches: PairMatches | MatchFn
+) -> Correspondences:
+    """Query keypoint → 3D point pairs through the matches to each reference image (a pair seen
+    through several references is kept once)."""
+    match_fn = as_match_fn(matches)
+    return correspondences_from_matches(query, [(ref, match_fn(query, ref)) for ref in references], model)
+
+
+def covisibility_clusters(references: Sequence[str], model: ReferenceModel) -> list[list[str]]:
+    """Connected components of the references through shared 3D points, largest first (ties: by
+    the rank of their best retrieved image)."""
+    sets = [set(model.point_ids(r)[model.point_ids(r) != NO_POINT].tolist()) for r in references]
+    parent = list(range(len(references)))
+
+    def root(i: int) -> int:
+        while parent[i] != i:
+            parent[i] = parent[parent[i]]
+            i = parent[i]
+        return i
+
+    for i in range(len(references)):
+        for j in range(i + 1, len(references)):
+            if sets[i] & sets[j]:
+                parent[root(j)] = root(i)
+    groups: dict[int, list[int]] = defaultdict(list)
+    for i in range(len(references)):
+        groups[root(i)].append(i)
+    ordered = sorted(groups.values(), key=lambda g: (-len(g), g[0]))
+    return [[references[i] for i in g] for g in ordered]
+
+
+def passes_early_stop(est: PoseEstimate | None, num_correspondences: int, conf: LocalizationConfig) -> bool:
+    """The progressive confidence rule: enough inliers and a high enough inlier ratio."""
+    if est is None or num_correspondences == 0:
+        return False
+    return (
+        est.num_inliers >= max(conf.early_stop_inliers, conf.min_inliers)
+        and est.num_inliers / num_correspondences >= conf.early_stop_inlier_ratio
+    )
+
+
+@dataclass
+class _Query:
+    """One query's fixed inputs for the solver."""
+
+    name: str
+    keypoints: np.ndarray  # (N, 2) float64
+    weights: np.ndarray | None
+    camera: object  # pycolmap camera
+    seed: int
+    point_weights: Mapping[int, float] | None
+
+
+def _solve(q: _Query, corr: Correspondences, model: ReferenceModel, conf: LocalizationConfig) -> PoseEstimate | None:
+    if len(corr) == 0:
+        return None
+    if corr.keypoint.max() >= len(q.keypoints):
+        raise ValueError(f"matches index query keypoint {corr.keypoint.max()} of {len(q.keypoints)}")
+    p2d = q.keypoints[corr.keypoint] + COLMAP_PIXEL_OFFSET
+    p3d = model.xyz(corr.point3D)
+    if q.weights is not None:
+        w = q.weights[corr.keypoint]
+        if q.point_weights:  # reference-side weight mode: 3D points seen on dynamic objects
+            w = w * np.array([q.point_weights.get(int(p), 1.0) for p in corr.point3D])
+        return weighted_ransac(p2d, p3d, w, q.camera, conf, q.seed)
+    return estimate_pose(p2d, p3d, q.camera, conf, q.seed)
+
+
+def _inliers(query: str, references: Sequence[str], corr: Correspondences, mask: np.ndarray) -> QueryInliers:
+    used = sorted(set(corr.reference[mask].tolist()))
+    remap = {old: new for new, old in enumerate(used)}
+    return QueryInliers(
+        query,
+        [references[i] for i in used],
+        corr.keypoint[mask],
+        corr.point3D[mask],
+        np.array([remap[int(i)] for i in corr.reference[mask]], np.int64),
+    )
+
+
+#: the best estimate so far: (estimate, cluster index, its correspondences, the references they come through)
+_Best = tuple[PoseEstimate, int, Correspondences, list[str]]
+
+
+def _fallback_reason(result: QueryResult, best: _Best | None, retrieved: Sequence[str], refs: list[str], conf) -> str:
+    if not retrieved:
+        return "no retrieved reference images"
+    if not refs:
+        return "no retrieved image is in the reference model"
+    if result.num_correspondences == 0:
+        return "no 2D-3D correspondences"
+    if best is None:
+        return "RANSAC found no pose"
+    return f"{result.num_inliers} inliers < min_inliers={conf.min_inliers}"
+
+
+def _finish(
+    result: QueryResult,
+    best: _Best | None,
+    refs: list[str],
+    retrieved: Sequence[str],
+    model: ReferenceModel,
+    conf: LocalizationConfig,
+    t0: float,
+) -> LocalizedQuery:
+    """Accept the best estimate or fall back to the top retrieved image's pose; the inliers."""
+    inliers = QueryInliers(result.name)
+    if best is not None and best[0].num_inliers >= conf.min_inliers:
+        est, c_idx, corr, names = best
+        result.num_inliers, result.cluster = est.num_inliers, c_idx
+        pose = est.pose
+        inliers = _inliers(result.name, names, corr, est.inlier_mask)
+    else:
+        result.fallback = True
+        result.num_inliers = best[0].num_inliers if best is not None else 0
+        result.reason = _fallback_reason(result, best, retrieved, refs, conf)
+        pose = model.pose(refs[0]) if refs else Pose.identity()
+    result.qvec, result.tvec = [float(v) for v in pose.qvec], [float(v) for v in pose.t]
+    result.time_s = round(time.perf_counter() - t0, 4)
+    return LocalizedQuery(result, inliers)
+
+
+def _pending(
+    q: _Query, retrieved: Sequence[str], corr_stats: tuple[int, int, int], matched: Sequence[str], num_pnp: int
+) -> QueryResult:
+    """A query's log entry before :func:`_finish` fills in the pose (or the fallback)."""
+    num_matches, num_correspondences, num_clusters = corr_stats
+    return QueryResult(
+        name=q.name,
+        qvec=[],
+        tvec=[],
+        fallback=False,
+        retrieved=list(retrieved),
+        num_matches=int(num_matches),
+        num_correspondences=int(num_correspondences),
+        num_clusters=int(num_clusters),
+        seed=q.seed,
+        method="weighted-ransac" if q.weights is not None else "pycolmap-lo-ransac",
+        matched=list(matched),
+        num_pnp=int(num_pnp),
+    )
+
+
+def _progressive(
+    q: _Query, retrieved: Sequence[str], model: ReferenceModel, match_fn: MatchFn, conf: LocalizationConfig
+) -> LocalizedQuery:
+    """Match the retrieved references one at a time, in rank order; after each, once at least
+    ``progressive_min_correspondences`` correspondences exist, PnP-RANSAC runs on all of them and
+    matching stops as soon as the estimate passes :func:`passes_early_stop` (``stop`` = ``early``).
+    Otherwise every reference is matched (``stop`` = ``fallback``) and the last estimate — on all
+    correspondences — is the answer."""
+    t0 = time.perf_counter()
+    refs = [r for r in retrieved if r in model]
+    matched: list[tuple[str, np.ndarray]] = []
+    est: PoseEstimate | None = None
+    corr = correspondences_from_matches(q.name, [], model)
+    solved_at = -1  # number of references the current estimate was computed with
+    num_pnp = 0
+    stop, stop_reason = "fallback", ""
+    for ref in refs:
+        matched.append((ref, np.asarray(match_fn(q.name, ref)).reshape(-1, 2)))
+        corr = correspondences_from_matches(q.name, matched, model)
+        if len(corr) < conf.progressive_min_correspondences:
+            continue
+        est = _solve(q, corr, model, conf)
+        num_pnp, solved_at = num_pnp + 1, len(matched)
+        if est is not None and passes_early_stop(est, len(corr), conf):
+            stop = "early"
+            ratio = est.num_inliers / len(corr)
+            stop_reason = (
+                f"{est.num_inliers} inliers ({ratio:.2f} of {len(corr)}) after {len(matched)} of {len(refs)} references"
+            )
+            break
+    if stop == "fallback":
+        if 0 < len(corr) and solved_at != len(matched):  # the last references added too few to solve before
+            est = _solve(q, corr, model, conf)
+            num_pnp += 1
+        got = f"{est.num_inliers} inliers of {len(corr)}" if est is not None else f"no pose from {len(corr)}"
+        stop_reason = (
+            f"all {len(refs)} references matched; {got} (rule: >= {conf.early_stop_inliers} inliers, "
+            f"ratio >= {conf.early_stop_inlier_ratio})"
+        )
+    names = [r for r, _ in matched]
+    result = _pending(q, retrieved, (corr.num_matches, len(corr), 1), names, num_pnp)
+    result.stop, result.stop_reason = stop, stop_reason
+    best = (est, 0, corr, names) if est is not None else None
+    return _finish(result, best, refs, retrieved, model, conf, t0)
+
+
+def _all_at_once(
+    q: _Query, retrieved: Sequence[str], model: ReferenceModel, match_fn: MatchFn, conf: LocalizationConfig
+) -> LocalizedQuery:
+    """Every retrieved reference (per covisibility cluster when enabled; the cluster with the most
+    inliers wins)."""
+    t0 = time.perf_counter()
+    refs = [r for r in retrieved if r in model]
+    clusters = covisibility_clusters(refs, model) if (conf.covisibility_clustering and refs) else [refs]
+    best: _Best | None = None
+    num_matches = num_corr = num_pnp = 0
+    for c_idx, cluster in enumerate(clusters):
+        corr = gather_correspondences(q.name, cluster, model, match_fn)
+        num_matches += corr.num_matches
+        num_corr += len(corr)
+        est = _solve(q, corr, model, conf)
+        num_pnp += int(len(corr) > 0)
+        if est is not None and (best is None or est.num_inliers > best[0].num_inliers):
+            best = (est, c_idx, corr, list(cluster))
+    result = _pending(q, retrieved, (num_matches, num_corr, len(clusters)), refs, num_pnp)
+    return _finish(result, best, refs, retrieved, model, conf, t0)
+
+
+def localize_query(
+    keypoints: Features | np.ndarray,
+    camera: Camera,
+    matches: PairMatches | MatchFn,
+    model: ReferenceModel,
+    conf: LocalizationConfig,
+    *,
+    name: str = "query",
+    retrieved: Sequence[str] | None = None,
+    seed: int = 0,
+    weights: np.ndarray | None = None,
+    point_weights: Mapping[int, float] | None = None,
+) -> LocalizedQuery:
+    """Localize one query against its retrieved reference images, in memory.
+
+    ``keypoints``: the query's features (or its (N, 2) keypoints, original-image pixels, pixel
+    centres at integer coordinates). ``matches``: reference → (K, 2) matches in rank order, or a
+    :data:`MatchFn` with ``retrieved`` in rank order. ``weights``: per-keypoint weights for weighted
+    RANSAC (``conf.weighted``; uniform when not given), ``point_weights``: 3D point id → weight.
+    ``name`` keys the RANSAC seed (:func:`query_seed`). Returns the log entry and the inliers of the
+    accepted pose; never raises for a hard query (no matches, a degenerate configuration): that is
+    a fallback."""
+    kp = keypoints.keypoints if isinstance(keypoints, Features) else keypoints
+    if retrieved is None:
+        if callable(matches):
+            raise TypeError("localize_query: a match function needs the retrieved references (retrieved=...)")
+        retrieved = list(matches)
+    if conf.weighted:
+        weights = np.ones(len(kp)) if weights is None else np.asarray(weights, np.float64)
+    else:
+        weights, point_weights = None, None
+    q = _Query(name, np.asarray(kp, np.float64), weights, camera.to_pycolmap(), query_seed(seed, name), point_weights)
+    solve = _progressive if conf.progressive else _all_at_once
+    return solve(q, retrieved, model, as_match_fn(matches), conf)
