@@ -185,6 +185,63 @@ def test_an_extractor_from_one_file_registers_and_runs(photos, tiny_benchmark, t
     assert ka != kb and ka == kc
 
 
+# -- a new matcher with its own options is one file -------------------------------------------
+
+
+def test_a_matcher_from_one_file_has_its_options_key_help_and_list_entry(monkeypatch, capsys):
+    from semloc.cli import main as cli_main
+    from semloc.config import ConfigError
+    from semloc.features.base import build_extractor
+    from semloc.matching.base import MATCHERS, build_matcher, matcher_key
+    from semloc.testing import homography_pair, match_precision
+
+    monkeypatch.syspath_prepend(str(Path(__file__).parent / "plugins"))
+    import tiny_matcher  # noqa: F401  -- registering is importing
+
+    assert "cosine-nn" in MATCHERS.names()
+    # its options are typed and checked, named by their dotted key
+    matcher = build_matcher(MatcherConfig(model="cosine-nn", options={"min_similarity": 0.9}))
+    assert matcher.options.min_similarity == 0.9 and matcher.options.mutual is True
+    with pytest.raises(ConfigError, match=r"matching\.options\.min_sim\b"):
+        build_matcher(MatcherConfig(model="cosine-nn", options={"min_sim": 0.9}))
+    with pytest.raises(ConfigError, match=r"matching\.options\.mutual"):
+        build_matcher(MatcherConfig(model="cosine-nn", options={"mutual": "perhaps"}))
+    # it matches: SIFT on a scikit-image photo and its homography-warped copy
+    img0, img1, H = homography_pair("astronaut", seed=3)
+    sift = build_extractor(ExtractorConfig(model="sift", max_keypoints=1024))
+    f0, f1 = sift(img0), sift(img1)
+    m0, _ = matcher(f0, f1)
+    pairs = np.stack([np.flatnonzero(m0 >= 0), m0[m0 >= 0]], 1)
+    assert len(pairs) > 50 and match_precision(f0.keypoints, f1.keypoints, pairs, H) > 0.9
+    # its key: the options as read (defaults filled in); a shared knob it does not read changes nothing
+    key = lambda **kw: matcher_key(MatcherConfig(model="cosine-nn", **kw))  # noqa: E731
+    assert key() == key(options={"min_similarity": 0.8}) == key(ratio_threshold=0.5)
+    assert key() != key(options={"min_similarity": 0.9}) != key(options={"mutual": False})
+    # --help and --list show its options with their help text
+    with pytest.raises(SystemExit):
+        cli_main(["match", "--help"])
+    help_text = capsys.readouterr().out
+    assert "cosine-nn:" in help_text and "least cosine similarity of a kept match" in help_text
+    assert cli_main(["match", "--list"]) == 0
+    listing = capsys.readouterr().out
+    assert "options.min_similarity" in listing and "options.mutual" in listing
+
+
+def test_reading_a_pipeline_config_loads_no_model_code():
+    """Checking a config (the matcher's name included) imports no torch: the registry finds a
+    built-in plug-in's module without importing it."""
+    code = (
+        "import sys\n"
+        "from semloc.pipeline.presets import build_pipeline_config\n"
+        "conf = build_pipeline_config('synth-small', ['matching.model=lightglue'])\n"
+        "assert conf.matching.model == 'lightglue'\n"
+        "print('torch' in sys.modules)\n"
+    )
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert proc.stdout.strip() == "False"
+
+
 # -- the dataset registry ----------------------------------------------------------------------
 
 

@@ -373,6 +373,23 @@ def config_help(cls: type, title: str = "config keys") -> str:
     return "\n".join(lines)
 
 
+def plugin_options(options_cls: type[T], data: dict | None, prefix: str) -> T:
+    """A plug-in's own options (its ``Options`` dataclass) from the ``options`` dict of its config:
+    unknown keys and bad values are one-line :class:`ConfigError` s naming ``prefix + key``
+    (e.g. ``matching.options.min_similarity``); missing keys take the plug-in's defaults."""
+    return from_dict(options_cls, dict(data or {}), prefix)
+
+
+def plugin_options_help(name: str, options_cls: type, prefix: str) -> str:
+    """The ``--help`` lines of one plug-in's options."""
+    rows = describe(options_cls, prefix)
+    width = max((len(r[0]) for r in rows), default=10)
+    lines = [f"  {name}:"]
+    for key, tname, default, help_ in rows:
+        lines.append(f"    {key:<{width}}  {tname:<8} default {default:<10} {help_}")
+    return "\n".join(lines)
+
+
 class ConfigView:
     """Read-only view of a config dataclass that allows only the named fields.
 

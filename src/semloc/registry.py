@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import importlib
 import importlib.metadata
+import importlib.util
 import logging
 import pkgutil
 from collections.abc import Callable
@@ -115,7 +116,19 @@ class Registry(Generic[T]):
         return dict(self._meta.get(name, {}))
 
     def known(self, name: str) -> bool:
-        """Whether ``name`` is registered or can be found by the registry (imports its module)."""
+        """Whether ``name`` is registered or can be found by the registry. A built-in plug-in's module
+        (or an entry point of that name) is found without importing it, so checking a config loads no
+        model code (no torch); any other name falls back to importing every plug-in."""
+        if name in self._items:
+            return True
+        if self.package is not None:
+            module = f"{self.package}.{name.replace('-', '_')}"
+            if module.rsplit(".", 1)[1] not in self._skip and importlib.util.find_spec(module) is not None:
+                return True
+        if self.entry_points and any(
+            ep.name == name for ep in importlib.metadata.entry_points(group=self.entry_points)
+        ):
+            return True
         return name in self
 
     def names(self) -> list[str]:

@@ -32,7 +32,9 @@ COMMAND_MODULES = [
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    from semloc.cli.common import PluginHelpParser
+
+    parser = PluginHelpParser(
         prog="semloc",
         description="Long-term visual localization with semantic segmentation.",
     )

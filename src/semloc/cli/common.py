@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+from collections.abc import Callable
 from typing import TypeVar
 
 from semloc.config import config_help, load_config
@@ -71,3 +72,14 @@ def executor_config(args: argparse.Namespace):
     from semloc.runtime.executor import ExecutorConfig
 
     return load_config(ExecutorConfig, {}, executor_overrides(args, prefix=""))
+
+
+class PluginHelpParser(argparse.ArgumentParser):
+    """An argument parser whose ``--help`` ends with text made only when help is asked for
+    (``plugin_help``: e.g. every registered plug-in's own options, which imports the plug-ins)."""
+
+    plugin_help: Callable[[], str] | None = None
+
+    def format_help(self) -> str:
+        text = super().format_help()
+        return text if self.plugin_help is None else text.rstrip("\n") + "\n\n" + self.plugin_help() + "\n"

@@ -20,6 +20,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         epilog=config_help(ExtractorConfig),
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
+    p.plugin_help = _options_help
     p.add_argument("--images", type=Path, help="image folder")
     p.add_argument("--output", type=Path, help="features file (.h5)")
     p.add_argument("--preset", default="aliked-n16", help="extractor preset (see --list)")
@@ -35,6 +36,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
+def _options_help() -> str:
+    from semloc.features.base import extractor_options_help
+
+    return extractor_options_help()
+
+
 def run(args: argparse.Namespace) -> int:
     from semloc.features.extract import ExtractionFailed, extract
     from semloc.features.presets import EXPERIMENTAL_PRESETS, EXTRACTOR_PRESETS, NATURAL_MATCHER, extractor_preset
@@ -44,6 +51,8 @@ def run(args: argparse.Namespace) -> int:
             extras = ", ".join(f"{k}={v}" for k, v in values.items() if k != "model")
             flag = " (experimental)" if name in EXPERIMENTAL_PRESETS else ""
             print(f"{name:<34} {values['model']:<11} matcher={NATURAL_MATCHER.get(name, 'nn'):<17} {extras}{flag}")
+        print()
+        print(_options_help())
         return 0
     if not args.images or not args.output:
         raise FileNotFoundError("--images and --output are required")

@@ -20,6 +20,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         epilog=config_help(MatcherConfig),
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
+    p.plugin_help = _options_help
     p.add_argument("--pairs", type=Path, help="pairs file: one 'name0 name1' per line")
     p.add_argument("--features", type=Path, help="features file of the first image of each pair")
     p.add_argument("--features-ref", type=Path, help="features file of the second image (default: --features)")
@@ -32,6 +33,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
+def _options_help() -> str:
+    from semloc.matching.base import matcher_options_help
+
+    return matcher_options_help()
+
+
 def run(args: argparse.Namespace) -> int:
     from semloc.matching.match import match
     from semloc.matching.presets import MATCHER_PRESETS, matcher_preset
@@ -40,6 +47,8 @@ def run(args: argparse.Namespace) -> int:
         for name, values in MATCHER_PRESETS.items():
             extras = ", ".join(f"{k}={v}" for k, v in values.items() if k != "model")
             print(f"{name:<18} {values['model']:<12} {extras}")
+        print()
+        print(_options_help())
         return 0
     if not (args.pairs and args.features and args.output):
         raise FileNotFoundError("--pairs, --features and --output are required")

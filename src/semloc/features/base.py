@@ -15,7 +15,7 @@ from typing import Any, ClassVar
 import cv2
 import numpy as np
 
-from semloc.config import ConfigView, check_number, field
+from semloc.config import ConfigView, check_number, field, plugin_options, plugin_options_help, to_dict
 from semloc.io.features import Features
 from semloc.registry import Registry
 from semloc.runtime.precision import check_precision, resolve_precision
@@ -111,11 +111,18 @@ class Extractor(abc.ABC):
 
     #: whether the model runs under autocast when ``precision`` resolves to bf16/fp16 (learned models)
     uses_precision: ClassVar[bool] = False
+    #: this model's own options: a dataclass (fields with :func:`semloc.config.field` help texts)
+    #: read from ``ExtractorConfig.options``; resolved in :attr:`options` and, defaults filled in,
+    #: part of the cache key. None: the model reads no ``options`` of its own
+    Options: ClassVar[type | None] = None
 
     def __init__(self, conf: ExtractorConfig):
-        self.conf: ExtractorConfig = ConfigView(conf, SHARED_FIELDS + RUNTIME_FIELDS + ("variant",) + self.uses)  # type: ignore[assignment]
+        used = _used_fields(type(self))
+        self.conf: ExtractorConfig = ConfigView(conf, SHARED_FIELDS + RUNTIME_FIELDS + ("variant",) + used)  # type: ignore[assignment]
         #: the precision the model runs in (``float32`` for extractors without a learned network)
         self.precision = resolve_precision(conf.precision, conf.device) if self.uses_precision else "float32"
+        #: the resolved :attr:`Options` (None for a model without them)
+        self.options: Any = _resolved_options(type(self), conf)
 
     def info(self) -> dict[str, Any]:
         """What a matcher needs to know about these features (stored in the features file)."""
@@ -184,11 +191,34 @@ def build_extractor(conf: ExtractorConfig) -> Extractor:
     return cls(conf)
 
 
+def _used_fields(cls: type[Extractor]) -> tuple[str, ...]:
+    """The ExtractorConfig fields a model reads besides the shared ones (``options`` with :attr:`~Extractor.Options`)."""
+    return cls.uses if cls.Options is None or "options" in cls.uses else (*cls.uses, "options")
+
+
+def _resolved_options(cls: type[Extractor], conf: ExtractorConfig) -> Any:
+    return None if cls.Options is None else plugin_options(cls.Options, conf.options, "features.options.")
+
+
+def extractor_options_help() -> str:
+    """Every registered extractor's own options, for ``semloc extract --help`` / ``--list``."""
+    blocks = [
+        plugin_options_help(name, cls.Options, "options.")
+        for name in EXTRACTORS.names()
+        if (cls := EXTRACTORS.get(name)).Options is not None
+    ]
+    return "extractor options (--set options.KEY=VALUE, or features.options.KEY in a pipeline):\n" + (
+        "\n".join(blocks) if blocks else "  (no extractor declares options of its own)"
+    )
+
+
 def extractor_key(conf: ExtractorConfig) -> dict[str, Any]:
     """What identifies the features ``conf`` makes: the shared fields, the variant and the fields the
     model in use declares (:attr:`Extractor.uses`) — not the knobs of other models, not the device."""
     cls = EXTRACTORS.get(conf.model)
-    key: dict[str, Any] = {f: getattr(conf, f) for f in (*SHARED_FIELDS, "variant", *cls.uses)}
+    key: dict[str, Any] = {f: getattr(conf, f) for f in (*SHARED_FIELDS, "variant", *_used_fields(cls))}
+    if cls.Options is not None:  # the options as the model reads them: defaults filled in
+        key["options"] = to_dict(_resolved_options(cls, conf))
     # the precision it runs in, resolved on this machine ("auto" is bf16 on some CPUs only)
     key["precision"] = resolve_precision(conf.precision, conf.device) if cls.uses_precision else "float32"
     return key

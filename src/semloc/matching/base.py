@@ -8,7 +8,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from semloc.config import ConfigView, FieldValueError, check_number, field
+from semloc.config import ConfigView, FieldValueError, check_number, field, plugin_options, plugin_options_help, to_dict
 from semloc.errors import SemlocError
 from semloc.features.base import Features
 from semloc.registry import Registry
@@ -77,18 +77,24 @@ class Matcher(abc.ABC):
     uses_precision: ClassVar[bool] = False
     #: whether :meth:`match_guided` uses a known two-view geometry (see semloc.matching.guided)
     uses_geometry: ClassVar[bool] = False
+    #: this model's own options: a dataclass whose fields (with :func:`semloc.config.field` help
+    #: texts) are read from ``MatcherConfig.options``; resolved in :attr:`options`, and — defaults
+    #: filled in — part of the cache key. None: the model reads no ``options`` of its own
+    Options: ClassVar[type | None] = None
 
     def __init__(self, conf: MatcherConfig):
         allowed = ("model", *RUNTIME_FIELDS, *self.fields_read(conf))
         self.conf: MatcherConfig = ConfigView(conf, allowed)  # type: ignore[assignment]
         #: the precision the model runs in (``float32`` for matchers without a learned network)
         self.precision = resolve_precision(conf.precision, conf.device) if self.uses_precision else "float32"
+        #: the resolved :attr:`Options` (None for a model without them)
+        self.options: Any = resolved_options(type(self), conf)
 
     @classmethod
     def fields_read(cls, conf: MatcherConfig) -> tuple[str, ...]:
-        """The MatcherConfig fields this matcher reads for ``conf`` (default :attr:`uses`; a matcher
-        that wraps another adds the inner one's)."""
-        return cls.uses
+        """The MatcherConfig fields this matcher reads for ``conf`` (default :attr:`uses`, plus
+        ``options`` for a model with :attr:`Options`; a matcher that wraps another adds the inner one's)."""
+        return cls.uses if cls.Options is None or "options" in cls.uses else (*cls.uses, "options")
 
     def load(self) -> None:
         """Load the model's weights now (matchers that build their network lazily); idempotent."""
@@ -132,11 +138,30 @@ def build_matcher(conf: MatcherConfig) -> Matcher:
     return MATCHERS.get(conf.model)(conf)
 
 
+def resolved_options(cls: type[Matcher], conf: MatcherConfig) -> Any:
+    """``conf.options`` read into the matcher's :attr:`~Matcher.Options` (None without one)."""
+    return None if cls.Options is None else plugin_options(cls.Options, conf.options, "matching.options.")
+
+
+def matcher_options_help() -> str:
+    """Every registered matcher's own options, for ``semloc match --help`` / ``--list``."""
+    blocks = [
+        plugin_options_help(name, cls.Options, "options.")
+        for name in MATCHERS.names()
+        if (cls := MATCHERS.get(name)).Options is not None
+    ]
+    return "matcher options (--set options.KEY=VALUE, or matching.options.KEY in a pipeline):\n" + (
+        "\n".join(blocks) if blocks else "  (no matcher declares options of its own)"
+    )
+
+
 def matcher_key(conf: MatcherConfig) -> dict[str, Any]:
     """What identifies the matches ``conf`` makes: the model and the fields it declares
     (:attr:`Matcher.uses`) — a change to ``ratio_threshold`` under LightGlue changes nothing."""
     cls = MATCHERS.get(conf.model)
     key: dict[str, Any] = {f: getattr(conf, f) for f in ("model", *cls.fields_read(conf))}
+    if cls.Options is not None:  # the options as the model reads them: defaults filled in
+        key["options"] = to_dict(resolved_options(cls, conf))
     # the precision it runs in, resolved on this machine ("auto" is bf16 on some CPUs only)
     key["precision"] = resolve_precision(conf.precision, conf.device) if cls.uses_precision else "float32"
     return key

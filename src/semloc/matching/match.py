@@ -10,7 +10,8 @@ from pathlib import Path
 import numpy as np
 
 from semloc.features.base import Features
-from semloc.features.extract import features_info, features_producer, read_features
+from semloc.features.extract import features_info, features_producer
+from semloc.io.features import FeaturesFile
 from semloc.io.h5 import H5Store, names_to_pair, read_attrs
 from semloc.io.pairs import read_pairs
 from semloc.matching.base import Matcher, MatcherConfig, build_matcher, matcher_key
@@ -65,6 +66,62 @@ def matches_info(path: str | Path) -> dict:
     return info if isinstance(info, dict) else {}
 
 
+class _FeatureCache:
+    """Features read once per (file, image) through open-handle readers, a filter applied on read."""
+
+    def __init__(self, filter_fn: Callable[[str, Features], Features] | None, size: int = 256):
+        self.filter_fn, self.size = filter_fn, size
+        self._files: dict[Path, FeaturesFile] = {}
+        self._cache: dict[tuple[Path, str], Features] = {}
+
+    def __call__(self, path: Path, name: str) -> Features:
+        key = (path, name)
+        if key not in self._cache:
+            if len(self._cache) > self.size:
+                self._cache.clear()
+            if path not in self._files:
+                self._files[path] = FeaturesFile(path)
+            feats = self._files[path].read(name)
+            self._cache[key] = feats if self.filter_fn is None else self.filter_fn(name, feats)
+        return self._cache[key]
+
+    def close(self) -> None:
+        for f in self._files.values():
+            f.close()
+
+
+def _matches_producer(
+    conf: MatcherConfig, matcher: Matcher, features: Path, features_ref: Path, feature_filter
+) -> dict:
+    """What a matches file is made from: the store refuses to mix in pairs matched by another matcher
+    (or in another precision) or from other features."""
+    return {
+        "stage": "matches",
+        "matcher": matcher_key(conf),
+        "precision": matcher.precision,
+        "features": features_producer(features_info(features)),
+        "features_ref": features_producer(features_info(features_ref)),
+        "filter": getattr(feature_filter, "identity", None) if feature_filter is not None else None,
+    }
+
+
+def _pairs_to_do(pair_list: list[tuple[str, str]], store: H5Store, output: Path) -> list[tuple[str, str]]:
+    """The pairs not yet in ``store`` (in either order), each once."""
+    seen: set[frozenset] = set()
+    todo = []
+    for n0, n1 in pair_list:
+        k = frozenset((n0, n1))
+        if k in seen:
+            continue
+        seen.add(k)
+        if names_to_pair(n0, n1) in store or names_to_pair(n1, n0) in store:
+            continue
+        todo.append((n0, n1))
+    if len(todo) < len(seen):
+        logger.info("%s: %d of %d pairs already done", output.name, len(seen) - len(todo), len(seen))
+    return todo
+
+
 def match(
     pairs: str | Path | list[tuple[str, str]],
     features: str | Path,
@@ -96,73 +153,40 @@ def match(
     matcher.check(features_info(features))
     if features_ref != features:
         matcher.check(features_info(features_ref))
+    load = _FeatureCache(feature_filter)
+    guided = geometry is not None and matcher.uses_geometry
 
-    cache: dict[tuple[Path, str], Features] = {}
-
-    def load(path: Path, name: str) -> Features:
-        key = (path, name)
-        if key not in cache:
-            if len(cache) > 256:
-                cache.clear()
-            feats = read_features(path, name)
-            if feature_filter is not None:
-                feats = feature_filter(name, feats)
-            cache[key] = feats
-        return cache[key]
+    def load_unit(unit: WorkUnit) -> MatchPayload:
+        feats: dict[str, Features] = {}
+        keys: list[tuple[str, str, np.ndarray | None]] = []
+        for n0, n1 in unit.items:
+            k0, k1 = f"0/{n0}", f"1/{n1}"
+            if k0 not in feats:
+                feats[k0] = load(features, n0)
+            if k1 not in feats:
+                feats[k1] = load(features_ref, n1)
+            keys.append((k0, k1, geometry(n0, n1) if guided and geometry is not None else None))
+        return feats, keys
 
     timings: list[float] = []
-    # the store refuses to mix in pairs matched by another matcher (or in another precision) or
-    # from other features
-    producer = {
-        "stage": "matches",
-        "matcher": matcher_key(conf),
-        "precision": matcher.precision,
-        "features": features_producer(features_info(features)),
-        "features_ref": features_producer(features_info(features_ref)),
-        "filter": getattr(feature_filter, "identity", None) if feature_filter is not None else None,
-    }
+    producer = _matches_producer(conf, matcher, features, features_ref, feature_filter)
     attrs = {"semloc_matches": {**producer, **matcher.info()}}
-    with H5Store(output, overwrite=overwrite, producer=producer, attrs=attrs) as store:
-        seen: set[frozenset] = set()
-        todo = []
-        for n0, n1 in pair_list:
-            k = frozenset((n0, n1))
-            if k in seen:
-                continue
-            seen.add(k)
-            if names_to_pair(n0, n1) in store or names_to_pair(n1, n0) in store:
-                continue
-            todo.append((n0, n1))
-        if len(todo) < len(seen):
-            logger.info("%s: %d of %d pairs already done", output.name, len(seen) - len(todo), len(seen))
-
-        guided = geometry is not None and matcher.uses_geometry
-
-        def load_unit(unit: WorkUnit) -> MatchPayload:
-            feats: dict[str, Features] = {}
-            keys: list[tuple[str, str, np.ndarray | None]] = []
-            for n0, n1 in unit.items:
-                k0, k1 = f"0/{n0}", f"1/{n1}"
-                if k0 not in feats:
-                    feats[k0] = load(features, n0)
-                if k1 not in feats:
-                    feats[k1] = load(features_ref, n1)
-                keys.append((k0, k1, geometry(n0, n1) if guided and geometry is not None else None))
-            return feats, keys
-
-        executor_, owned = as_executor(executor, output.parent / "ray")
-        task = Task(
-            "match", setup=make_match_worker, setup_args=(conf,), load=load_unit, local_worker=MatchWorker(matcher)
-        )
-        units = make_units(todo, chunk_size(executor_.conf, MATCH_CHUNK), name=lambda p: f"{p[0]} {p[1]}")
-        try:
+    executor_, owned = as_executor(executor, output.parent / "ray")
+    try:
+        with H5Store(output, overwrite=overwrite, producer=producer, attrs=attrs) as store:
+            todo = _pairs_to_do(pair_list, store, output)
+            task = Task(
+                "match", setup=make_match_worker, setup_args=(conf,), load=load_unit, local_worker=MatchWorker(matcher)
+            )
+            units = make_units(todo, chunk_size(executor_.conf, MATCH_CHUNK), name=lambda p: f"{p[0]} {p[1]}")
             for unit, results in executor_.map_units(task, units, desc=f"match {conf.model}", unit="pair"):
                 for (n0, n1), (arrays, seconds) in zip(unit.items, results):
                     timings.append(seconds)
                     store.put(names_to_pair(n0, n1), arrays)
-        finally:
-            if owned:
-                executor_.close()
+    finally:
+        load.close()
+        if owned:
+            executor_.close()
     if timings:
         logger.info("matched %d pairs, %.3f s/pair", len(timings), float(np.mean(timings)))
     return output

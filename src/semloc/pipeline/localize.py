@@ -23,7 +23,7 @@ import tempfile
 import time
 from collections import defaultdict
 from collections.abc import Callable, Iterator, Mapping, Sequence
-from dataclasses import asdict
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any, Protocol, TypeGuard, runtime_checkable
 
@@ -33,7 +33,7 @@ from tqdm import tqdm
 from semloc.config import to_dict
 from semloc.datasets.base import ImageRecord
 from semloc.io.atomic import atomic_write_text
-from semloc.io.h5 import matches_file_reader, read_attrs, read_entry, read_matches
+from semloc.io.h5 import read_attrs, read_entry, read_matches
 from semloc.io.identity import claim_folder, make_identity
 from semloc.io.inliers import INLIERS_FILE, QueryInliers, write_inliers
 from semloc.io.pairs import read_pairs
@@ -234,50 +234,38 @@ def make_progressive_localize_worker(
 
 
 def _localize_all(
-    todo: Sequence[ImageRecord],
-    retrieval: dict[str, list[str]],
-    ref_model: ReferenceModel,
-    model: Path,
-    features: Path,
-    matches: str | Path | None,
-    source: str | Path | MatchFn,
-    conf: LocalizationConfig,
-    seed: int,
-    point_weights: dict[int, float],
-    executor: Executor,
+    run: _Run, todo: Sequence[ImageRecord], executor: Executor
 ) -> Iterator[tuple[QueryResult, QueryInliers]]:
     """Every query of ``todo`` localized, in order: through ``executor`` in work units of queries
     whose inputs the driver reads (from the matches file, or a :class:`DistributableMatchFn`'s
     inputs), or here with any other on-demand ``source``."""
+    source, conf = run.source, run.conf
     if _on_workers(source, conf) and executor.kind != "local":
-        yield from _localize_progressive_on(
-            executor, todo, retrieval, ref_model, model, features, source, conf, seed, point_weights
-        )
+        yield from _localize_progressive_on(run, source, todo, executor)
         return
-    if callable(source) or matches is None:
-        match_fn = source if callable(source) else matches_file_reader(source)
+    if callable(source):
         for query in tqdm(todo, desc="localize", unit="query", disable=None):
-            feats = _query_inputs(features, query.name, conf.weighted)
+            feats = _query_inputs(run.features, query.name, conf.weighted)
             yield localize_record(
-                query, retrieval.get(query.name, []), ref_model, feats, match_fn, conf, seed, point_weights
+                query, run.retrieved(query), run.ref_model, feats, source, conf, run.seed, run.point_weights
             )
         return
-    matches_path = Path(matches)
+    matches_path = Path(source)
 
     def load_unit(unit: WorkUnit) -> list[tuple[ImageRecord, list[str], QueryFeatures, PairMatches]]:
         out = []
         for query in unit.items:
-            retrieved = retrieval.get(query.name, [])
-            feats, pair_matches = read_query_inputs(query.name, retrieved, features, matches_path, conf.weighted)
+            retrieved = run.retrieved(query)
+            feats, pair_matches = read_query_inputs(query.name, retrieved, run.features, matches_path, conf.weighted)
             out.append((query, retrieved, feats, pair_matches))
         return out
 
     task = Task(
         "localize",
         setup=make_localize_worker,
-        setup_args=(model_source(model, executor.shared_filesystem), conf, seed, point_weights),
+        setup_args=(model_source(run.model, executor.shared_filesystem), conf, run.seed, run.point_weights),
         load=load_unit,
-        local_worker=LocalizeWorker(ref_model, conf, seed, point_weights),
+        local_worker=LocalizeWorker(run.ref_model, conf, run.seed, run.point_weights),
     )
     units = make_units(list(todo), chunk_size(executor.conf, LOCALIZE_CHUNK), name=lambda q: q.name)
     for _, results in executor.map_units(task, units, desc="localize", unit="query"):
@@ -290,16 +278,7 @@ def _on_workers(source: object, conf: LocalizationConfig) -> TypeGuard[Distribut
 
 
 def _localize_progressive_on(
-    executor: Executor,
-    todo: Sequence[ImageRecord],
-    retrieval: dict[str, list[str]],
-    ref_model: ReferenceModel,
-    model: Path,
-    features: Path,
-    source: DistributableMatchFn,
-    conf: LocalizationConfig,
-    seed: int,
-    point_weights: dict[int, float],
+    run: _Run, source: DistributableMatchFn, todo: Sequence[ImageRecord], executor: Executor
 ) -> Iterator[tuple[QueryResult, QueryInliers]]:
     """Progressive localization on ``executor``'s workers: the driver reads each query's keypoints
     and the features of its retrieved references in the model, a worker matches in rank order and
@@ -308,25 +287,18 @@ def _localize_progressive_on(
     def load_unit(unit: WorkUnit) -> list[tuple[ImageRecord, list[str], QueryFeatures, Any]]:
         out = []
         for query in unit.items:
-            retrieved = retrieval.get(query.name, [])
-            feats = _query_inputs(features, query.name, conf.weighted)
-            out.append(
-                (query, retrieved, feats, source.load_inputs(query.name, [r for r in retrieved if r in ref_model]))
-            )
+            retrieved = run.retrieved(query)
+            feats = _query_inputs(run.features, query.name, run.conf.weighted)
+            in_model = [r for r in retrieved if r in run.ref_model]
+            out.append((query, retrieved, feats, source.load_inputs(query.name, in_model)))
         return out
 
     matcher_setup, matcher_args = source.worker_setup()
+    model = model_source(run.model, executor.shared_filesystem)
     task = Task(
         "localize",
         setup=make_progressive_localize_worker,
-        setup_args=(
-            model_source(model, executor.shared_filesystem),
-            conf,
-            seed,
-            point_weights,
-            matcher_setup,
-            matcher_args,
-        ),
+        setup_args=(model, run.conf, run.seed, run.point_weights, matcher_setup, matcher_args),
         load=load_unit,
     )
     units = make_units(list(todo), chunk_size(executor.conf, LOCALIZE_CHUNK), name=lambda q: q.name)
@@ -361,6 +333,66 @@ def retrieved_by_query(pairs: str | Path) -> dict[str, list[str]]:
     return out
 
 
+def _identity(
+    conf: LocalizationConfig,
+    seed: int,
+    precision: str,
+    on_demand: bool,
+    point_weights: dict[int, float],
+    files: dict[str, str | Path | None],
+) -> dict[str, Any]:
+    """What a localization folder is made from (config, seed, weights, a stamp of each input file)."""
+    return make_identity(
+        {
+            "localization": to_dict(conf),
+            "seed": int(seed),
+            "precision": precision,
+            "matching": "on demand" if on_demand else "matches file",
+            "point_weights": sorted(point_weights.items()),
+        },
+        files,
+    )
+
+
+def _end_partial_lines(*paths: Path) -> None:
+    """A killed run left half a line at the end of a log: end it (the readers skip it)."""
+    for path in paths:
+        if path.exists() and path.stat().st_size and not path.read_bytes().endswith(b"\n"):
+            with open(path, "a") as fh:
+                fh.write("\n")
+
+
+def _summary(
+    results: list[QueryResult], conf: LocalizationConfig, seed: int, precision: str, point_weights, seconds
+) -> dict:
+    fallbacks = [r.name for r in results if r.fallback]
+    return {
+        "num_queries": len(results),
+        "num_localized": len(results) - len(fallbacks),
+        "num_fallbacks": len(fallbacks),
+        "fallbacks": fallbacks,
+        "mean_inliers": float(np.mean([r.num_inliers for r in results])) if results else 0.0,
+        "seed": int(seed),
+        "weighted": conf.weighted,
+        # reference-side weight mode: 3D points down-weighted because they were seen on dynamic objects
+        "num_weighted_points": sum(1 for w in point_weights.values() if w < 1.0),
+        "covisibility_clustering": conf.covisibility_clustering,
+        "progressive": conf.progressive,
+        "num_early_stops": sum(1 for r in results if r.stop == "early"),
+        "mean_matched": float(np.mean([len(r.matched) for r in results])) if results else 0.0,
+        "precision": precision,
+        "time_s": round(seconds, 3),
+    }
+
+
+def _matches_precision(matches: str | Path | None) -> str:
+    """The matcher's precision recorded in a matches file (``semloc_matches``), or ''."""
+    if matches is None or not Path(matches).exists():
+        return ""
+    info = read_attrs(matches).get("semloc_matches")
+    return str(info.get("precision", "")) if isinstance(info, dict) else ""
+
+
 def localize(
     queries: Sequence[ImageRecord],
     model: str | Path,
@@ -389,92 +421,78 @@ def localize(
     each input file, :mod:`semloc.io.identity`): a call with other inputs recomputes instead of
     resuming or reusing."""
     output = Path(output)
-    poses_path = output / POSES_FILE
     if match_fn is None and matches is None:
         raise ValueError("localize: give a matches file or a match function")
-    if not precision and matches is not None and Path(matches).exists():
-        info = read_attrs(matches).get("semloc_matches")
-        precision = str(info.get("precision", "")) if isinstance(info, dict) else ""
+    precision = precision or _matches_precision(matches)
     point_weights = dict(point_weights or {}) if conf.weighted else {}
-    identity = make_identity(
-        {
-            "localization": to_dict(conf),
-            "seed": int(seed),
-            "precision": precision,
-            "matching": "on demand" if match_fn is not None else "matches file",
-            "point_weights": sorted(point_weights.items()),
-        },
-        {"model": model, "features": features, "matches": matches if match_fn is None else None, "pairs": pairs},
-    )
-    made = (LOG_FILE, INLIERS_FILE, POSES_FILE, SUMMARY_FILE)
-    if claim_folder(output, identity, made, "localization") and is_finished(output):
-        logger.info("localization %s exists, skipping", output)
-        return poses_path
+    files = {"model": model, "features": features, "matches": matches if match_fn is None else None, "pairs": pairs}
+    identity = _identity(conf, seed, precision, match_fn is not None, point_weights, files)
+    if claim_folder(output, identity, (LOG_FILE, INLIERS_FILE, POSES_FILE, SUMMARY_FILE), "localization"):
+        if is_finished(output):
+            logger.info("localization %s exists, skipping", output)
+            return output / POSES_FILE
     ref_model = ReferenceModel(model)
     if conf.weighted and not point_weights and queries:
         if _query_inputs(Path(features), queries[0].name, True)[1] is None:
             logger.warning("%s: no 'weights' in the features file; weighted RANSAC uses uniform weights", features)
-    retrieval = retrieved_by_query(pairs)
-    source: str | Path | MatchFn = match_fn if match_fn is not None else matches  # type: ignore[assignment]
-    log_path = output / LOG_FILE
-    inliers_path = output / INLIERS_FILE
-    done = read_log(log_path)
+    done = read_log(output / LOG_FILE)
     names = {q.name for q in queries}
     todo = [q for q in sorted(queries, key=lambda q: q.name) if q.name not in done]
     if done:
         logger.info("%d of %d queries already localized", len(names & set(done)), len(names))
     t0 = time.perf_counter()
-    for path in (log_path, inliers_path):
-        if path.exists() and path.stat().st_size and not path.read_bytes().endswith(b"\n"):
-            with open(path, "a") as fh:  # a killed run left half a line: end it, the readers skip it
-                fh.write("\n")
+    source: str | Path | MatchFn = match_fn if match_fn is not None else matches  # type: ignore[assignment]
+    run = _Run(retrieved_by_query(pairs), ref_model, Path(model), Path(features), source, conf, seed, point_weights)
+    for res in _run_and_log(run, todo, precision, executor, output):
+        done[res.name] = res
+    results = [done[n] for n in sorted(names)]
+    write_submission(output / POSES_FILE, {r.name: r.pose for r in results}, name_style="full")
+    summary = _summary(results, conf, seed, precision, point_weights, time.perf_counter() - t0)
+    atomic_write_text(output / SUMMARY_FILE, json.dumps(summary, indent=2) + "\n")
+    logger.info(
+        "localized %d/%d queries (%d fallbacks)", summary["num_localized"], len(results), summary["num_fallbacks"]
+    )
+    return output / POSES_FILE
+
+
+@dataclass
+class _Run:
+    """What every query of a localization run reads and is localized with."""
+
+    retrieval: dict[str, list[str]]
+    ref_model: ReferenceModel
+    model: Path
+    features: Path
+    source: str | Path | MatchFn  # the matches file, or an on-demand match function
+    conf: LocalizationConfig
+    seed: int
+    point_weights: dict[int, float]
+
+    def retrieved(self, query: ImageRecord) -> list[str]:
+        return self.retrieval.get(query.name, [])
+
+
+def _run_and_log(
+    run: _Run, todo: Sequence[ImageRecord], precision: str, executor: Executor | ExecutorConfig | None, output: Path
+) -> Iterator[QueryResult]:
+    """Localize ``todo`` (on the executor when the inputs allow it) and append each result to the
+    log and its inliers to ``inliers.jsonl`` as it finishes."""
+    log_path, inliers_path = output / LOG_FILE, output / INLIERS_FILE
+    _end_partial_lines(log_path, inliers_path)
     executor_, owned = as_executor(executor, output / "ray")
-    distributed = match_fn is None or _on_workers(match_fn, conf)
+    # a matches file, or an on-demand matcher whose workers build their own: both run on the executor
+    distributed = not callable(run.source) or _on_workers(run.source, run.conf)
     if not distributed and executor_.kind != "local":
         logger.info("on-demand matching runs in this process: localization is not distributed")
     try:
         with open(log_path, "a") as log, open(inliers_path, "a") as inl:
-            for res, inliers in _localize_all(
-                todo,
-                retrieval,
-                ref_model,
-                Path(model),
-                Path(features),
-                matches,
-                source,
-                conf,
-                seed,
-                point_weights,
-                executor_ if distributed else LocalExecutor(),
-            ):
+            results = _localize_all(run, todo, executor_ if distributed else LocalExecutor())
+            for res, inliers in results:
                 res.precision = precision
                 write_inliers(inl, inliers)  # before the log line: a logged query always has its inliers
                 log.write(json.dumps(asdict(res)) + "\n")
                 log.flush()
-                done[res.name] = res
+                yield res
     finally:
         if owned:
             executor_.close()
-    results = [done[n] for n in sorted(names)]
-    write_submission(poses_path, {r.name: r.pose for r in results}, name_style="full")
-    fallbacks = [r.name for r in results if r.fallback]
-    summary = {
-        "num_queries": len(results),
-        "num_localized": len(results) - len(fallbacks),
-        "num_fallbacks": len(fallbacks),
-        "fallbacks": fallbacks,
-        "mean_inliers": float(np.mean([r.num_inliers for r in results])) if results else 0.0,
-        "seed": int(seed),
-        "weighted": conf.weighted,
-        # reference-side weight mode: 3D points down-weighted because they were seen on dynamic objects
-        "num_weighted_points": sum(1 for w in point_weights.values() if w < 1.0),
-        "covisibility_clustering": conf.covisibility_clustering,
-        "progressive": conf.progressive,
-        "num_early_stops": sum(1 for r in results if r.stop == "early"),
-        "mean_matched": float(np.mean([len(r.matched) for r in results])) if results else 0.0,
-        "precision": precision,
-        "time_s": round(time.perf_counter() - t0, 3),
-    }
-    atomic_write_text(output / SUMMARY_FILE, json.dumps(summary, indent=2) + "\n")
-    logger.info("localized %d/%d queries (%d fallbacks)", summary["num_localized"], len(results), len(fallbacks))
-    return poses_path
