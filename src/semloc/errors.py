@@ -22,6 +22,9 @@ OPTIONAL_PACKAGES: dict[str, str] = {
     "ray": "pip install 'semloc[ray]'   (executor.kind: ray)",
     "transformers": "pip install 'semloc[segmentation]'   (SegFormer segmentation)",
     "onnxruntime": "pip install 'semloc[segmentation]'   (ONNX segmentation)",
+    "kapture": "pip install 'semloc[kapture]' && pip install --no-deps kapture==1.1.12   (kapture datasets)",
+    "quaternion": "pip install 'semloc[kapture]'   (numpy-quaternion, used by kapture)",
+    "numba": "pip install 'semloc[kapture]'   (numba, used by kapture)",
 }
 
 

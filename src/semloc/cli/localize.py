@@ -32,10 +32,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--output", type=Path, required=True, help="results file")
     p.add_argument(
         "--format",
-        choices=["jsonl", "txt"],
+        choices=["jsonl", "txt", "kapture"],
         default="jsonl",
         help="jsonl: one JSON record per photo; txt: visuallocalization.net 'name qw qx qy qz tx ty tz' lines "
-        "(localized photos only) and the JSON records next to it as OUTPUT.jsonl",
+        "(localized photos only) and the JSON records next to it as OUTPUT.jsonl; kapture: OUTPUT is a kapture "
+        "folder (the photos' cameras as sensors, every photo a camera record, the localized ones in "
+        "sensors/trajectories.txt) and the JSON records next to it as OUTPUT.jsonl",
     )
     p.add_argument(
         "--relative-to",
@@ -84,6 +86,25 @@ def _name(photo: Path, root: Path | None) -> str:
         raise SemlocError(f"photo {photo} is not under --relative-to {root}") from None
 
 
+def _write_kapture(folder: Path, results: list) -> Path:
+    """The photos as a kapture folder: equal cameras share a sensor, timestamps number the photos in
+    the given order, trajectories hold the localized ones (world → camera)."""
+    from semloc.errors import SemlocError
+    from semloc.geometry import Camera
+    from semloc.io.kapture import KaptureImage, camera_ids, write_kapture
+
+    if folder.exists() and (not folder.is_dir() or any(p for p in folder.iterdir() if p.name != "sensors")):
+        raise SemlocError(f"--output {folder}: for --format kapture a new or kapture-only folder is needed")
+    # a photo that failed before its camera was known (unreadable) has no camera record to write
+    kept = [(i, r) for i, r in enumerate(results) if r.camera]
+    cams = [Camera(r.camera["model"], r.camera["width"], r.camera["height"], r.camera["params"]) for _, r in kept]
+    images = [
+        KaptureImage(r.name, i, sid, cam, r.pose if r.success else None)
+        for (i, r), cam, sid in zip(kept, cams, camera_ids(cams), strict=True)
+    ]
+    return write_kapture(folder, images)
+
+
 def localize_command(args: argparse.Namespace) -> int:
     import logging
 
@@ -101,10 +122,11 @@ def localize_command(args: argparse.Namespace) -> int:
         raise SemlocError("two photos share a name; results are keyed by name (use --relative-to)")
     intrinsics = _intrinsics(args.intrinsics, names)
     m = Map.load(args.map, device=args.device)
-    records, lines = [], []
+    records, lines, results = [], [], []
     for photo, name in zip(args.photos, names, strict=True):
         res = m.localize(photo, intrinsics=intrinsics.get(name), name=name)
         records.append(res.to_json())
+        results.append(res)
         if res.success and res.pose is not None:
             lines.append(format_pose_line(res.name, res.pose))
             print(f"{res.name}: localized, {res.num_inliers} inliers, centre {[round(c, 3) for c in res.center or []]}")
@@ -114,6 +136,9 @@ def localize_command(args: argparse.Namespace) -> int:
     jsonl = "".join(r + "\n" for r in records)
     if args.format == "txt":
         atomic_write_text(args.output, "".join(line + "\n" for line in lines))
+        atomic_write_text(args.output.with_name(args.output.name + ".jsonl"), jsonl)
+    elif args.format == "kapture":
+        _write_kapture(args.output, results)
         atomic_write_text(args.output.with_name(args.output.name + ".jsonl"), jsonl)
     else:
         atomic_write_text(args.output, jsonl)

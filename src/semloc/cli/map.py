@@ -21,15 +21,22 @@ def register(sub: argparse._SubParsersAction) -> None:
             "Photos in --images with poses from a COLMAP model (--colmap; its 3D points are not used), from a "
             "poses file (--poses: 'name qw qx qy qz tx ty tz' lines or CSV name,qw,qx,qy,qz,tx,ty,tz, world to "
             "camera; intrinsics from --cameras, else EXIF, else a default field of view), or from "
-            "structure-from-motion (--sfm: scale and gauge free). Writes one self-contained folder "
+            "structure-from-motion (--sfm: scale and gauge free); or the mapping images of a kapture dataset "
+            "(--kapture: cameras, records and trajectories; no --images). Writes one self-contained folder "
             "(docs/ownplace.md)."
         ),
     )
-    b.add_argument("--images", type=Path, required=True, help="folder of photos (names are paths relative to it)")
+    b.add_argument("--images", type=Path, help="folder of photos (names are paths relative to it); not with --kapture")
     src = b.add_mutually_exclusive_group(required=True)
     src.add_argument("--colmap", type=Path, metavar="MODEL", help="COLMAP model folder (binary or text)")
     src.add_argument("--poses", type=Path, metavar="FILE", help="poses file (visuallocalization.net lines or CSV)")
     src.add_argument("--sfm", action="store_true", help="no poses: incremental structure-from-motion")
+    src.add_argument(
+        "--kapture",
+        type=Path,
+        metavar="DIR",
+        help="kapture dataset: its mapping/ part, or every posed image of a single kapture folder (docs/ownplace.md)",
+    )
     b.add_argument(
         "--cameras",
         type=Path,
@@ -65,8 +72,14 @@ def build_command(args: argparse.Namespace) -> int:
     from semloc.errors import SemlocError
     from semloc.map import MapSource, build_map
 
-    if args.cameras is not None and args.colmap is not None:
-        raise SemlocError("--cameras goes with --poses or --sfm; a COLMAP model has its own cameras")
+    if args.cameras is not None and (args.colmap is not None or args.kapture is not None):
+        raise SemlocError("--cameras goes with --poses or --sfm; a COLMAP model or a kapture has its own cameras")
+    if args.kapture is not None:
+        if args.images is not None:
+            raise SemlocError("--images does not go with --kapture: the images are the kapture's records_data")
+        return _build_from_kapture(args)
+    if args.images is None:
+        raise SemlocError("--images is required with --colmap, --poses and --sfm")
     if args.colmap is not None:
         source = MapSource("colmap", model=args.colmap)
     elif args.poses is not None:
@@ -75,6 +88,30 @@ def build_command(args: argparse.Namespace) -> int:
         source = MapSource("sfm", cameras=args.cameras)
     out = build_map(
         args.images, source, args.output, args.preset, args.overwrite, overrides=args.overrides, cache_dir=args.cache
+    )
+    _print_info(out, as_json=False)
+    return 0
+
+
+def _build_from_kapture(args: argparse.Namespace) -> int:
+    """``--kapture DIR``: its mapping images (with poses and cameras) as the map's references."""
+    from semloc.datasets.kapture import MAPPING, load_kapture
+    from semloc.io.kapture import is_kapture
+    from semloc.map import build_map
+
+    parts = [MAPPING] if is_kapture(args.kapture / MAPPING) else None
+    dataset = load_kapture(args.kapture, parts=parts)
+    if dataset.queries:
+        print(f"{len(dataset.queries)} image(s) without a pose left out of the map")
+    dataset.queries = []
+    out = build_map(
+        dataset.image_dir,
+        dataset,
+        args.output,
+        args.preset,
+        args.overwrite,
+        overrides=args.overrides,
+        cache_dir=args.cache,
     )
     _print_info(out, as_json=False)
     return 0
