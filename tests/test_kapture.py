@@ -252,13 +252,18 @@ def test_other_bad_kapture_inputs(lund_kapture, tmp_path):
 # -- end to end ------------------------------------------------------------------------------------
 
 
-@pytest.mark.slow  # the whole pipeline on 12 photos: ~30 s (more on a loaded machine)
+@pytest.mark.slow  # the whole pipeline on 12 photos: 34 s on the loaded shared machine
 def test_semloc_run_on_a_kapture_dataset(lund_kapture, tmp_path):
     out = tmp_path / "run"
     assert cli("run", "--dataset", lund_kapture, "--output", out, *SET_FAST) == 0
     summary = json.loads((out / "result.json").read_text())
-    run_dir = Path(summary["run_dir"]) if "run_dir" in summary else next((out / "runs").iterdir())
-    assert (run_dir / "kapture" / "sensors" / "trajectories.txt").is_file()
+    run_dir = out / "runs" / summary["config_hash"]
+    assert summary["submissions"] == [
+        str(run_dir / "submission.txt"),
+        str(run_dir / "kapture" / "sensors" / "trajectories.txt"),
+    ]
+    assert summary["metrics"]["num_missing"]["all"] == 0
+    assert summary["metrics"]["recall"]["query"]["0.25m,2deg"] == 1.0
     data = kcsv.kapture_from_dir(str(run_dir / "kapture"))
     gt = gt_poses()
     assert len(list(data.trajectories.key_pairs())) == 3
@@ -268,6 +273,8 @@ def test_semloc_run_on_a_kapture_dataset(lund_kapture, tmp_path):
         dt, dr = pose_error(Pose.from_qt(got.r_raw, got.t_raw), gt[name])
         assert dt < 0.05 and dr < 0.5, (name, dt, dr)
     assert sorted(read_submission(run_dir / "submission.txt")) == QUERIES
+    # the query part's timestamps and sensor ids
+    assert sorted(data.trajectories.key_pairs()) == [(1000, SENSOR), (1001, SENSOR), (1002, SENSOR)]
 
 
 def _colmap_model_without(dst: Path, names: list[str]) -> Path:
@@ -281,7 +288,7 @@ def _colmap_model_without(dst: Path, names: list[str]) -> Path:
     return dst
 
 
-@pytest.mark.slow  # two SIFT maps of 9 photos: ~30 s (more on a loaded machine)
+@pytest.mark.slow  # two SIFT maps of 9 photos and 6 localizations: 60 s on the loaded shared machine
 def test_a_kapture_map_localizes_like_the_colmap_map(lund_kapture, tmp_path):
     """``map build --kapture`` and ``map build --colmap`` over the same nine photos and poses give maps
     that localize the three held-out photos to the same poses; ``localize --format kapture`` writes
@@ -309,6 +316,14 @@ def test_a_kapture_map_localizes_like_the_colmap_map(lund_kapture, tmp_path):
         est = Pose.from_qt(got.r_raw, got.t_raw)
         assert_same_pose(est, Pose.from_qt(records[ts]["qvec"], records[ts]["tvec"]), tol=1e-9)
         dt, dr = pose_error(est, from_colmap[name])
-        assert dt < 1e-3 and dr < 0.01, (name, dt, dr)
         dt_gt, dr_gt = pose_error(est, gt[name])
+        logging.getLogger(__name__).info(
+            "%s: kapture map vs colmap map %.2e units %.2e deg; vs ground truth %.4f units %.4f deg",
+            name,
+            dt,
+            dr,
+            dt_gt,
+            dr_gt,
+        )
+        assert dt < 1e-6 and dr < 1e-3, (name, dt, dr)
         assert dt_gt < 0.05 and dr_gt < 0.5, (name, dt_gt, dr_gt)

@@ -35,7 +35,12 @@ def register(sub: argparse._SubParsersAction) -> None:
         epilog=describe_stages() + "\n\n" + config_help(PipelineConfig),
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    p.add_argument("--dataset", type=Path, required=True, help="dataset folder (benchmark, Aachen or 4Seasons)")
+    p.add_argument(
+        "--dataset",
+        type=Path,
+        required=True,
+        help="dataset folder (benchmark, Aachen, 4Seasons, COLMAP model + images, photos + poses, kapture)",
+    )
     p.add_argument("--kind", default="auto", help=f"dataset kind: {' | '.join(dataset_kinds())}")
     p.add_argument("--output", type=Path, required=True, help="output folder (shared by runs: stages are cached)")
     _add_corrupt_arg(p)
