@@ -36,18 +36,21 @@ def kapture_pose(pose: Pose) -> kapture.PoseTransform:
     return kapture.PoseTransform(r=pose.qvec.tolist(), t=pose.t.tolist())
 
 
-def lund_to_kapture(dst: Path, query_poses: bool = True) -> Path:
-    """The Lund door as a split kapture dataset (``mapping/`` + ``query/``), written with kapture's API
-    from the COLMAP model as pycolmap reads it; the photos are copied into each part's records_data."""
+def lund_to_kapture(dst: Path, query_poses: bool = True, parts: dict[str, list[str]] | None = None) -> Path:
+    """The Lund door as a split kapture dataset (``mapping/`` + ``query/``, or the query ``parts``
+    given), written with kapture's API from the COLMAP model as pycolmap reads it; the photos are
+    copied into each part's records_data."""
     import pycolmap
 
     rec = pycolmap.Reconstruction(str(LUND_MODEL))
     images = sorted(rec.images.values(), key=lambda im: im.name)
-    for part in ("mapping", "query"):
+    parts = parts or {"query": QUERIES}
+    mapping = sorted(im.name for im in images if im.name not in QUERIES)
+    for part, names in {"mapping": mapping, **parts}.items():
         sensors, records, trajectories = kapture.Sensors(), kapture.RecordsCamera(), kapture.Trajectories()
         data = dst / part / "sensors" / "records_data"
         data.mkdir(parents=True)
-        chosen = [im for im in images if (im.name in QUERIES) == (part == "query")]
+        chosen = [im for im in images if im.name in names]
         for timestamp, im in enumerate(chosen, start=1000):
             cam = rec.cameras[im.camera_id]
             sensors[SENSOR] = kapture.Camera(
@@ -203,6 +206,26 @@ def test_submissions_of_a_kapture_dataset(lund_kapture, tmp_path):
         assert_same_pose(Pose.from_qt(got.r_raw, got.t_raw), gt_poses()[name])
 
 
+def test_several_query_parts(tmp_path):
+    """query_day/ and query_night/: conditions from the part names, one results kapture per part."""
+    root = lund_to_kapture(tmp_path / "k", parts={"query_day": QUERIES[:2], "query_night": QUERIES[2:]})
+    ds = load_dataset(root)
+    assert {q.name: q.condition for q in ds.queries} == {
+        "query_day/sensors/records_data/DSC_0004.JPG": "day",
+        "query_day/sensors/records_data/DSC_0008.JPG": "day",
+        "query_night/sensors/records_data/DSC_0011.JPG": "night",
+    }
+    estimates = {q.name: q.pose for q in ds.queries if q.pose is not None}
+    written = reader_for(ds).write_submissions(ds, estimates, tmp_path / "out")
+    assert written[1:] == [
+        tmp_path / "out" / "kapture" / part / "sensors" / "trajectories.txt" for part in ("query_day", "query_night")
+    ]
+    for part, names in (("query_day", QUERIES[:2]), ("query_night", QUERIES[2:])):
+        data = kcsv.kapture_from_dir(str(tmp_path / "out" / "kapture" / part))
+        assert sorted(data.records_camera[ts, sid] for ts, sid in data.trajectories.key_pairs()) == names
+    assert sorted(read_submission(written[0])) == QUERIES
+
+
 # -- bad input -------------------------------------------------------------------------------------
 
 
@@ -241,6 +264,16 @@ def test_other_bad_kapture_inputs(lund_kapture, tmp_path):
     traj = root / "mapping" / "sensors" / "trajectories.txt"
     traj.write_text("\n".join(ln for ln in traj.read_text().splitlines() if not ln.strip().startswith("1003,")) + "\n")
     with pytest.raises(SemlocError, match=r"1 mapping image\(s\) have no pose in trajectories.txt"):
+        load_dataset(root)
+    traj.write_text(traj.read_text() + "    1003, nikon_d60, nan, 0, 0, 0, 1, 2, 3\n")
+    with pytest.raises(SemlocError, match=r"trajectories.txt: \(1003, 'nikon_d60'\): non-finite or zero pose"):
+        load_dataset(root)
+    records = root / "query" / "sensors" / "records_camera.txt"
+    records.write_text(
+        records.read_text().replace("DSC_0004.JPG", "../../../mapping/sensors/records_data/DSC_0001.JPG")
+    )
+    shutil.copy(lund_kapture / "mapping" / "sensors" / "trajectories.txt", traj)
+    with pytest.raises(SemlocError, match=r"query/sensors/records_camera.txt: image name '\.\./\.\./"):
         load_dataset(root)
     with pytest.raises(SemlocError, match="no kapture part 'query_night'"):
         load_kapture(lund_kapture, parts=["query_night"])

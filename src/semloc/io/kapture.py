@@ -24,6 +24,7 @@ import numpy as np
 
 from semloc.errors import SemlocError
 from semloc.geometry import Camera, Pose
+from semloc.io.names import check_name
 
 #: the files of a kapture folder that semloc reads and writes, relative to the folder
 SENSORS_FILE = "sensors/sensors.txt"
@@ -198,8 +199,8 @@ def read_kapture(folder: str | Path) -> list[KaptureImage]:
     images: list[KaptureImage] = []
     seen: dict[str, tuple[int, str]] = {}
     for timestamp, sensor_id in sorted(data.records_camera.key_pairs()):
-        name = data.records_camera[timestamp, sensor_id]
         where = f"{folder / RECORDS_FILE}"
+        name = check_name(data.records_camera[timestamp, sensor_id], where)
         if name in seen:
             raise KaptureFormatError(
                 f"{where}: image {name!r} is recorded twice ({seen[name]} and {(timestamp, sensor_id)})"
