@@ -28,6 +28,7 @@ COMMAND_MODULES = [
     "semloc.cli.map",
     "semloc.cli.localize",
     "semloc.cli.serve",
+    "semloc.cli.viz",
 ]
 
 

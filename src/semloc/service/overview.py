@@ -1,10 +1,9 @@
 """A top-down view of a map for the web page: points and reference cameras projected on the ground.
 
-A map's world frame has no known "up" (a COLMAP or SfM model's gauge is arbitrary), so the ground
-plane is estimated from the reference cameras: photos are taken roughly upright, so the mean of the
-cameras' image-down axes (the camera y axis in world coordinates) points along gravity. The plot's
-vertical axis is the mean viewing direction projected on that plane, so the cameras look "up" the
-plot. The basis is returned so that the page can project a newly localized camera the same way.
+The ground plane is :func:`semloc.viz.maps.ground_basis`'s (the same as the top-down picture of
+``semloc viz map`` and ``GET /map/topdown.png``): the mean of the cameras' image-down axes is gravity,
+the mean viewing direction projected on the ground points "up" the plot. The basis is returned so
+that the page can project a newly localized camera the same way.
 """
 
 from __future__ import annotations
@@ -14,38 +13,11 @@ from typing import Any
 
 import numpy as np
 
+from semloc.viz.maps import ground_basis
+
 #: the most map points sent to the page (a fixed-seed random subset beyond that)
 MAX_PLOT_POINTS = 4000
 PLOT_SEED = 0
-
-
-def _unit(v: np.ndarray) -> np.ndarray | None:
-    n = float(np.linalg.norm(v))
-    return v / n if n > 1e-9 else None
-
-
-def ground_basis(rotations: Sequence[np.ndarray], points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(right, forward, up) unit vectors in world coordinates for a top-down plot.
-
-    ``rotations`` are world→camera rotation matrices. Falls back to the principal axes of the points
-    (smallest-variance axis as up) when the cameras do not agree on a down direction.
-    """
-    rots = [np.asarray(R, dtype=np.float64).reshape(3, 3) for R in rotations]
-    up = _unit(-np.mean([R[1] for R in rots], axis=0)) if rots else None
-    if up is None and len(points) >= 3:
-        centred = points - points.mean(axis=0)
-        _, _, vt = np.linalg.svd(centred[: min(len(centred), 20000)], full_matrices=False)
-        up = vt[2]
-    if up is None:
-        up = np.array([0.0, -1.0, 0.0])
-    view = np.mean([R[2] for R in rots], axis=0) if rots else np.array([0.0, 0.0, 1.0])
-    forward = _unit(view - np.dot(view, up) * up)
-    if forward is None:  # cameras looking straight down (or no cameras): any horizontal axis
-        helper = np.array([1.0, 0.0, 0.0]) if abs(up[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
-        forward = _unit(helper - np.dot(helper, up) * up)
-    assert forward is not None
-    right = np.cross(forward, up)
-    return right, forward, up
 
 
 def map_overview(cameras: Sequence[tuple[str, Any, Any]], points_xyz: np.ndarray) -> dict:
@@ -94,5 +66,6 @@ def map_overview(cameras: Sequence[tuple[str, Any, Any]], points_xyz: np.ndarray
 
 
 def _heading(h: np.ndarray) -> list[float]:
-    u = _unit(np.asarray(h, dtype=np.float64))
-    return [0.0, 1.0] if u is None else u.round(4).tolist()
+    h = np.asarray(h, dtype=np.float64)
+    n = float(np.linalg.norm(h))
+    return [0.0, 1.0] if n <= 1e-9 else (h / n).round(4).tolist()
