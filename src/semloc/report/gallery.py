@@ -1,4 +1,5 @@
-"""Failure gallery: the worst queries, their top retrieved images and the matches drawn on them.
+"""Failure gallery: the worst queries, their top retrieved images and the matches drawn on them
+(by :func:`semloc.viz.plot_matches`, the same picture as ``semloc.viz`` draws for a user).
 
 For each shown query, every retrieved reference image is drawn next to the query with its matches:
 inliers of the final pose in green, other matches in red (blue when the inlier status is unknown
@@ -26,23 +27,13 @@ import cv2
 import numpy as np
 
 from semloc.experiments.records import QueryOutcome, RunRecord
+from semloc.viz import DYNAMIC, new_figure, plot_keypoints, plot_matches, save_figure
 
 logger = logging.getLogger(__name__)
 
-INLIER = (40, 200, 60)
-OUTLIER = (220, 50, 50)
-DYNAMIC = (230, 0, 230)
-UNKNOWN = (60, 120, 230)  # a match whose inlier status is unknown (no query camera or model)
 DYNAMIC_GROUPS = ("human", "vehicle")
-MAX_OUTLIER_LINES = 150
-MAX_INLIER_LINES = 150
-
-
-def _thin(idx: np.ndarray, limit: int) -> np.ndarray:
-    """At most ``limit`` evenly spaced entries (deterministic, keeps the picture readable)."""
-    if len(idx) <= limit:
-        return idx
-    return idx[np.linspace(0, len(idx) - 1, limit).astype(int)]
+#: at most this many match lines of each colour per view
+MAX_LINES = 150
 
 
 @dataclass
@@ -71,71 +62,39 @@ class GalleryEntry:
     retrieval_known: bool = False
 
 
-def _read_rgb(path: Path, max_side: int = 480) -> tuple[np.ndarray, float]:
-    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
-    if img is None:
-        raise FileNotFoundError(f"cannot read image {path}")
-    img = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
-    scale = min(1.0, max_side / max(img.shape[:2]))
-    if scale < 1.0:
-        img = cv2.resize(img, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
-    return img, scale
-
-
-def _pt(p: np.ndarray, scale: float, dx: int = 0) -> tuple[int, int]:
-    return int(round(p[0] * scale)) + dx, int(round(p[1] * scale))
-
-
-def draw_view(entry: GalleryEntry, view: RetrievedView, max_side: int = 480) -> np.ndarray:
-    """Query and reference side by side with inliers (green), outliers (red) and dynamic keypoints."""
-    q, sq = _read_rgb(entry.image_path, max_side)
-    r, sr = _read_rgb(view.image_path, max_side)
-    h = max(q.shape[0], r.shape[0])
-    canvas = np.full((h, q.shape[1] + r.shape[1], 3), 255, np.uint8)
-    canvas[: q.shape[0], : q.shape[1]] = q
-    canvas[: r.shape[0], q.shape[1] :] = r
-    dx = q.shape[1]
-    known = view.inlier is not None
-    inl = view.inlier if view.inlier is not None else np.zeros(len(view.kp_query), bool)
-    for i in _thin(np.flatnonzero(~inl), MAX_OUTLIER_LINES):
-        color = OUTLIER if known else UNKNOWN
-        cv2.line(canvas, _pt(view.kp_query[i], sq), _pt(view.kp_ref[i], sr, dx), color, 1, cv2.LINE_AA)
-    for i in np.flatnonzero(inl):
-        cv2.circle(canvas, _pt(view.kp_query[i], sq), 2, INLIER, -1, cv2.LINE_AA)
-        cv2.circle(canvas, _pt(view.kp_ref[i], sr, dx), 2, INLIER, -1, cv2.LINE_AA)
-    for i in _thin(np.flatnonzero(inl), MAX_INLIER_LINES):
-        cv2.line(canvas, _pt(view.kp_query[i], sq), _pt(view.kp_ref[i], sr, dx), INLIER, 1, cv2.LINE_AA)
-    if entry.dynamic_kp is not None:
-        for p in entry.dynamic_kp:
-            cv2.circle(canvas, _pt(p, sq), 3, DYNAMIC, 1, cv2.LINE_AA)
-    return canvas
+def _caption(entry: GalleryEntry, view: RetrievedView) -> str:
+    if view.inlier is not None:
+        return f"{view.name}: {len(view.kp_query)} matches, {int(view.inlier.sum())} inliers"
+    if entry.fallback:
+        return f"{view.name}: {len(view.kp_query)} matches (fallback pose: RANSAC's inliers are not logged)"
+    return f"{view.name}: {len(view.kp_query)} matches (inliers unknown: no query camera)"
 
 
 def draw_entry(entry: GalleryEntry, path: Path, max_side: int = 420) -> Path:
-    """All retrieved views of a query stacked vertically, with a caption strip per view."""
-    rows = []
-    for view in entry.views:
-        img = draw_view(entry, view, max_side)
-        if view.inlier is not None:
-            caption = f"{view.name}: {len(view.kp_query)} matches, {int(view.inlier.sum())} inliers"
-        elif entry.fallback:
-            caption = f"{view.name}: {len(view.kp_query)} matches (fallback pose: RANSAC's inliers are not logged)"
-        else:
-            caption = f"{view.name}: {len(view.kp_query)} matches (inliers unknown: no query camera)"
-        strip = np.full((22, img.shape[1], 3), 255, np.uint8)
-        cv2.putText(strip, caption[:110], (4, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
-        rows.append(np.vstack([strip, img]))
-    if not rows:
-        img, _ = _read_rgb(entry.image_path, max_side)
-        strip = np.full((22, img.shape[1], 3), 255, np.uint8)
-        cv2.putText(strip, "no retrieved images", (4, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
-        rows.append(np.vstack([strip, img]))
-    width = max(r.shape[1] for r in rows)
-    rows = [np.pad(r, ((0, 0), (0, width - r.shape[1]), (0, 0)), constant_values=255) for r in rows]
-    path.parent.mkdir(parents=True, exist_ok=True)
-    if not cv2.imwrite(str(path), cv2.cvtColor(np.vstack(rows), cv2.COLOR_RGB2BGR)):
-        raise OSError(f"cannot write {path}")
-    return path
+    """All retrieved views of a query stacked vertically (:func:`semloc.viz.plot_matches` each,
+    captioned with its match and inlier counts); the query alone when nothing was retrieved."""
+    rows = max(1, len(entry.views))
+    fig = new_figure(8.4, 4.2 * rows, dpi=90)
+    for i, view in enumerate(entry.views):
+        ax = fig.add_subplot(rows, 1, i + 1)
+        plot_matches(
+            entry.image_path,
+            view.image_path,
+            view.kp_query,
+            view.kp_ref,
+            inliers=view.inlier,
+            highlight0=entry.dynamic_kp,
+            title=_caption(entry, view),
+            max_lines=MAX_LINES,
+            max_side=max_side,
+            ax=ax,
+        )
+    if not entry.views:
+        ax = fig.add_subplot(1, 1, 1)
+        kp = entry.dynamic_kp if entry.dynamic_kp is not None else np.zeros((0, 2))
+        plot_keypoints(entry.image_path, kp, color=DYNAMIC, title="no retrieved images", max_side=max_side, ax=ax)
+    fig.subplots_adjust(left=0.01, right=0.99, bottom=0.01, top=0.95, hspace=0.12)
+    return save_figure(fig, path)
 
 
 def worst_queries(record: RunRecord, n: int) -> list[QueryOutcome]:

@@ -17,6 +17,7 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
+from semloc import viz
 from semloc.experiments.analysis import COMBINED_LABEL, COMBINED_NOTE, analyze, fmt_triplet, ranked_rows
 from semloc.experiments.records import RunRecord
 from semloc.io.atomic import atomic_write_text
@@ -203,16 +204,21 @@ def _rel(path: Path, root: Path) -> str:
 def gallery_html(entries: list[gallery.GalleryEntry], out_dir: Path, root: Path) -> str:
     if not entries:
         return "<p>No gallery: the runs have no per-query localization logs with features and matches.</p>"
+
+    def swatch(color: tuple[int, int, int], text: str) -> str:
+        rgb = ",".join(str(c) for c in color)
+        return f"<span><i class='sw' style='background:rgb({rgb})'></i>{text}</span>"
+
     dynamic = (
-        "<span><i class='sw' style='background:rgb(230,0,230)'></i>query keypoint on a dynamic object "
-        "(human / vehicle)</span>"
+        swatch(viz.DYNAMIC, "query keypoint on a dynamic object (human / vehicle)")
         if any(e.dynamic_kp is not None for e in entries)
         else "<span>(no label images: dynamic keypoints not marked)</span>"
     )
     parts = [
-        "<p class='legend'><span><i class='sw' style='background:rgb(40,200,60)'></i>inlier match</span>"
-        "<span><i class='sw' style='background:rgb(220,50,50)'></i>other match</span>"
-        "<span><i class='sw' style='background:rgb(60,120,230)'></i>match, inlier status unknown</span>"
+        "<p class='legend'>"
+        + swatch(viz.INLIER, "inlier match")
+        + swatch(viz.OUTLIER, "other match")
+        + swatch(viz.UNKNOWN, "match, inlier status unknown")
         + dynamic
         + "</p>"
     ]

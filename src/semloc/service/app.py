@@ -47,6 +47,7 @@ from semloc import __version__
 from semloc.errors import SemlocError
 from semloc.service.overview import map_overview
 from semloc.service.upload import IMAGE_FIELD, UploadError, check_image, discard, read_multipart
+from semloc.service.viz_routes import register_viz_routes
 
 logger = logging.getLogger(__name__)
 
@@ -362,6 +363,7 @@ def create_app(
     async def index() -> FileResponse:
         return FileResponse(STATIC_DIR / "index.html", media_type="text/html")
 
+    register_viz_routes(app)
     app.mount("/static", StaticFiles(directory=STATIC_DIR), name="static")
     _mount_docs(app)
     return app

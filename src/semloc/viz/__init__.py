@@ -26,6 +26,7 @@ from semloc.viz.common import (
     figure_png,
     figure_to_array,
     load_image,
+    new_figure,
     save_figure,
 )
 from semloc.viz.html3d import map_html, map_view_data
@@ -59,6 +60,7 @@ __all__ = [
     "map_html",
     "map_view_data",
     "match_pairs",
+    "new_figure",
     "plot_keypoints",
     "plot_localization",
     "plot_map_topdown",
