@@ -63,7 +63,7 @@ def display_pixels(fig, ax, xy: np.ndarray) -> np.ndarray:
 
 @pytest.fixture(scope="module")
 def lund_pair():
-    """SIFT features of two neighbouring Lund photos, their mutual-NN matches and the inliers of a
+    """SIFT features of two Lund photos two positions apart, their mutual-NN matches and the inliers of a
     fundamental matrix fitted to them (OpenCV USAC, fixed seed)."""
     from semloc.features.base import ExtractorConfig, build_extractor
     from semloc.io.images import read_image
@@ -71,9 +71,9 @@ def lund_pair():
 
     conf = ExtractorConfig(model="sift", variant="", max_keypoints=1024, resize_max=0, grayscale=True, remove_borders=0)
     ext = build_extractor(conf)
-    a, b = read_image(IMAGES / "DSC_0001.JPG"), read_image(IMAGES / "DSC_0002.JPG")
+    a, b = read_image(IMAGES / "DSC_0001.JPG"), read_image(IMAGES / "DSC_0003.JPG")
     fa, fb = ext(a), ext(b)
-    matcher = build_matcher(MatcherConfig(model="nn", features="", ratio_threshold=0.8, mutual=True))
+    matcher = build_matcher(MatcherConfig(model="nn", features="", mutual=True))
     m0, _ = matcher(fa, fb)
     p0, p1 = viz.match_pairs(fa, fb, m0)
     cv2.setRNGSeed(0)

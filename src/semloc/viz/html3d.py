@@ -138,7 +138,7 @@ canvas { display: block; width: 100%; height: 100%; cursor: grab; }
   var P = data.points, C = data.colors, n = P.length / 3;
   var styles = new Array(n);
   for (var i = 0; i < n; i++) { styles[i] = "rgb(" + C[3 * i] + "," + C[3 * i + 1] + "," + C[3 * i + 2] + ")"; }
-  var start = { yaw: 0.0, pitch: 0.6, zoom: 1.0, px: 0.0, py: 0.0 };
+  var start = { yaw: 0.0, pitch: 0.6, zoom: 1.3, px: 0.0, py: 0.0 };
   var v = Object.assign({}, start);
   var radius = Math.max(data.span, 1e-6) * 0.75, W = 0, H = 0, dpr = 1, shown = [];
   function rgb(c) { return "rgb(" + c[0] + "," + c[1] + "," + c[2] + ")"; }
