@@ -129,6 +129,22 @@ def test_bad_matches_are_one_line_errors(lund_pair):
         viz.plot_keypoints(IMAGES / "missing.jpg", fa)
 
 
+def test_results_files_and_cli_refusals_are_one_line(tmp_path, caplog):
+    from semloc.cli import main
+
+    bad = tmp_path / "results.jsonl"
+    bad.write_text('{"name": "a.jpg", "success": false}\n{"name": "b.jpg"\n')
+    with pytest.raises(viz.VizError, match=r"results.jsonl:2: not a JSON record"):
+        viz.read_results(bad)
+    bad.write_text('{"name": "a.jpg", "success": false, "retrieved": []}\n')
+    assert list(viz.read_results(bad)) == ["a.jpg"]
+    assert main(["viz", "map", str(tmp_path / "no-map"), "--output", str(tmp_path / "m.png")]) == 2
+    assert "map folder not found" in caplog.text
+    assert main(["viz", "query", "--map", str(LUND / "colmap"), "--result", str(bad), "c.jpg"]) == 2
+    assert "no record named 'c.jpg'" in caplog.text
+    assert not list(tmp_path.glob("*.png"))
+
+
 def test_ground_truth_cameras_top_down_and_in_3d(tmp_path):
     """The Lund ground-truth model (cameras only, no points): twelve cameras along the facade."""
     fig = viz.plot_map_topdown(LUND / "colmap")
@@ -139,6 +155,12 @@ def test_ground_truth_cameras_top_down_and_in_3d(tmp_path):
     data = json.loads(re.search(r'id="semloc-map-data">(.*?)</script>', page, re.S).group(1))
     assert [c["name"] for c in data["cameras"]] == sorted(f"DSC_{i:04d}.JPG" for i in range(1, 13))
     assert (tmp_path / "gt.html").read_text() == page
+    # the CLI draws a COLMAP model folder too
+    from semloc.cli import main
+
+    assert main(["viz", "map", str(LUND / "colmap"), "--output", str(tmp_path / "gt.png")]) == 0
+    drawn = cv2.imread(str(tmp_path / "gt.png"))[..., ::-1]
+    assert near(drawn, viz.CAMERA, 30).sum() > 12 * 20
 
 
 # -- a map and a localization (slow: the map build takes about a minute on 2 shared cores) ----------

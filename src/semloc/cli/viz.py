@@ -59,8 +59,9 @@ def _check_map(path: Path) -> None:
 
     if not path.is_dir():
         raise SemlocError(f"map folder not found: {path}")
-    if not (path / "manifest.json").is_file() and not (path / "points3D.bin").is_file():
-        raise SemlocError(f"{path} is not a semloc map (no manifest.json) nor a COLMAP model (no points3D.bin)")
+    model = ("points3D.bin", "points3D.txt")
+    if not (path / "manifest.json").is_file() and not any((path / name).is_file() for name in model):
+        raise SemlocError(f"{path} is not a semloc map (no manifest.json) nor a COLMAP model (no points3D.bin/.txt)")
 
 
 def _query_photo(args: argparse.Namespace) -> Path:
