@@ -10,6 +10,9 @@ from __future__ import annotations
 
 import json
 import re
+import shutil
+import subprocess
+import tempfile
 from dataclasses import replace
 from pathlib import Path
 
@@ -284,3 +287,28 @@ def test_service_serves_the_top_down_picture(lund_map):
         assert img is not None and img.std() > 10
         assert near(img[..., ::-1], viz.CAMERA, 30).sum() > 11 * 20
         assert client.get("/map/topdown.png").content == res.content  # drawn once, kept
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not (shutil.which("chromium") or shutil.which("chromium-browser")), reason="no Chromium")
+def test_map_html_draws_in_headless_chromium(localized, tmp_path):
+    """The page's own viewer runs: cameras (blue) and the query (red) exist only once its script drew them."""
+    the_map, result, _ = localized
+    page = viz.map_html(the_map, tmp_path / "map.html", query=result)
+    assert near_count_in_page_colours(page) == 0
+    shot = tmp_path / "shot.png"
+    chromium = shutil.which("chromium") or shutil.which("chromium-browser")
+    cmd = [chromium, "--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking"]
+    cmd += ["--no-first-run", f"--user-data-dir={tempfile.mkdtemp(dir=tmp_path)}", f"--screenshot={shot}"]
+    cmd += ["--window-size=800,600", (tmp_path / "map.html").resolve().as_uri()]
+    proc = subprocess.run(cmd, capture_output=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr.decode()[-2000:]
+    img = cv2.imread(str(shot))[..., ::-1]
+    assert near(img, viz.CAMERA, 30).sum() > 11 * 10
+    assert near(img, viz.QUERY, 30).sum() > 10
+    assert (img < 150).all(axis=-1).sum() > 300  # the points (dark stone colours)
+
+
+def near_count_in_page_colours(page: str) -> int:
+    """How often the camera / query colours are written in the page's CSS (they must come from the data)."""
+    return sum(page.count(f"rgb({','.join(map(str, c))})") for c in (viz.CAMERA, viz.QUERY))
