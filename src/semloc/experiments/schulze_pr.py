@@ -357,32 +357,21 @@ def _max_min_share(masks: np.ndarray, weights: np.ndarray, m: int, tol: float = 
     raise ValueError(f"unknown method {method!r}")
 
 
-def _max_min_share_flow(masks: np.ndarray, w: np.ndarray, m: int, tol: float) -> float:
-    """Exact max–min share via Dinkelbach steps on min cuts of the voter→member flow network.
-
-    ``lam`` is always the ratio of an actual member set (an upper bound); the flow either reaches it
-    for every member (then it is the answer, up to ~1e-11 × total weight) or its min cut names a
-    set with a smaller ratio, which becomes the next ``lam``.
-    """
-    k_n = len(masks)
-    sup = ((masks[:, None] >> np.arange(m, dtype=np.int64)[None, :]) & 1).astype(bool)
-    cover = w @ sup
-    if cover.min() <= 0:
-        return float(cover.min())
-    supf = sup.astype(float)
-    tolf = 1e-12 * max(float(w.sum()), 1.0)
-    lam = float(min(cover.min(), w.sum() / m))
-    # cheap certificate: proportional rebalancing (each voter splits its weight over its members in
-    # inverse proportion to what they already get) gives an allocation, hence a lower bound; when it
-    # reaches the best set ratio found so far, that ratio is the answer
+def _rebalancing_reaches(w: np.ndarray, supf: np.ndarray, lam: float, tolf: float) -> bool:
+    """Cheap certificate: proportional rebalancing (each voter splits its weight over its members in
+    inverse proportion to what they already get) gives an allocation, hence a lower bound; whether
+    it reaches ``lam`` (the best set ratio found so far, which is then the answer)."""
     share = w[:, None] * supf / supf.sum(axis=1, keepdims=True)
     for _ in range(30):
         pull = supf / np.maximum(share.sum(axis=0), tolf)[None, :]
         share = w[:, None] * pull / pull.sum(axis=1, keepdims=True)
-    if share.sum(axis=0).min() >= lam - 10 * tolf:
-        return lam
-    # exact: a sparse greedy start (voters with few members first, each filling its currently
-    # least-filled member up to lam), then augmenting paths; each min cut gives a smaller set ratio
+    return bool(share.sum(axis=0).min() >= lam - 10 * tolf)
+
+
+def _greedy_flow(sup: np.ndarray, w: np.ndarray, lam: float, tolf: float) -> np.ndarray:
+    """A sparse greedy start: voters with few members first, each filling its currently least-filled
+    member up to ``lam``."""
+    k_n, m = sup.shape
     flow = np.zeros((k_n, m))
     level = [0.0] * m
     members_of = [np.flatnonzero(row).tolist() for row in sup]
@@ -398,6 +387,82 @@ def _max_min_share_flow(masks: np.ndarray, w: np.ndarray, m: int, tol: float) ->
             flow[k, i] += give
             level[i] += give
             left -= give
+    return flow
+
+
+def _augmenting_path(
+    flow: np.ndarray, w: np.ndarray, sup: np.ndarray, supf: np.ndarray, lam: float, inflow: np.ndarray, tolf: float
+) -> tuple[list[int], np.ndarray]:
+    """(a path of members, from one that a voter with spare weight supports to one below ``lam``,
+    or [] when there is none; the members reached)."""
+    m = sup.shape[1]
+    spare = (w - flow.sum(axis=1)) > tolf
+    reach = sup[spare].any(axis=0)
+    deficit = lam - inflow
+    adj = ((flow > tolf).T.astype(float) @ supf) > 0.5  # i -> j: a voter feeding i supports j
+    prev = np.full(m, -1)
+    frontier = list(np.flatnonzero(reach))
+    seen = reach.copy()
+    target = next((i for i in frontier if deficit[i] > tolf), -1)
+    while target < 0 and frontier:
+        nxt = []
+        for i in frontier:
+            for j in np.flatnonzero(adj[i] & ~seen):
+                seen[j] = True
+                prev[j] = i
+                nxt.append(j)
+                if deficit[j] > tolf:
+                    target = j
+                    break
+            if target >= 0:
+                break
+        frontier = nxt
+    if target < 0:
+        return [], seen
+    path = [target]
+    while prev[path[-1]] >= 0:
+        path.append(prev[path[-1]])
+    path.reverse()
+    return path, seen
+
+
+def _augment(flow: np.ndarray, w: np.ndarray, sup: np.ndarray, path: list[int], deficit: float, tolf: float) -> None:
+    """Push as much as the path allows (at most ``deficit``) along it, in place."""
+    resid = w - flow.sum(axis=1)
+    spare = resid > tolf
+    amount = deficit
+    k0 = int(np.argmax(np.where(sup[:, path[0]] & spare, resid, -1.0)))
+    amount = min(amount, resid[k0])
+    hops = []
+    for src, dst in itertools.pairwise(path):
+        k = int(np.argmax(np.where(sup[:, dst], flow[:, src], -1.0)))
+        hops.append((k, src, dst))
+        amount = min(amount, flow[k, src])
+    flow[k0, path[0]] += amount
+    for k, src, dst in hops:
+        flow[k, src] -= amount
+        flow[k, dst] += amount
+
+
+def _max_min_share_flow(masks: np.ndarray, w: np.ndarray, m: int, tol: float) -> float:
+    """Exact max–min share via Dinkelbach steps on min cuts of the voter→member flow network.
+
+    ``lam`` is always the ratio of an actual member set (an upper bound); the flow either reaches it
+    for every member (then it is the answer, up to ~1e-11 × total weight) or its min cut names a
+    set with a smaller ratio, which becomes the next ``lam``.
+    """
+    k_n = len(masks)
+    sup = ((masks[:, None] >> np.arange(m, dtype=np.int64)[None, :]) & 1).astype(bool)
+    cover = w @ sup
+    if cover.min() <= 0:
+        return float(cover.min())
+    supf = sup.astype(float)
+    tolf = 1e-12 * max(float(w.sum()), 1.0)
+    lam = float(min(cover.min(), w.sum() / m))
+    if _rebalancing_reaches(w, supf, lam, tolf):
+        return lam
+    # exact: the greedy start, then augmenting paths; each min cut gives a smaller set ratio
+    flow = _greedy_flow(sup, w, lam, tolf)
     inflow = flow.sum(axis=0)
     budget = 20 * (k_n + m)  # augmentations before giving up on the flow (then: the LP)
     while True:
@@ -405,46 +470,10 @@ def _max_min_share_flow(masks: np.ndarray, w: np.ndarray, m: int, tol: float) ->
             budget -= 1
             if budget < 0:  # pragma: no cover - a safeguard against creeping float augmentations
                 return _max_min_share_lp(masks, w, m, tol)
-            resid = w - flow.sum(axis=1)
-            spare = resid > tolf
-            reach = sup[spare].any(axis=0)
-            deficit = lam - inflow
-            adj = ((flow > tolf).T.astype(float) @ supf) > 0.5  # i -> j: a voter feeding i supports j
-            prev = np.full(m, -1)
-            frontier = list(np.flatnonzero(reach))
-            seen = reach.copy()
-            target = next((i for i in frontier if deficit[i] > tolf), -1)
-            while target < 0 and frontier:
-                nxt = []
-                for i in frontier:
-                    for j in np.flatnonzero(adj[i] & ~seen):
-                        seen[j] = True
-                        prev[j] = i
-                        nxt.append(j)
-                        if deficit[j] > tolf:
-                            target = j
-                            break
-                    if target >= 0:
-                        break
-                frontier = nxt
-            if target < 0:
+            path, seen = _augmenting_path(flow, w, sup, supf, lam, inflow, tolf)
+            if not path:
                 break
-            path = [target]
-            while prev[path[-1]] >= 0:
-                path.append(prev[path[-1]])
-            path.reverse()
-            amount = deficit[target]
-            k0 = int(np.argmax(np.where(sup[:, path[0]] & spare, resid, -1.0)))
-            amount = min(amount, resid[k0])
-            hops = []
-            for src, dst in itertools.pairwise(path):
-                k = int(np.argmax(np.where(sup[:, dst], flow[:, src], -1.0)))
-                hops.append((k, src, dst))
-                amount = min(amount, flow[k, src])
-            flow[k0, path[0]] += amount
-            for k, src, dst in hops:
-                flow[k, src] -= amount
-                flow[k, dst] += amount
+            _augment(flow, w, sup, path, lam - inflow[path[-1]], tolf)
             inflow = flow.sum(axis=0)
         if inflow.sum() >= m * lam - 10 * m * tolf:
             return lam

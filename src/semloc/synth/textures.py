@@ -653,13 +653,7 @@ def traffic_light(size: int = 64) -> tuple[np.ndarray, np.ndarray]:
 # -- dynamic objects ------------------------------------------------------------------------------
 
 
-def vehicle_atlas(rng: np.random.Generator, kind: str, size: int = 512) -> tuple[np.ndarray, np.ndarray]:
-    """Texture atlas of a vehicle model and its night emission (lamps).
-
-    Regions (u0, v0, u1, v1 in [0,1], v = 0 at the image top): see :data:`VEHICLE_REGIONS`.
-    """
-    img = np.zeros((size, size, 3), np.float32)
-    emit = np.zeros_like(img)
+def _vehicle_paint(rng: np.random.Generator, kind: str) -> np.ndarray:
     paint = np.array(
         rng.choice(
             [
@@ -677,10 +671,13 @@ def vehicle_atlas(rng: np.random.Generator, kind: str, size: int = 512) -> tuple
     )
     if kind == "bus":
         paint = np.array(rng.choice([[0.9, 0.75, 0.1], [0.2, 0.35, 0.7], [0.85, 0.15, 0.1]]), np.float32)
+    return paint
+
+
+def _vehicle_side(rng: np.random.Generator, kind: str, paint: np.ndarray, size: int) -> np.ndarray:
+    """The side region (rows 0..size/2): lower body, the window band above, arches, trim, adverts."""
     s2 = size // 2
-    body = colour_field(paint, s2, size, fbm(rng, s2, size, cell=32, octaves=3), 0.06)
-    # side region (rows 0..s2): lower body + window band above
-    side = body.copy()
+    side = colour_field(paint, s2, size, fbm(rng, s2, size, cell=32, octaves=3), 0.06)
     win_top, win_bot = int(s2 * 0.08), int(s2 * (0.45 if kind != "bus" else 0.5))
     side[win_top:win_bot] = np.array([0.12, 0.15, 0.2]) * (
         0.8 + 0.4 * np.linspace(1, 0, win_bot - win_top)[:, None, None]
@@ -704,9 +701,14 @@ def vehicle_atlas(rng: np.random.Generator, kind: str, size: int = 512) -> tuple
         side[int(s2 * 0.1) : int(s2 * 0.3), int(size * 0.05) : int(size * 0.95)] = text_block(
             word, int(size * 0.95) - int(size * 0.05), int(s2 * 0.3) - int(s2 * 0.1), (0.05, 0.05, 0.05), paint * 1.1
         )
-    img[:s2] = side
-    # front (rows s2..3/4, cols 0..s2) and back (cols s2..size)
-    q = size // 4
+    return side
+
+
+def _vehicle_ends(
+    rng: np.random.Generator, paint: np.ndarray, size: int, emit: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Front and back (rows size/2..3/4): grille, lamps (their light into ``emit``), plates, windows."""
+    s2, q = size // 2, size // 4
     front = colour_field(paint, q, s2, fbm(rng, q, s2, cell=16, octaves=2), 0.06)
     back = front.copy()
     front[int(q * 0.45) : int(q * 0.7), int(s2 * 0.3) : int(s2 * 0.7)] = 0.1  # grille
@@ -727,11 +729,10 @@ def vehicle_atlas(rng: np.random.Generator, kind: str, size: int = 512) -> tuple
         reg[int(q * 0.74) : int(q * 0.74) + plate.shape[0], int(s2 * 0.32) : int(s2 * 0.32) + plate.shape[1]] = plate
     back[int(q * 0.05) : int(q * 0.28), int(s2 * 0.1) : int(s2 * 0.9)] = 0.12  # rear window
     front[int(q * 0.0) : int(q * 0.25), int(s2 * 0.1) : int(s2 * 0.9)] = 0.15  # windscreen
-    img[s2 : s2 + q, :s2] = front
-    img[s2 : s2 + q, s2:] = back
-    # roof (rows 3/4..1) and wheels (last 64 columns of that band)
-    img[s2 + q :] = colour_field(paint * 0.9, q, size, fbm(rng, q, size, cell=16, octaves=2), 0.05)
-    tyre = img[s2 + q :, -q:]
+    return front, back
+
+
+def _draw_wheel(tyre: np.ndarray, q: int) -> None:
     tyre[:] = 0.06
     cv2.circle(tyre, (q // 2, q // 2), int(q * 0.3), (0.55, 0.55, 0.57), -1, cv2.LINE_AA)
     for a in range(5):
@@ -744,6 +745,22 @@ def vehicle_atlas(rng: np.random.Generator, kind: str, size: int = 512) -> tuple
             3,
             cv2.LINE_AA,
         )
+
+
+def vehicle_atlas(rng: np.random.Generator, kind: str, size: int = 512) -> tuple[np.ndarray, np.ndarray]:
+    """Texture atlas of a vehicle model and its night emission (lamps).
+
+    Regions (u0, v0, u1, v1 in [0,1], v = 0 at the image top): see :data:`VEHICLE_REGIONS`.
+    """
+    img = np.zeros((size, size, 3), np.float32)
+    emit = np.zeros_like(img)
+    paint = _vehicle_paint(rng, kind)
+    s2, q = size // 2, size // 4
+    img[:s2] = _vehicle_side(rng, kind, paint, size)
+    img[s2 : s2 + q, :s2], img[s2 : s2 + q, s2:] = _vehicle_ends(rng, paint, size, emit)
+    # roof (rows 3/4..1) and wheels (last 64 columns of that band)
+    img[s2 + q :] = colour_field(paint * 0.9, q, size, fbm(rng, q, size, cell=16, octaves=2), 0.05)
+    _draw_wheel(img[s2 + q :, -q:], q)
     img += grain(rng, size, size, 0.015)[..., None]
     return to_uint8(img), to_uint8(emit)
 

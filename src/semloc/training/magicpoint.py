@@ -136,6 +136,44 @@ def heatmap_map(
     return acc.value()
 
 
+def _magicpoint_resume(conf: MagicPointConfig, ckpt_path: Path, net: SuperPointNet, opt) -> tuple[int, float, int]:
+    """(step, best val mAP, its step) from the checkpoint (which must be of the same run), or a fresh start."""
+    state = load_training_state(ckpt_path)
+    if state is None:
+        return 0, -1.0, -1
+    check_same_config(
+        state["config"],
+        conf,
+        ckpt_path,
+        ignore=(
+            "steps",
+            "max_minutes",
+            "num_threads",
+            "val_every",
+            "checkpoint_every",
+            "precision",
+            "batch_size",
+            "crop",
+        ),
+    )
+    net.load_state_dict(state["model"])
+    opt.load_state_dict(state["optimizer"])
+    step, best, best_step = state["step"], state["best_map"], state["best_step"]
+    logger.info("resuming MagicPoint from step %d (best val mAP %.3f at %d)", step, best, best_step)
+    return step, best, best_step
+
+
+def _magicpoint_loss(net: SuperPointNet, conf: MagicPointConfig, step: int) -> torch.Tensor:
+    """The detector loss of training step ``step``'s batch (data-set index = step·batch + b:
+    resumable, distinct images while the batch size is fixed)."""
+    images, labels = shapes_batch(
+        conf.shapes, conf.seed, range(step * conf.batch_size, (step + 1) * conf.batch_size), conf.crop
+    )
+    with autocast(conf.precision):
+        logits = net.detector_logits(net.encode(images))
+    return detector_loss(logits.float(), labels)
+
+
 def train_magicpoint(conf: MagicPointConfig) -> Path:
     """Train (or resume) MagicPoint; returns the exported best weights (public format, float16)."""
     set_threads(conf.num_threads)
@@ -145,28 +183,7 @@ def train_magicpoint(conf: MagicPointConfig) -> Path:
     torch.manual_seed(conf.seed)
     net = SuperPointNet(descriptor=False, batchnorm=conf.batchnorm)
     opt = torch.optim.Adam(net.parameters(), lr=conf.lr)
-    state = load_training_state(ckpt_path)
-    step, best, best_step = 0, -1.0, -1
-    if state is not None:
-        check_same_config(
-            state["config"],
-            conf,
-            ckpt_path,
-            ignore=(
-                "steps",
-                "max_minutes",
-                "num_threads",
-                "val_every",
-                "checkpoint_every",
-                "precision",
-                "batch_size",
-                "crop",
-            ),
-        )
-        net.load_state_dict(state["model"])
-        opt.load_state_dict(state["optimizer"])
-        step, best, best_step = state["step"], state["best_map"], state["best_step"]
-        logger.info("resuming MagicPoint from step %d (best val mAP %.3f at %d)", step, best, best_step)
+    step, best, best_step = _magicpoint_resume(conf, ckpt_path, net, opt)
     val_images, val_gt = validation_set(conf.shapes, conf.seed, conf.val_size)
     start = time.time()
     bar = tqdm(total=conf.steps, initial=step, desc="magicpoint", unit="step")
@@ -190,13 +207,7 @@ def train_magicpoint(conf: MagicPointConfig) -> Path:
             logger.info("time budget of %.1f min reached at step %d", conf.max_minutes, step)
             break
         net.train()
-        # data-set index = step·batch + b (resumable; distinct images while the batch size is fixed)
-        images, labels = shapes_batch(
-            conf.shapes, conf.seed, range(step * conf.batch_size, (step + 1) * conf.batch_size), conf.crop
-        )
-        with autocast(conf.precision):
-            logits = net.detector_logits(net.encode(images))
-        loss = detector_loss(logits.float(), labels)
+        loss = _magicpoint_loss(net, conf, step)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()

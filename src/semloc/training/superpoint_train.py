@@ -139,6 +139,56 @@ def init_from_magicpoint(net: SuperPointNet, path: str | Path, state: dict | Non
     net.load_state_dict({**own, **copied})
 
 
+def _superpoint_batch(items: list, labels: dict, conf: SuperPointTrainConfig, step: int) -> tuple[torch.Tensor, ...]:
+    """(img0, img1, labels0, labels1, valid1, homographies) of training step ``step`` (seeded by it)."""
+    rng = np.random.default_rng([conf.seed, step])
+    batch = [
+        make_pair(items[int(i)], labels[items[int(i)].key], conf, rng)
+        for i in rng.integers(0, len(items), conf.batch_size)
+    ]
+    img0 = torch.from_numpy(np.stack([b[0] for b in batch]))[:, None]
+    img1 = torch.from_numpy(np.stack([b[2] for b in batch]))[:, None]
+    return (img0, img1, *(torch.from_numpy(np.stack([b[k] for b in batch])) for k in (1, 3, 4, 5)))
+
+
+def _superpoint_losses(net: SuperPointNet, batch: tuple[torch.Tensor, ...], conf: SuperPointTrainConfig):
+    """(detector loss, descriptor loss) of one batch."""
+    img0, img1, lab0, lab1, valid1, Hs = batch
+    with autocast(conf.precision):
+        out0, out1 = net(img0), net(img1)
+    det = detector_loss(out0["logits"].float(), lab0) + detector_loss(out1["logits"].float(), lab1, valid1)
+    desc = descriptor_loss(
+        F.normalize(out0["descriptors"].float(), dim=1),
+        F.normalize(out1["descriptors"].float(), dim=1),
+        Hs,
+        valid1,
+        conf,
+    )
+    return det, desc
+
+
+def _superpoint_start(conf: SuperPointTrainConfig, ckpt_path: Path, state, init_state):
+    """(network, optimizer, step) — fresh, resumed from the checkpoint, or initialised from MagicPoint."""
+    torch.manual_seed(conf.seed)
+    net = SuperPointNet(descriptor=True, batchnorm=True)
+    opt = torch.optim.Adam(net.parameters(), lr=conf.lr)
+    step = 0
+    if state is not None:
+        check_same_config(
+            state["config"],
+            conf,
+            ckpt_path,
+            ignore=("steps", "max_minutes", "num_threads", "checkpoint_every", "precision"),
+        )
+        net.load_state_dict(state["model"])
+        opt.load_state_dict(state["optimizer"])
+        step = state["step"]
+        logger.info("resuming SuperPoint from step %d", step)
+    elif conf.init:
+        init_from_magicpoint(net, conf.init, init_state)
+    return net, opt, step
+
+
 def train_superpoint(conf: SuperPointTrainConfig) -> Path:
     """Train (or resume) SuperPoint; returns the exported weights (public format, float16)."""
     set_threads(conf.num_threads)
@@ -157,23 +207,7 @@ def train_superpoint(conf: SuperPointTrainConfig) -> Path:
     if not items:
         raise RuntimeError(f"no training crop of {conf.sources} has pseudo labels in {conf.pseudo_labels}")
     logger.info("SuperPoint training on %d crops", len(items))
-    torch.manual_seed(conf.seed)
-    net = SuperPointNet(descriptor=True, batchnorm=True)
-    opt = torch.optim.Adam(net.parameters(), lr=conf.lr)
-    step = 0
-    if state is not None:
-        check_same_config(
-            state["config"],
-            conf,
-            ckpt_path,
-            ignore=("steps", "max_minutes", "num_threads", "checkpoint_every", "precision"),
-        )
-        net.load_state_dict(state["model"])
-        opt.load_state_dict(state["optimizer"])
-        step = state["step"]
-        logger.info("resuming SuperPoint from step %d", step)
-    elif conf.init:
-        init_from_magicpoint(net, conf.init, init_state)
+    net, opt, step = _superpoint_start(conf, ckpt_path, state, init_state)
     start = time.time()
     bar = tqdm(total=conf.steps, initial=step, desc="superpoint", unit="step")
     hist: list[tuple[float, float]] = []
@@ -189,27 +223,7 @@ def train_superpoint(conf: SuperPointTrainConfig) -> Path:
             logger.info("time budget of %.1f min reached at step %d", conf.max_minutes, step)
             break
         net.train()
-        rng = np.random.default_rng([conf.seed, step])
-        batch = [
-            make_pair(items[int(i)], labels[items[int(i)].key], conf, rng)
-            for i in rng.integers(0, len(items), conf.batch_size)
-        ]
-        img0 = torch.from_numpy(np.stack([b[0] for b in batch]))[:, None]
-        img1 = torch.from_numpy(np.stack([b[2] for b in batch]))[:, None]
-        lab0 = torch.from_numpy(np.stack([b[1] for b in batch]))
-        lab1 = torch.from_numpy(np.stack([b[3] for b in batch]))
-        valid1 = torch.from_numpy(np.stack([b[4] for b in batch]))
-        Hs = torch.from_numpy(np.stack([b[5] for b in batch]))
-        with autocast(conf.precision):
-            out0, out1 = net(img0), net(img1)
-        det = detector_loss(out0["logits"].float(), lab0) + detector_loss(out1["logits"].float(), lab1, valid1)
-        desc = descriptor_loss(
-            F.normalize(out0["descriptors"].float(), dim=1),
-            F.normalize(out1["descriptors"].float(), dim=1),
-            Hs,
-            valid1,
-            conf,
-        )
+        det, desc = _superpoint_losses(net, _superpoint_batch(items, labels, conf, step), conf)
         loss = det + conf.descriptor_weight * desc
         opt.zero_grad(set_to_none=True)
         loss.backward()
