@@ -419,9 +419,9 @@ def _augmenting_path(
         frontier = nxt
     if target < 0:
         return [], seen
-    path = [target]
+    path = [int(target)]
     while prev[path[-1]] >= 0:
-        path.append(prev[path[-1]])
+        path.append(int(prev[path[-1]]))
     path.reverse()
     return path, seen
 
