@@ -66,8 +66,8 @@ class Row:
         return [self.label, self.mode, str(len(s)), f"{p50:.2f}", f"{p95:.2f}", self.note]
 
 
-def _env(threads: int) -> dict[str, str]:
-    env = {**os.environ, "OMP_NUM_THREADS": str(threads), "PYTHONPATH": str(ROOT / "src")}
+def _env(threads: int, src: Path = ROOT / "src") -> dict[str, str]:
+    env = {**os.environ, "OMP_NUM_THREADS": str(threads), "PYTHONPATH": str(src)}
     return env
 
 
@@ -107,7 +107,7 @@ def small_case(out: Path, small_dir: Path | None, num_queries: int, prebuilt: Pa
     )
 
 
-def cli_per_photo(case: Case, runs: int, threads: int, work: Path) -> Row:
+def cli_per_photo(case: Case, runs: int, threads: int, work: Path, src: Path = ROOT / "src") -> Row:
     seconds = []
     inner = []
     for i in range(runs):
@@ -119,7 +119,7 @@ def cli_per_photo(case: Case, runs: int, threads: int, work: Path) -> Row:
         if intr is not None:
             cmd += ["--intrinsics", json.dumps(intr)]
         t0 = time.perf_counter()
-        proc = subprocess.run(cmd, env=_env(threads), capture_output=True, text=True)
+        proc = subprocess.run(cmd, env=_env(threads, src), capture_output=True, text=True)
         seconds.append(time.perf_counter() - t0)
         if proc.returncode != 0:
             raise SystemExit(f"semloc localize failed ({proc.returncode}): {proc.stderr[-2000:]}")
@@ -143,7 +143,7 @@ def _peak_rss_mib(pid: int) -> float:
     return float("nan")
 
 
-def service_warm(case: Case, runs: int, threads: int, work: Path) -> tuple[Row, float, float]:
+def service_warm(case: Case, runs: int, threads: int, work: Path, src: Path = ROOT / "src") -> tuple[Row, float, float]:
     """(row of warm request times, start-up seconds, peak RSS MiB)."""
     import httpx
 
@@ -153,7 +153,7 @@ def service_warm(case: Case, runs: int, threads: int, work: Path) -> tuple[Row, 
     cmd += ["--threads", str(threads), "--queue", "0", "--temp-dir", str(work / "service-temp")]
     log = open(work / "service.log", "wb")  # noqa: SIM115 - closed below
     t0 = time.perf_counter()
-    proc = subprocess.Popen(cmd, env=_env(threads), stdout=log, stderr=subprocess.STDOUT)
+    proc = subprocess.Popen(cmd, env=_env(threads, src), stdout=log, stderr=subprocess.STDOUT)
     try:
         while True:
             if proc.poll() is not None:
@@ -202,6 +202,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--cli-runs", type=int, default=5)
     parser.add_argument("--service-runs", type=int, default=10)
     parser.add_argument("--threads", type=int, default=2, help="torch threads (CLI and service alike)")
+    parser.add_argument(
+        "--baseline-src",
+        type=Path,
+        help="also measure this source tree (e.g. a git worktree of an earlier commit), in the same run",
+    )
     args = parser.parse_args(argv)
     logging.basicConfig(
         level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s", datefmt="%H:%M:%S"
@@ -213,14 +218,21 @@ def main(argv: list[str] | None = None) -> int:
         cases.append(small_case(args.output, args.small_dir, args.small_queries, args.small_map))
     rows: list[Row] = []
     extra: list[str] = []
+    sources = [("", ROOT / "src")]
+    if args.baseline_src:
+        sources.insert(0, (f" [{args.baseline_src.parent.name}/{args.baseline_src.name}]", args.baseline_src))
     for case in cases:
-        work = args.output / ("work-" + case.map_dir.name)
-        work.mkdir(parents=True, exist_ok=True)
-        rows.append(cli_per_photo(case, args.cli_runs, args.threads, work))
-        row, startup, rss = service_warm(case, args.service_runs, args.threads, work)
-        row.note = f"start-up {startup:.1f} s; peak RSS {rss:.0f} MiB"
-        rows.append(row)
-        extra.append(f"- {case.label}: service peak memory (VmHWM) {rss:.0f} MiB, start-up {startup:.1f} s")
+        for tag, src in sources:
+            work = args.output / ("work-" + case.map_dir.name + tag.strip(" []").replace("/", "-"))
+            work.mkdir(parents=True, exist_ok=True)
+            row = cli_per_photo(case, args.cli_runs, args.threads, work, src)
+            row.label += tag
+            rows.append(row)
+            row, startup, rss = service_warm(case, args.service_runs, args.threads, work, src)
+            row.label += tag
+            row.note = f"start-up {startup:.1f} s; peak RSS {rss:.0f} MiB"
+            rows.append(row)
+            extra.append(f"- {case.label}{tag}: service peak memory (VmHWM) {rss:.0f} MiB, start-up {startup:.1f} s")
 
     load = os.getloadavg()
     print(f"## Localization latency ({time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())})")
