@@ -119,8 +119,8 @@ def recall_table(run: Path, dataset, conf) -> str:
     import dataclasses
 
     from semloc.evaluation.evaluate import evaluate, format_recall_table
+    from semloc.matching.on_demand import OnDemandMatcher
     from semloc.pipeline.localize import localize, read_log
-    from semloc.pipeline.progressive import OnDemandMatcher
 
     def one(stage: str, name: str) -> Path:
         hits = sorted(run.glob(f"{stage}/*/{name}"))

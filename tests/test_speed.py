@@ -254,8 +254,8 @@ def test_progressive_on_tiny_benchmark(tiny_pipeline_run, tmp_path):
     """On the rendered benchmark with on-demand mutual-NN matching: queries that pass the rule
     stop before their full top-n, the others match all of it, and poses match the full run's."""
     from semloc.geometry import pose_error
+    from semloc.matching.on_demand import OnDemandMatcher
     from semloc.pipeline.localize import localize, read_log
-    from semloc.pipeline.progressive import OnDemandMatcher
 
     run, conf, dataset, feats, model, pairs, loc_conf = _tiny_progressive(tiny_pipeline_run)
     out = tmp_path / "progressive"
@@ -283,8 +283,8 @@ def test_progressive_localization_on_worker_processes_is_the_local_one(tiny_pipe
     driver reading the features and storing what the workers matched) gives the local run's log:
     the same references matched per query, the same stop, the same pose; and the same matches file."""
     from semloc.io.h5 import iter_entries
+    from semloc.matching.on_demand import OnDemandMatcher
     from semloc.pipeline.localize import localize, read_log
-    from semloc.pipeline.progressive import OnDemandMatcher
     from semloc.runtime.executor import ExecutorConfig
 
     run, conf, dataset, feats, model, pairs, loc_conf = _tiny_progressive(tiny_pipeline_run)
@@ -327,8 +327,8 @@ def test_bf16_and_float32_give_the_same_poses_on_tiny(tiny_pipeline_run, tmp_pat
     retrieved images each): the same queries are localized, at the same poses within a few centimetres."""
     from semloc.localization import LocalizationConfig
     from semloc.matching.base import MatcherConfig
+    from semloc.matching.on_demand import OnDemandMatcher
     from semloc.pipeline.localize import localize, read_log
-    from semloc.pipeline.progressive import OnDemandMatcher
 
     run, conf, dataset = tiny_pipeline_run["result"], tiny_pipeline_run["conf"], tiny_pipeline_run["dataset"]
     feats = run.stages["features"].outputs["features"]

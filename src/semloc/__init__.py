@@ -38,7 +38,7 @@ _LAZY = {
     "Pose": ("semloc.geometry", "Pose"),
     "build_extractor": ("semloc.features.base", "build_extractor"),
     "build_matcher": ("semloc.matching.base", "build_matcher"),
-    "matches_as_pairs": ("semloc.localization.core", "matches_as_pairs"),
+    "matches_as_pairs": ("semloc.io.matches", "matches0_to_pairs"),
     "localize_query": ("semloc.localization.core", "localize_query"),
     "ReferenceModel": ("semloc.localization.model", "ReferenceModel"),
     "Map": ("semloc.map.api", "Map"),

@@ -36,8 +36,9 @@ def missing_dependency_message(err: ModuleNotFoundError) -> str | None:
     return None
 
 
-class CheckpointError(SemlocError, ValueError):
-    """A model checkpoint is missing, unreadable or does not fit the network; the message names the file."""
+class CheckpointError(SemlocError, ValueError, RuntimeError):
+    """A model or training checkpoint is missing, unreadable, does not fit the network or belongs to
+    another run; the message names the file."""
 
 
 class MissingEntryError(SemlocError, KeyError):

@@ -21,12 +21,18 @@ from typing import Any
 import numpy as np
 
 from semloc.config import field, to_dict
+from semloc.errors import SemlocError
 from semloc.evaluation.metrics import ALL, Metrics
 from semloc.evaluation.thresholds import Threshold, parse_thresholds
 from semloc.geometry import Pose, pose_error
 from semloc.io.atomic import atomic_write_text
 
 logger = logging.getLogger(__name__)
+
+
+class EvaluationInputError(SemlocError, ValueError):
+    """A conditions or results file that cannot be read; the message names the file and line."""
+
 
 AACHEN_THRESHOLDS = [[0.25, 2.0], [0.5, 5.0], [5.0, 10.0]]
 FOURSEASONS_THRESHOLDS = [[0.10, 0.0], [0.20, 0.0], [0.50, 0.0]]
@@ -300,7 +306,7 @@ def read_conditions(path: str | Path) -> dict[str, str]:
             continue
         parts = line.split()
         if len(parts) != 2:
-            raise ValueError(f"{path}:{lineno}: expected 'name condition', got {line!r}")
+            raise EvaluationInputError(f"{path}:{lineno}: expected 'name condition', got {line!r}")
         out[parts[0]] = parts[1]
     return out
 

@@ -47,6 +47,7 @@ import numpy as np
 
 from semloc.errors import MissingEntryError, SemlocError
 from semloc.io.atomic import _fsync_dir, atomic_path, atomic_write_text
+from semloc.io.matches import matches0_to_pairs
 
 logger = logging.getLogger(__name__)
 
@@ -619,9 +620,8 @@ def read_matches(path: str | Path, name0: str, name1: str) -> tuple[np.ndarray, 
             raise MissingEntryError(f"pair ({name0}, {name1}) not found in {path}")
         m0 = grp["matches0"][()].astype(np.int64)
         s0 = grp["matching_scores0"][()].astype(np.float32)
-    idx0 = np.flatnonzero(m0 >= 0)
-    matches = np.stack([idx0, m0[idx0]], -1)
-    scores = s0[idx0]
+    matches = matches0_to_pairs(m0)
+    scores = s0[matches[:, 0]]
     if reverse:
         matches = matches[:, ::-1]
     return matches, scores

@@ -2,6 +2,7 @@
 PnP-RANSAC and the progressive early-stop rule (:mod:`semloc.localization.core`). Running it over a
 dataset — logs, resume, workers — is the pipeline's (:mod:`semloc.pipeline.localize`)."""
 
+from semloc.io.matches import matches0_to_pairs as matches_as_pairs
 from semloc.localization.config import LocalizationConfig
 from semloc.localization.core import (
     Correspondences,
@@ -11,7 +12,6 @@ from semloc.localization.core import (
     covisibility_clusters,
     gather_correspondences,
     localize_query,
-    matches_as_pairs,
     passes_early_stop,
     query_seed,
 )

@@ -28,6 +28,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from semloc.errors import SemlocError
 from semloc.geometry import COLMAP_PIXEL_OFFSET, Camera, Pose
 from semloc.io.features import Features
 from semloc.io.inliers import QueryInliers
@@ -44,6 +45,10 @@ MatchFn = Callable[[str, str], np.ndarray]
 PairMatches = Mapping[str, np.ndarray]
 
 _NO_MATCHES = np.zeros((0, 2), np.int64)
+
+
+class LocalizationInputError(SemlocError, ValueError):
+    """Matches that do not fit the features or the model they are said to come from (one line)."""
 
 
 @dataclass
@@ -108,12 +113,6 @@ def as_match_fn(matches: PairMatches | MatchFn) -> MatchFn:
     return lambda query, reference: pair_matches.get(reference, _NO_MATCHES)
 
 
-def matches_as_pairs(m0: np.ndarray) -> np.ndarray:
-    """``matches0`` (reference index or -1 per query keypoint) → (K, 2) (query, reference) indices."""
-    valid = np.flatnonzero(m0 >= 0)
-    return np.stack([valid, m0[valid]], 1).astype(np.int64)
-
-
 def correspondences_from_matches(
     query: str, matches_by_ref: Sequence[tuple[str, np.ndarray]], model: ReferenceModel
 ) -> Correspondences:
@@ -127,7 +126,7 @@ def correspondences_from_matches(
             continue
         ids = model.point_ids(ref)
         if m[:, 1].max() >= len(ids):
-            raise ValueError(
+            raise LocalizationInputError(
                 f"matches of ({query}, {ref}) index keypoint {m[:, 1].max()} but the model image has "
                 f"{len(ids)}: the reference features differ from those the model was built with"
             )
@@ -203,7 +202,9 @@ def _solve(q: _Query, corr: Correspondences, model: ReferenceModel, conf: Locali
     if len(corr) == 0:
         return None
     if corr.keypoint.max() >= len(q.keypoints):
-        raise ValueError(f"matches index query keypoint {corr.keypoint.max()} of {len(q.keypoints)}")
+        raise LocalizationInputError(
+            f"{q.name}: matches index query keypoint {corr.keypoint.max()} but the query has {len(q.keypoints)}"
+        )
     p2d = q.keypoints[corr.keypoint] + COLMAP_PIXEL_OFFSET
     p3d = model.xyz(corr.point3D)
     if q.weights is not None:

@@ -16,6 +16,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from semloc.config import ConfigError
 from semloc.matching.base import MATCHERS, Matcher
 
 #: largest score range (max - min of the couplings) for the mat-vec evaluation; float64 exp
@@ -140,16 +141,16 @@ class SinkhornMatcher(Matcher):
     def __init__(self, conf):
         super().__init__(conf)
         if conf.temperature <= 0:
-            raise ValueError(f"matcher config 'temperature' must be > 0, got {conf.temperature}")
+            raise ConfigError(f"matching.temperature: must be > 0, got {conf.temperature}")
         if conf.sinkhorn_iterations < 1:
-            raise ValueError(f"matcher config 'sinkhorn_iterations' must be >= 1, got {conf.sinkhorn_iterations}")
+            raise ConfigError(f"matching.sinkhorn_iterations: must be >= 1, got {conf.sinkhorn_iterations}")
         dustbin = conf.options.get("dustbin_score", "auto")
         if dustbin != "auto":
             try:
                 dustbin = float(dustbin)
             except (TypeError, ValueError) as err:
-                raise ValueError(
-                    f"matcher option 'options.dustbin_score' must be a number or 'auto', got {dustbin!r}"
+                raise ConfigError(
+                    f"matching.options.dustbin_score: must be a number or 'auto', got {dustbin!r}"
                 ) from err
         self.dustbin_score: float | str = dustbin
         self.dustbin_radius = float(conf.options.get("dustbin_radius", 4.0))

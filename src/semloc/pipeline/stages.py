@@ -52,10 +52,10 @@ from semloc.localization.model import ReferenceModel
 from semloc.matching.base import MATCHERS, matcher_key
 from semloc.matching.guided import pose_geometry
 from semloc.matching.match import match
+from semloc.matching.on_demand import OnDemandMatcher
 from semloc.pairs import make_pairs, pairs_exhaustive, query_pairs_from_poses
 from semloc.pipeline.config import PipelineConfig
 from semloc.pipeline.localize import localize
-from semloc.pipeline.progressive import OnDemandMatcher
 from semloc.reconstruction import build_model
 from semloc.retrieval import retrieve
 from semloc.runtime.executor import Executor

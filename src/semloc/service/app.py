@@ -98,7 +98,7 @@ def json_safe(value: Any) -> Any:
     return value
 
 
-def parse_intrinsics(text: str | None) -> dict | None:
+def intrinsics_field(text: str | None) -> dict | None:
     """The optional ``intrinsics`` form field: a JSON object ``{model, width, height, params}``; the
     map checks its fields against the photo (a one-line IntrinsicsError → 422)."""
     if text is None or not text.strip():
@@ -339,7 +339,7 @@ def create_app(
             try:
                 assert upload.image_path is not None
                 name = (upload.fields.get("name") or "").strip()[:200] or upload.filename
-                intrinsics = parse_intrinsics(upload.fields.get("intrinsics"))
+                intrinsics = intrinsics_field(upload.fields.get("intrinsics"))
                 await run_in_threadpool(check_image, upload.image_path, name)
                 loop = asyncio.get_running_loop()
                 t_queued = time.perf_counter()

@@ -11,7 +11,7 @@ from typing import Any
 import torch
 
 from semloc.config import to_dict
-from semloc.errors import SemlocError
+from semloc.errors import CheckpointError
 from semloc.io.atomic import atomic_path, atomic_write_text
 
 logger = logging.getLogger(__name__)
@@ -29,10 +29,6 @@ def autocast(precision: str):
     if precision not in ("bf16", "fp32"):
         raise ValueError(f"precision must be bf16 or fp32, got {precision!r}")
     return torch.autocast("cpu", dtype=torch.bfloat16, enabled=precision == "bf16")
-
-
-class CheckpointError(SemlocError, RuntimeError):
-    """A training checkpoint cannot be used; the message names the file."""
 
 
 #: key under which the run's config is stored, as a JSON string (no Python objects to unpickle)

@@ -1,5 +1,5 @@
-"""Glue for progressive localization (``localization.progressive``): a match function that runs the
-configured matcher on demand, so localization matches only the retrieved references it needs.
+"""On-demand matching for progressive localization (``localization.progressive``): a match function
+that runs the configured matcher on demand, so localization matches only the retrieved references it needs.
 
 The query's features are read once and reused for all its retrieved images; reference features
 are cached. Every pair that is matched is also written to ``<localization dir>/matches.h5`` (the
@@ -22,6 +22,7 @@ import numpy as np
 from semloc.features.base import Features
 from semloc.features.extract import features_info, read_features
 from semloc.io.h5 import H5Store, names_to_pair
+from semloc.io.matches import matches0_to_pairs as as_pairs
 from semloc.matching.base import Matcher, MatcherConfig, build_matcher
 
 
@@ -104,12 +105,6 @@ class OnDemandMatcher:
                 key = names_to_pair(query, reference)
                 if key not in self.store:
                     self.store.put(key, {"matches0": m0.astype(np.int32), "matching_scores0": s0.astype(np.float32)})
-
-
-def as_pairs(m0: np.ndarray) -> np.ndarray:
-    """``matches0`` (reference index or -1 per query keypoint) → (K, 2) (query, reference) indices."""
-    valid = np.flatnonzero(m0 >= 0)
-    return np.stack([valid, m0[valid]], 1).astype(np.int64)
 
 
 class WorkerMatcher:
