@@ -150,17 +150,10 @@ def _check_sensors(folder: Path) -> None:
             raise KaptureFormatError(f"{path}: sensor {sensor_id!r}: non-finite or non-positive camera values {values}")
 
 
-def read_kapture(folder: str | Path) -> list[KaptureImage]:
-    """Every camera record of the kapture ``folder`` with its camera and pose (rig poses composed
-    with the rig's camera poses; None where the trajectories have none), sorted by name."""
-    folder = Path(folder)
-    if not is_kapture(folder):
-        raise KaptureFormatError(f"{folder}: not a kapture folder (no {SENSORS_FILE})")
-    if not (folder / RECORDS_FILE).is_file():
-        raise KaptureFormatError(f"{folder}: no {RECORDS_FILE} (which camera took which image)")
-    _check_sensors(folder)
+def _load_kapture(folder: Path) -> Any:
+    """kapture's own reader on ``folder``, for what semloc uses (features, matches and 3D points of
+    the folder are left alone); its failures become one line naming the folder."""
     kapture, kcsv = _kapture()
-    # only what semloc uses: features, matches and 3D points of the folder are left alone
     skip = [
         kapture.RecordsDepth,
         kapture.RecordsLidar,
@@ -178,13 +171,15 @@ def read_kapture(folder: str | Path) -> list[KaptureImage]:
         kapture.Observations,
     ]
     try:
-        data = kcsv.kapture_from_dir(str(folder), skip_list=skip)
+        return kcsv.kapture_from_dir(str(folder), skip_list=skip)
     except (ValueError, KeyError, AssertionError, TypeError, FileNotFoundError) as err:
         detail = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
         raise KaptureFormatError(f"{folder}: kapture cannot read the folder: {detail}") from None
-    trajectories = data.trajectories
-    # camera → [(rig, rig → camera)]: a record's pose is its camera's own trajectory, else its rig's
-    # composed with the rig → camera pose (as kapture's rigs_remove, without its numba compile at first use)
+
+
+def _rig_poses(folder: Path, data: Any) -> dict[str, list[tuple[str, Pose]]]:
+    """camera → [(rig, rig → camera)]: a record's pose is its camera's own trajectory, else its rig's
+    composed with the rig → camera pose (as kapture's rigs_remove, without its numba compile at first use)."""
     rigs: dict[str, list[tuple[str, Pose]]] = {}
     for rig_id, rig in (data.rigs or {}).items():
         for sensor_id, transform in rig.items():
@@ -195,11 +190,49 @@ def read_kapture(folder: str | Path) -> list[KaptureImage]:
             if cam_from_rig is None:
                 raise KaptureFormatError(f"{folder / RIGS_FILE}: rig {rig_id!r}, sensor {sensor_id!r}: a partial pose")
             rigs.setdefault(sensor_id, []).append((rig_id, cam_from_rig))
+    return rigs
+
+
+def _record_pose(
+    folder: Path, trajectories: Any, rigs: dict[str, list[tuple[str, Pose]]], timestamp: int, sensor_id: str
+) -> Pose | None:
+    """The world → camera pose of one record (its own trajectory, or its rig's), None without one."""
+    if trajectories is None:
+        return None
+    device: str = sensor_id
+    cam_from_device: Pose | None = Pose.identity()
+    if (timestamp, sensor_id) not in trajectories:
+        device, cam_from_device = next(
+            ((rig, p) for rig, p in rigs.get(sensor_id, []) if (timestamp, rig) in trajectories), (device, None)
+        )
+    if cam_from_device is None or (timestamp, device) not in trajectories:
+        return None
+    where = f"{folder / TRAJECTORIES_FILE}: {(timestamp, device)}"
+    try:
+        device_pose = pose_from_kapture(trajectories[timestamp, device])
+    except ValueError as err:
+        raise KaptureFormatError(f"{where}: {err}") from None
+    if device_pose is None:
+        raise KaptureFormatError(f"{where}: a pose without rotation or translation")
+    return cam_from_device * device_pose
+
+
+def read_kapture(folder: str | Path) -> list[KaptureImage]:
+    """Every camera record of the kapture ``folder`` with its camera and pose (rig poses composed
+    with the rig's camera poses; None where the trajectories have none), sorted by name."""
+    folder = Path(folder)
+    if not is_kapture(folder):
+        raise KaptureFormatError(f"{folder}: not a kapture folder (no {SENSORS_FILE})")
+    if not (folder / RECORDS_FILE).is_file():
+        raise KaptureFormatError(f"{folder}: no {RECORDS_FILE} (which camera took which image)")
+    _check_sensors(folder)
+    data = _load_kapture(folder)
+    rigs = _rig_poses(folder, data)
     cameras: dict[str, Camera] = {}
     images: list[KaptureImage] = []
     seen: dict[str, tuple[int, str]] = {}
+    where = f"{folder / RECORDS_FILE}"
     for timestamp, sensor_id in sorted(data.records_camera.key_pairs()):
-        where = f"{folder / RECORDS_FILE}"
         name = check_name(data.records_camera[timestamp, sensor_id], where)
         if name in seen:
             raise KaptureFormatError(
@@ -213,23 +246,7 @@ def read_kapture(folder: str | Path) -> list[KaptureImage]:
             )
         if sensor_id not in cameras:
             cameras[sensor_id] = camera_from_kapture(sensor, str(folder / SENSORS_FILE), sensor_id)
-        pose = None
-        if trajectories is not None:
-            device: str = sensor_id
-            cam_from_device: Pose | None = Pose.identity()
-            if (timestamp, sensor_id) not in trajectories:
-                device, cam_from_device = next(
-                    ((rig, p) for rig, p in rigs.get(sensor_id, []) if (timestamp, rig) in trajectories), (device, None)
-                )
-            if cam_from_device is not None and (timestamp, device) in trajectories:
-                where = f"{folder / TRAJECTORIES_FILE}: {(timestamp, device)}"
-                try:
-                    device_pose = pose_from_kapture(trajectories[timestamp, device])
-                except ValueError as err:
-                    raise KaptureFormatError(f"{where}: {err}") from None
-                if device_pose is None:
-                    raise KaptureFormatError(f"{where}: a pose without rotation or translation")
-                pose = cam_from_device * device_pose
+        pose = _record_pose(folder, data.trajectories, rigs, timestamp, sensor_id)
         images.append(KaptureImage(name, int(timestamp), sensor_id, cameras[sensor_id], pose, sensor.name or ""))
     return sorted(images, key=lambda im: im.name)
 
