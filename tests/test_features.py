@@ -15,6 +15,7 @@ from semloc.features.base import EXTRACTORS, Extractor, ExtractorConfig, build_e
 from semloc.features.extract import features_info, read_features
 from semloc.features.presets import EXTRACTOR_PRESETS, extractor_preset
 from semloc.io.h5 import list_entries
+from semloc.runtime.precision import cpu_supports_bf16
 from semloc.testing import save_png, skimage_photo
 
 #: extractor → descriptor dimension of its default variant
@@ -362,3 +363,26 @@ def test_cli_bad_key_is_an_error(tiny_folder, tmp_path, caplog):
         )
     assert rc == 2 and "max_keypoint" in caplog.text
     assert not (tmp_path / "f.h5").exists()
+
+
+@pytest.mark.parametrize(
+    "model",
+    [
+        "aliked",
+        pytest.param(
+            "disk",
+            marks=pytest.mark.skipif(
+                not cpu_supports_bf16(), reason="DISK under emulated bf16 takes minutes (205 s at 160x128 on Zen 3)"
+            ),
+        ),
+    ],
+)
+def test_descriptors_unit_length_under_bf16(photo, model):
+    """bf16 autocast (native on AMX/AVX512-BF16 CPUs, emulated elsewhere: same numbers, slower) leaves
+    the networks' descriptor norms off by up to ~0.4 %; the base class renormalises them in float32."""
+    image = cv2.resize(photo, (320, 240), interpolation=cv2.INTER_AREA)
+    extractor = build_extractor(_conf(model, max_keypoints=256, resize_max=320, precision="bfloat16"))
+    assert extractor.precision == "bfloat16" and extractor.unit_descriptors
+    feats = extractor(image)
+    assert len(feats) > 50 and feats.descriptors.dtype == np.float32
+    np.testing.assert_allclose(np.linalg.norm(feats.descriptors, axis=1), 1.0, atol=1e-5)

@@ -47,6 +47,7 @@ class ALIKED(Extractor):
     uses = ("nms_radius",)
     name = "aliked"
     family = "aliked"
+    unit_descriptors = True
     descriptor_dim = 128
     #: a 1-px side fails inside ALIKED (IndexError in its keypoint decoding); 2 px gives no keypoints
     min_side = 2

@@ -111,6 +111,9 @@ class Extractor(abc.ABC):
 
     #: whether the model runs under autocast when ``precision`` resolves to bf16/fp16 (learned models)
     uses_precision: ClassVar[bool] = False
+    #: whether descriptors are unit vectors: the base class renormalises them in float32 after the
+    #: model, so reduced precision (bf16 norms are off by up to ~0.4 %) never reaches the matchers
+    unit_descriptors: ClassVar[bool] = False
 
     def __init__(self, conf: ExtractorConfig):
         self.conf: ExtractorConfig = ConfigView(conf, SHARED_FIELDS + RUNTIME_FIELDS + ("variant",) + self.uses)  # type: ignore[assignment]
@@ -156,6 +159,8 @@ class Extractor(abc.ABC):
         desc = np.asarray(desc, np.float32)
         if len(kpts):
             desc = desc.reshape(len(kpts), -1)
+            if self.unit_descriptors:
+                desc = desc / np.maximum(np.linalg.norm(desc, axis=1, keepdims=True), np.float32(1e-12))
         else:  # no detections: keep the descriptor width so stores and matchers see N×D
             desc = desc.reshape(0, desc.shape[-1] if desc.ndim == 2 else self.descriptor_dim)
         b = self.conf.remove_borders

@@ -31,6 +31,7 @@ class DISK(Extractor):
     uses = ("nms_radius",)
     name = "disk"
     family = "disk"
+    unit_descriptors = True
     descriptor_dim = 128
     #: under 17 px the U-Net bottleneck has one element and instance norm fails (ValueError)
     min_side = 17

@@ -314,6 +314,7 @@ class SuperPoint(Extractor):
 
     name = "superpoint"
     family = "superpoint"
+    unit_descriptors = True
     descriptor_dim = DESCRIPTOR_DIM
     uses_precision = True
 

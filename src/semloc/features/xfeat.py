@@ -47,6 +47,7 @@ class XFeat(Extractor):
     uses = ("nms_radius",)
     name = "xfeat"
     family = "xfeat"
+    unit_descriptors = True
     descriptor_dim = 64
 
     def __init__(self, conf: ExtractorConfig):
