@@ -22,6 +22,12 @@ from semloc.io.colmap_logging import configure_environment as _configure_colmap_
 
 _configure_colmap_logging()
 
+# torch's compile caches likewise: torchvision's import makes the inductor cache folder, by default in
+# the system temp folder; it goes under the user's cache folder instead (semloc.runtime.caches)
+from semloc.runtime.caches import route_library_caches as _route_library_caches  # noqa: E402
+
+_route_library_caches()
+
 _LAZY = {
     "extract": ("semloc.features.extract", "extract"),
     "read_features": ("semloc.features.extract", "read_features"),
