@@ -114,6 +114,31 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
+def stage_output(run: Path, stage: str, name: str) -> Path:
+    """Output ``name`` of ``stage`` in a pipeline output folder, as the stage recorded it: the stage
+    folder of the latest run (``result.json``), its ``stage.json`` outputs (file names vary with the
+    config, e.g. ``pairs-query-vlad5.txt``). Without ``result.json``: the only finished folder."""
+    from semloc.errors import SemlocError
+    from semloc.pipeline.stages import MARKER
+
+    result = run / "result.json"
+    if result.exists():
+        stages = json.loads(result.read_text())["stages"]
+        if stage not in stages:
+            raise SemlocError(f"{result}: the run has no {stage} stage")
+        dirs = [run / stage / Path(stages[stage]["dir"]).name]  # <stage>/<hash>, wherever the run was made
+    else:
+        dirs = sorted(m.parent for m in run.glob(f"{stage}/*/{MARKER}"))
+        if len(dirs) > 1:
+            raise SemlocError(f"{run}: {len(dirs)} finished {stage} stages and no result.json to pick one")
+    if not dirs or not (dirs[0] / MARKER).exists():
+        raise SemlocError(f"{run}: no finished {stage} stage ({stage}/*/{MARKER})")
+    outputs = json.loads((dirs[0] / MARKER).read_text())["outputs"]
+    if name not in outputs:
+        raise SemlocError(f"{dirs[0] / MARKER}: stage {stage} has no output {name!r}; outputs: {', '.join(outputs)}")
+    return dirs[0] / outputs[name]
+
+
 def recall_table(run: Path, dataset, conf) -> str:
     """Localize every query with LightGlue in each precision against a finished run's model."""
     import dataclasses
@@ -122,13 +147,8 @@ def recall_table(run: Path, dataset, conf) -> str:
     from semloc.localization import localize, read_log
     from semloc.pipeline.progressive import OnDemandMatcher
 
-    def one(stage: str, name: str) -> Path:
-        hits = sorted(run.glob(f"{stage}/*/{name}"))
-        if not hits:
-            raise FileNotFoundError(f"{run}: no {stage}/*/{name}")
-        return hits[0]
-
-    feats, model, pairs = one("features", "features.h5"), one("mapping", "model"), one("query_pairs", "pairs-query.txt")
+    feats, model = stage_output(run, "features", "features"), stage_output(run, "mapping", "model")
+    pairs = stage_output(run, "query_pairs", "pairs")
     gt = {q.name: q.pose for q in dataset.queries}
     conds = {q.name: q.condition for q in dataset.queries}
     lines = []

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import ast
 import importlib
+import importlib.util
 import subprocess
 import sys
 from pathlib import Path
@@ -57,3 +58,31 @@ def test_benchmark_scripts_build_their_help() -> None:
         if proc.returncode != 0:
             failed.append(f"{script.name}: exit {proc.returncode}: {proc.stderr.strip().splitlines()[-1:]}")
     assert not failed, "\n".join(failed)
+
+
+def _load_script(name: str):
+    spec = importlib.util.spec_from_file_location(f"bench_{name}", BENCHMARKS / f"{name}.py")
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+@pytest.mark.slow  # the tiny pipeline run
+def test_bf16_finds_a_runs_stage_outputs(tiny_pipeline_run, tmp_path) -> None:
+    """``bf16.py --run`` reads features, model and query pairs from a finished run: the retrieval
+    stage writes ``pairs-query-<method><n>.txt``, not ``pairs-query.txt`` (the lookup used to fail)."""
+    from semloc.errors import SemlocError
+
+    bf16 = _load_script("bf16")
+    run = tiny_pipeline_run["result"].output_dir
+    pairs = bf16.stage_output(run, "query_pairs", "pairs")
+    assert pairs.is_file() and pairs.name.startswith("pairs-query-") and pairs.name != "pairs-query.txt"
+    queries = {line.split()[0] for line in pairs.read_text().splitlines()}
+    assert queries == {q.name for q in tiny_pipeline_run["dataset"].queries}
+    assert bf16.stage_output(run, "features", "features").suffix == ".h5"
+    assert any(bf16.stage_output(run, "mapping", "model").iterdir())
+    with pytest.raises(SemlocError, match="no output 'nope'"):
+        bf16.stage_output(run, "features", "nope")
+    with pytest.raises(SemlocError, match="no finished features stage"):
+        bf16.stage_output(tmp_path, "features", "features")
