@@ -9,16 +9,19 @@ from __future__ import annotations
 
 import abc
 import dataclasses
+import logging
 from dataclasses import dataclass
 from typing import Any, ClassVar
 
 import cv2
 import numpy as np
 
-from semloc.config import ConfigView, check_number, field
+from semloc.config import ConfigError, ConfigView, check_number, field
 from semloc.io.features import Features
 from semloc.registry import Registry
 from semloc.runtime.precision import check_precision, resolve_precision
+
+logger = logging.getLogger(__name__)
 
 #: extractor plug-ins: one module per model in this package (``semloc.features.<name>``), found by the
 #: registry itself (see :mod:`semloc.registry`); third-party ones under the entry-point group below
@@ -41,8 +44,11 @@ SHARED_FIELDS = (
     "remove_borders",
     "as_half",
 )
-#: fields that change where a model runs, not what it computes: readable by every model, never in cache keys
-RUNTIME_FIELDS = ("device", "precision")
+#: fields that change where a model runs, not what it computes: readable by every model, never in cache
+#: keys as written (the *resolved* precision and runtime are, see :func:`extractor_key`)
+RUNTIME_FIELDS = ("device", "precision", "runtime")
+#: ``runtime`` values (semloc.features.compiled): the engine that runs a model's network
+RUNTIMES = ("torch", "onnxruntime", "openvino", "auto")
 
 
 @dataclass
@@ -68,6 +74,11 @@ class ExtractorConfig:
     precision: str = field(
         "auto", help="learned models: auto (bf16 on AMX/AVX512-BF16 CPUs and CUDA, else float32) | float32 | bfloat16"
     )
+    runtime: str = field(
+        "torch",
+        help="engine for the network (aliked): torch | onnxruntime | openvino (an ONNX export of the packaged "
+        "weights, cached under ~/.cache/semloc/onnx) | auto (the fastest installed one, else torch)",
+    )
     options: dict[str, Any] = field({}, help="model-specific options")
 
     def __post_init__(self) -> None:
@@ -79,6 +90,8 @@ class ExtractorConfig:
         check_number(self.remove_borders, "remove_borders", minimum=0)
         check_number(self.max_pixels, "max_pixels", minimum=1)
         check_precision(self.precision, "precision")
+        if self.runtime not in RUNTIMES:
+            raise ConfigError(f"runtime must be one of {'|'.join(RUNTIMES)}, got {self.runtime!r}")
 
 
 def resize_scale(width: int, height: int, resize_max: int, resize_force: bool) -> float:
@@ -111,6 +124,8 @@ class Extractor(abc.ABC):
 
     #: whether the model runs under autocast when ``precision`` resolves to bf16/fp16 (learned models)
     uses_precision: ClassVar[bool] = False
+    #: the runtimes besides torch that can run the network (semloc.features.compiled)
+    compiled_runtimes: ClassVar[tuple[str, ...]] = ()
     #: whether descriptors are unit vectors: the base class renormalises them in float32 after the
     #: model, so reduced precision (bf16 norms are off by up to ~0.4 %) never reaches the matchers
     unit_descriptors: ClassVar[bool] = False
@@ -119,6 +134,8 @@ class Extractor(abc.ABC):
         self.conf: ExtractorConfig = ConfigView(conf, SHARED_FIELDS + RUNTIME_FIELDS + ("variant",) + self.uses)  # type: ignore[assignment]
         #: the precision the model runs in (``float32`` for extractors without a learned network)
         self.precision = resolve_precision(conf.precision, conf.device) if self.uses_precision else "float32"
+        #: the engine the network runs on (``runtime`` resolved, see :func:`resolve_extractor_runtime`)
+        self.runtime = resolve_extractor_runtime(type(self), conf)
 
     def info(self) -> dict[str, Any]:
         """What a matcher needs to know about these features (stored in the features file)."""
@@ -128,6 +145,7 @@ class Extractor(abc.ABC):
             "variant": self.conf.variant,
             "descriptor_dim": self.descriptor_dim,
             "precision": self.precision,
+            "runtime": self.runtime,
             "conf": dataclasses.asdict(self.conf.unwrap()),  # type: ignore[attr-defined]
         }
 
@@ -189,6 +207,23 @@ def build_extractor(conf: ExtractorConfig) -> Extractor:
     return cls(conf)
 
 
+def resolve_extractor_runtime(cls: type[Extractor], conf: ExtractorConfig) -> str:
+    """``conf.runtime`` for extractor class ``cls``: ``torch`` as given; ``auto`` → the fastest
+    installed runtime ``cls`` supports, else torch; a runtime ``cls`` cannot use is a ConfigError."""
+    if conf.runtime == "torch":
+        return "torch"
+    if conf.runtime != "auto" and conf.runtime not in cls.compiled_runtimes:
+        raise ConfigError(f"runtime: {cls.name or cls.__name__} runs on torch only, not {conf.runtime}")
+    if not cls.compiled_runtimes:
+        return "torch"
+    from semloc.features.compiled import resolve_runtime
+
+    runtime = resolve_runtime(conf.runtime)
+    if conf.runtime == "auto":
+        logger.info("runtime auto: %s runs on %s", cls.name, runtime)
+    return runtime
+
+
 def extractor_key(conf: ExtractorConfig) -> dict[str, Any]:
     """What identifies the features ``conf`` makes: the shared fields, the variant and the fields the
     model in use declares (:attr:`Extractor.uses`) — not the knobs of other models, not the device."""
@@ -196,4 +231,8 @@ def extractor_key(conf: ExtractorConfig) -> dict[str, Any]:
     key: dict[str, Any] = {f: getattr(conf, f) for f in (*SHARED_FIELDS, "variant", *cls.uses)}
     # the precision it runs in, resolved on this machine ("auto" is bf16 on some CPUs only)
     key["precision"] = resolve_precision(conf.precision, conf.device) if cls.uses_precision else "float32"
+    # the runtime it runs on, resolved; torch (the reference) leaves the key as it was before runtimes
+    runtime = resolve_extractor_runtime(cls, conf)
+    if runtime != "torch":
+        key["runtime"] = runtime
     return key
