@@ -117,7 +117,7 @@ _EXPORT_LOCK = threading.Lock()
 
 def onnx_model(model: torch.nn.Module, variant: str, height: int, width: int) -> Path:
     """The ONNX graph of ALIKED's dense network for ``height``×``width`` inputs (exported on first use)."""
-    path = cache_dir("onnx") / f"{variant}-{weights_hash(variant)}-{height}x{width}-opset{OPSET}.onnx"
+    path = cache_dir("onnx") / f"{variant}-{weights_hash(variant)}-{width}x{height}-opset{OPSET}.onnx"
     with _EXPORT_LOCK:
         if path.exists():
             return path
@@ -135,7 +135,7 @@ def onnx_model(model: torch.nn.Module, variant: str, height: int, width: int) ->
                 output_names=["feature_map", "score_map"],
             )
         os.replace(partial, path)
-        logger.info("exported ALIKED %s (%dx%d) to %s", variant, width, height, path)
+        logger.info("exported ALIKED %s for %dx%d px images to %s", variant, width, height, path)
     return path
 
 
