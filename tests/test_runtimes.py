@@ -39,11 +39,13 @@ def test_cli_leaves_the_system_temp_folder_empty(tmp_path):
     env.update(PYTHONPATH=SRC, OMP_NUM_THREADS="1")
     cmd = [sys.executable, "-m", "semloc.cli", "-q", "extract", "--images", str(images)]
     cmd += ["--output", str(tmp_path / "f.h5"), "--preset", "aliked-n16", "--set", "resize_max=160"]
+    cmd += ["--set", "runtime=auto"]  # where a runtime is installed: its ONNX export and session too
     proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr
     assert (tmp_path / "f.h5").is_file()
     assert sorted(p.name for p in system_tmp.iterdir()) == []
     assert (cache / "torchinductor").is_dir()  # where it went instead
+    assert list((cache / "onnx").glob("*.onnx")) or not any(map(runtime_available, ("onnxruntime", "openvino")))
 
 
 # -- ALIKED on ONNX Runtime / OpenVINO -----------------------------------------------------------

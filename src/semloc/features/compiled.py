@@ -21,6 +21,7 @@ import importlib
 import logging
 import os
 import threading
+import warnings
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -124,7 +125,9 @@ def onnx_model(model: torch.nn.Module, variant: str, height: int, width: int) ->
         torch.onnx.register_custom_op_symbolic("torchvision::deform_conv2d", _deform_conv2d_symbolic, OPSET)
         partial = path.with_name(f"{path.name}.{os.getpid()}.partial")
         example = torch.zeros(1, 3, height, width)
-        with torch.no_grad():
+        # the tracer warns about ALIKED's size-dependent constants: expected, hence one graph per size
+        with torch.no_grad(), warnings.catch_warnings():
+            warnings.simplefilter("ignore", torch.jit.TracerWarning)
             torch.onnx.export(
                 _Dense(model).eval(),
                 (example,),
