@@ -30,6 +30,12 @@ from semloc.io.colmap_logging import configure_environment as _configure_colmap_
 
 _configure_colmap_logging()
 
+# torch's compile caches likewise: torchvision's import makes the inductor cache folder, by default in
+# the system temp folder; it goes under the user's cache folder instead (semloc.runtime.caches)
+from semloc.runtime.caches import route_library_caches as _route_library_caches  # noqa: E402
+
+_route_library_caches()
+
 _LAZY = {
     # the in-memory core: arrays in, arrays out
     "read_image": ("semloc.io.images", "read_image"),

@@ -89,7 +89,11 @@ def features_producer(info: dict) -> dict:
     # ("precision" as configured may be "auto": the resolved one is recorded beside the conf)
     skip = ("device", "max_pixels", "precision")
     conf = {k: v for k, v in dict(info.get("conf") or {}).items() if k not in skip}
-    return {"stage": "features", **{k: v for k, v in info.items() if k != "conf"}, "conf": conf}
+    top = {k: v for k, v in info.items() if k != "conf"}
+    for part in (conf, top):  # torch, the reference runtime, leaves files made before runtimes existed as they were
+        if part.get("runtime", "torch") == "torch":
+            part.pop("runtime", None)
+    return {"stage": "features", **top, "conf": conf}
 
 
 def features_info(path: str | Path) -> dict:
