@@ -161,7 +161,12 @@ HEAVY_FIXTURES = {"tiny_benchmark", "tiny_pipeline_run", "killed_experiment"}
 #: ``pytest -n N``: the modules that share a costly session fixture run on one worker, so it is
 #: computed once (each xdist worker has its own session fixtures); every other module is its own unit
 XDIST_GROUPS = {
-    "tiny_pipeline_run": ("tests/test_pipeline.py", "tests/test_ownplace.py", "tests/test_speed.py"),
+    "tiny_pipeline_run": (
+        "tests/test_pipeline.py",
+        "tests/test_ownplace.py",
+        "tests/test_speed.py",
+        "tests/test_retrieval_index.py",
+    ),
     "killed_experiment": ("tests/test_experiments.py", "tests/test_report.py"),
 }
 _GROUP_OF = {module: group for group, modules in XDIST_GROUPS.items() for module in modules}

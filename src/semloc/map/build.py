@@ -307,6 +307,7 @@ def build_map(
                 "num_clusters": conf.retrieval.num_clusters,
                 "vocabulary": retrieval_meta.get("vocabulary"),
                 "global_descriptors": retrieval_meta.get("global_descriptors"),
+                "index": retrieval_meta.get("index"),
                 "descriptor_dim": retrieval_meta.get("descriptor_dim"),
             },
             "mapping": {"method": conf.mapping.method, "seed": conf.mapping.seed},

@@ -7,6 +7,8 @@ from dataclasses import dataclass
 from semloc.config import field
 
 RETRIEVAL_METHODS = ("vlad", "netvlad", "checkpoint")
+INDEX_KINDS = ("auto", "exact", "ivf", "hnsw")
+KMEANS_BACKENDS = ("auto", "numpy", "faiss")
 
 
 @dataclass
@@ -38,7 +40,27 @@ class RetrievalConfig:
         "descriptors", help="input of a .pt2 checkpoint: descriptors (1xNxD) | image (1x3xHxW)"
     )
     image_resize: int = field(640, help="longest image side fed to image-input checkpoints")
-    seed: int = field(0, help="seed of the k-means sampling and initialisation")
+    seed: int = field(0, help="seed of the k-means sampling and initialisation (and of the IVF index training)")
+    kmeans: str = field(
+        "auto",
+        help="vocabulary k-means: numpy (k-means++ then Lloyd, the vocabulary of semloc 0.1) | faiss (random init, "
+        "faster on large samples) | auto (numpy while max_kmeans_descriptors x num_clusters <= kmeans_faiss_from)",
+    )
+    kmeans_faiss_from: int = field(
+        50_000_000, help="kmeans=auto: use faiss once max_kmeans_descriptors x num_clusters exceeds this"
+    )
+    index: str = field(
+        "auto",
+        help="top-k search index (faiss, stored with a map): exact (inner product, the same top-k as a full "
+        "sort) | ivf (inverted lists, approximate) | hnsw (graph, approximate) | auto (exact below "
+        "approximate_from references, hnsw up to ivf_from, ivf from there)",
+    )
+    approximate_from: int = field(50_000, help="index=auto: references from which an approximate index is used")
+    ivf_from: int = field(1_000_000, help="index=auto: references from which ivf replaces hnsw (faster to build)")
+    ivf_lists: int = field(0, help="inverted lists of the ivf index; 0 = 4*sqrt(references), at most references/39")
+    ivf_probe: int = field(0, help="inverted lists scanned per query (ivf); 0 = ivf_lists/8, at least 16")
+    hnsw_m: int = field(32, help="graph neighbours per node of the hnsw index")
+    hnsw_ef_search: int = field(128, help="search breadth of the hnsw index (higher: better recall, slower)")
     device: str = field("cpu", help="torch device for netvlad / checkpoint models")
 
     def __post_init__(self) -> None:
@@ -54,5 +76,15 @@ class RetrievalConfig:
             raise ValueError(f"num_clusters must be >= 1, got {self.num_clusters}")
         if self.pca_dim < 0:
             raise ValueError(f"pca_dim must be >= 0, got {self.pca_dim}")
+        if self.index not in INDEX_KINDS:
+            raise ValueError(f"index: {self.index!r} is not one of {list(INDEX_KINDS)}")
+        if self.kmeans not in KMEANS_BACKENDS:
+            raise ValueError(f"kmeans: {self.kmeans!r} is not one of {list(KMEANS_BACKENDS)}")
+        for name in ("approximate_from", "ivf_from", "hnsw_m", "hnsw_ef_search", "kmeans_faiss_from"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        for name in ("ivf_lists", "ivf_probe"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
         if self.method == "checkpoint" and not self.checkpoint:
             raise ValueError("method 'checkpoint' needs checkpoint=<path>")

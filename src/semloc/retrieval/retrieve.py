@@ -30,9 +30,9 @@ from semloc.io.atomic import atomic_path, atomic_write_text
 from semloc.io.h5 import EntryReader, H5Store, read_attrs
 from semloc.io.pairs import write_pairs
 from semloc.retrieval.config import RetrievalConfig
+from semloc.retrieval.index import INDEX_FIELDS, kmeans_backend, pairs_from_index, reference_index, vocabulary_centroids
 from semloc.retrieval.vlad import (
     PCAWhitening,
-    kmeans,
     normalize_local,
     normalize_vlad,
     soft_assignment_alpha,
@@ -133,6 +133,7 @@ def build_vocabulary(
         conf.max_descriptors_per_image,
         conf.local_norm,
         conf.seed,
+        *(["faiss"] if kmeans_backend(conf) == "faiss" else []),
     )
     path = output_dir / f"vocabulary-k{conf.num_clusters}-{key}.npz"
     if path.exists():
@@ -147,7 +148,7 @@ def build_vocabulary(
             "lower retrieval.num_clusters"
         )
     logger.info("k-means: %d clusters on %d descriptors (seed %d)", conf.num_clusters, len(sample), conf.seed)
-    centroids, _ = kmeans(sample, conf.num_clusters, conf.kmeans_iterations, conf.seed)
+    centroids = vocabulary_centroids(sample, conf)
     alpha = soft_assignment_alpha(sample, centroids)
     with atomic_path(path, suffix=".npz") as tmp:
         with open(tmp, "wb") as fh:
@@ -386,7 +387,7 @@ def retrieve(
             conf.max_descriptors_per_image,
         )
     # what the descriptors depend on (not num_loc / device, so changing those reuses the file untouched)
-    desc_conf = {k: v for k, v in to_dict(conf).items() if k not in ("num_loc", "device")}
+    desc_conf = {k: v for k, v in to_dict(conf).items() if k not in ("num_loc", "device", *INDEX_FIELDS)}
     attrs = {"semloc_retrieval": {"conf": desc_conf, "seed": conf.seed, **extra}}
     global_path = output_dir / f"global-{conf.method}-{desc_key}.h5"
     all_names = list(dict.fromkeys(ref_names + query_names))
@@ -414,12 +415,14 @@ def retrieve(
         global_path = _apply_pca(global_path, ref_names, all_names, conf, output_dir, attrs)
     refs = read_global_descriptors(global_path, ref_names)
     queries = read_global_descriptors(global_path, query_names) if query_names else np.zeros((0, refs.shape[1]))
-    pairs = top_k(queries.astype(np.float32), refs, conf.num_loc, query_names, ref_names)
+    index, index_path = reference_index(refs, global_path, ref_names, conf, output_dir)
+    pairs = pairs_from_index(index, queries.astype(np.float32), conf.num_loc, query_names, ref_names)
     out = output_dir / f"pairs-query-{conf.method}{conf.num_loc}.txt"
     write_pairs(out, pairs)
     meta = {
         "pairs": out.name,
         "global_descriptors": global_path.name,
+        "index": index_path.name,
         "num_references": len(ref_names),
         "num_queries": len(query_names),
         "descriptor_dim": int(refs.shape[1]),
