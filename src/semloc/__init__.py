@@ -14,7 +14,7 @@ Names are imported on first use, so ``import semloc`` stays cheap.
 
 from __future__ import annotations
 
-__version__ = "0.1.0"
+__version__ = "0.2.0"
 
 # glog (pycolmap) must not write log files into the system temp folder: its flags are read from the
 # environment when pycolmap loads, so they are set before anything imports it (semloc.io.colmap_logging)
