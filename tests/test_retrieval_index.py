@@ -125,19 +125,16 @@ def test_approximate_index_recall_at_10(kind):
 
 
 def test_auto_index_by_size():
-    conf = RetrievalConfig(approximate_from=1000, ivf_from=5000)
-    assert resolve_params(999, conf).kind == "exact"
-    assert (
-        resolve_params(1000, conf) == resolve_params(4999, conf) == IndexParams("hnsw", hnsw_m=32, hnsw_ef_search=128)
-    )
-    assert resolve_params(5000, conf).kind == "ivf"
+    conf = RetrievalConfig(approximate_from=1000)
+    assert resolve_params(999, conf) == IndexParams("exact")
+    assert resolve_params(1000, conf).kind == "ivf"
     ivf = resolve_params(20_000, conf)
     assert ivf.ivf_lists == 512 and ivf.ivf_probe == 64  # 4*sqrt(n) = 566 lists, at most n/39
     assert resolve_params(1000, RetrievalConfig(index="ivf")).ivf_lists == 25  # at most 1000/39 lists
     big = resolve_params(1_000_000, RetrievalConfig())
     assert big.kind == "ivf" and big.ivf_lists == 4000 and big.ivf_probe == 500
     assert resolve_params(49_999, RetrievalConfig()).kind == "exact"
-    assert resolve_params(10, RetrievalConfig(index="hnsw", hnsw_m=16)).hnsw_m == 16
+    assert resolve_params(10, RetrievalConfig(index="hnsw", hnsw_m=16)) == IndexParams("hnsw", 0, 0, 16, 128)
     with pytest.raises(ValueError, match="index"):
         RetrievalConfig(index="annoy")
 

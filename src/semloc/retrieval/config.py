@@ -53,10 +53,9 @@ class RetrievalConfig:
         "auto",
         help="top-k search index (faiss, stored with a map): exact (inner product, the same top-k as a full "
         "sort) | ivf (inverted lists, approximate) | hnsw (graph, approximate) | auto (exact below "
-        "approximate_from references, hnsw up to ivf_from, ivf from there)",
+        "approximate_from references, ivf from there)",
     )
-    approximate_from: int = field(50_000, help="index=auto: references from which an approximate index is used")
-    ivf_from: int = field(1_000_000, help="index=auto: references from which ivf replaces hnsw (faster to build)")
+    approximate_from: int = field(50_000, help="index=auto: references from which the approximate ivf index is used")
     ivf_lists: int = field(0, help="inverted lists of the ivf index; 0 = 4*sqrt(references), at most references/39")
     ivf_probe: int = field(0, help="inverted lists scanned per query (ivf); 0 = ivf_lists/8, at least 16")
     hnsw_m: int = field(32, help="graph neighbours per node of the hnsw index")
@@ -80,7 +79,7 @@ class RetrievalConfig:
             raise ValueError(f"index: {self.index!r} is not one of {list(INDEX_KINDS)}")
         if self.kmeans not in KMEANS_BACKENDS:
             raise ValueError(f"kmeans: {self.kmeans!r} is not one of {list(KMEANS_BACKENDS)}")
-        for name in ("approximate_from", "ivf_from", "hnsw_m", "hnsw_ef_search", "kmeans_faiss_from"):
+        for name in ("approximate_from", "hnsw_m", "hnsw_ef_search", "kmeans_faiss_from"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         for name in ("ivf_lists", "ivf_probe"):

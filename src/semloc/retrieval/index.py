@@ -15,9 +15,9 @@ float32) of the kind ``conf.index`` asks for:
   are scanned per query. Approximate.
 * ``hnsw``: a navigable small-world graph. Approximate; its graph is built on several threads, so two
   builds of the same references may differ slightly (the stored index does not).
-* ``auto``: ``exact`` below ``conf.approximate_from`` references, ``hnsw`` up to ``conf.ivf_from``
-  (the better recall at equal query time, docs/benchmarks.md), ``ivf`` from there (an HNSW graph of
-  millions of references takes too long to build on a few cores).
+* ``auto``: ``exact`` below ``conf.approximate_from`` references, ``ivf`` from there: measured at 100k
+  references (docs/benchmarks.md, "Retrieval index") it builds 2.6× faster than ``hnsw`` with the same
+  recall (1.000 against 0.994 on clustered descriptors), and its build is reproducible.
 
 ``index.search(queries, k, exclude)`` returns (scores, ids), best first, ``-1`` where fewer than ``k``
 references are found; ``exclude[i]`` is a reference a query must not retrieve (itself). ``save`` /
@@ -48,13 +48,15 @@ from semloc.runtime.threads import current_threads
 logger = logging.getLogger(__name__)
 
 #: the retrieval settings that shape the index, not the descriptors
-INDEX_FIELDS = ("index", "approximate_from", "ivf_from", "ivf_lists", "ivf_probe", "hnsw_m", "hnsw_ef_search")
+INDEX_FIELDS = ("index", "approximate_from", "ivf_lists", "ivf_probe", "hnsw_m", "hnsw_ef_search")
 #: the float32 unit roundoff: a float32 dot product of length G is within G·u·|q|·|r| of the exact one
 _U32 = 2.0**-24
 #: extra candidates fetched beyond k before re-scoring (exact index)
 _MARGIN = 16
 #: training points per inverted list the IVF k-means is given at most (its cost is linear in them)
 _TRAIN_POINTS_PER_LIST = 64
+#: Lloyd iterations of the IVF k-means (a coarse quantizer: faiss's own IVF training uses 10 too)
+_IVF_KMEANS_ITERATIONS = 10
 #: training points per inverted list that faiss wants at least
 _MIN_POINTS_PER_LIST = 39
 
@@ -89,7 +91,7 @@ def resolve_params(num_refs: int, conf: RetrievalConfig) -> IndexParams:
     """The index a set of ``num_refs`` references gets under ``conf``."""
     kind = conf.index
     if kind == "auto":
-        kind = "exact" if num_refs < conf.approximate_from else "hnsw" if num_refs < conf.ivf_from else "ivf"
+        kind = "exact" if num_refs < conf.approximate_from else "ivf"
     if kind == "ivf":
         lists = conf.ivf_lists or int(round(4 * math.sqrt(num_refs)))
         lists = max(1, min(lists, num_refs // _MIN_POINTS_PER_LIST or 1))
@@ -233,6 +235,7 @@ def build_index(descriptors: np.ndarray, conf: RetrievalConfig) -> GlobalIndex:
         quantizer = faiss.IndexFlatIP(dim)
         index = faiss.IndexIVFFlat(quantizer, dim, params.ivf_lists, faiss.METRIC_INNER_PRODUCT)
         index.cp.seed = params.seed
+        index.cp.niter = _IVF_KMEANS_ITERATIONS
         # train on up to 64 references per list (faiss asks for at least 39), sampled with our seed
         cap = _TRAIN_POINTS_PER_LIST * params.ivf_lists
         sample = x if n <= cap else x[np.sort(np.random.default_rng(params.seed).choice(n, cap, replace=False))]
