@@ -166,6 +166,7 @@ XDIST_GROUPS = {
         "tests/test_ownplace.py",
         "tests/test_speed.py",
         "tests/test_benchmark_scripts.py",
+        "tests/test_retrieval_index.py",
     ),
     "killed_experiment": ("tests/test_experiments.py", "tests/test_report.py"),
 }

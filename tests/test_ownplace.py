@@ -543,8 +543,11 @@ def test_map_from_another_version_or_feature_model(fast_map, tmp_path):
     other = tmp_path / "other-version"
     shutil.copytree(fast_map, other)
     manifest = json.loads((other / "manifest.json").read_text())
-    (other / "manifest.json").write_text(json.dumps({**manifest, "semloc_version": "0.0.1"}))
-    with pytest.raises(MapError, match=r"map made by semloc 0.0.1, this is semloc") as err:
+    # a map of the same format from an earlier semloc (0.1.0 maps in 0.2.0) loads as it is
+    (other / "manifest.json").write_text(json.dumps({**manifest, "semloc_version": "0.1.0"}))
+    assert Map.load(other).manifest["semloc_version"] == "0.1.0"
+    (other / "manifest.json").write_text(json.dumps({**manifest, "semloc_version": "9.0.0"}))
+    with pytest.raises(MapError, match=r"map made by semloc 9.0.0, newer than this semloc") as err:
         Map.load(other)
     assert "\n" not in str(err.value)
     proc = cli_subprocess("localize", "--map", other, LUND_IMAGES / NAMES[0], "--output", tmp_path / "x.jsonl")

@@ -187,6 +187,23 @@ def _load_image(image: Any) -> tuple[np.ndarray, ExifInfo | None, str]:
     raise TypeError(f"localize() takes a path, image bytes or an H×W×3 array, got {type(image).__name__}")
 
 
+def _check_made_by(path: Path, made_by: str) -> None:
+    """A map of this format from this or an earlier semloc loads (the format version, checked by
+    :func:`read_manifest`, says what the folder holds); one from a newer semloc may hold what this
+    one cannot read: a one-line error."""
+    from packaging.version import InvalidVersion, Version
+
+    try:
+        newer = Version(made_by) > Version(__version__)
+    except InvalidVersion:
+        raise MapError(f"{path}: the manifest's semloc_version {made_by!r} is not a version; rebuild the map") from None
+    if newer:
+        raise MapError(
+            f"{path}: map made by semloc {made_by}, newer than this semloc {__version__}; upgrade semloc "
+            "or rebuild the map with this one (semloc map build ... --overwrite)"
+        )
+
+
 class _Clock:
     """Seconds per step of one localization (``timings``)."""
 
@@ -297,11 +314,7 @@ class Map:
         feature extractor, matcher, 3D model and reference descriptors once."""
         path = Path(path)
         manifest = read_manifest(path)
-        made_by = manifest.get("semloc_version")
-        if made_by != __version__:
-            raise MapError(
-                f"{path}: map made by semloc {made_by}, this is semloc {__version__}; rebuild it (semloc map build ... --overwrite)"
-            )
+        _check_made_by(path, str(manifest.get("semloc_version", "")))
         for name in (CONFIG, FEATURES, MODEL_DIR, GLOBAL_DIR + "/" + RETRIEVAL_META):
             if not (path / name).exists():
                 raise MapError(f"{path}: incomplete map, {name} is missing")
