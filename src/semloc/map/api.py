@@ -52,6 +52,7 @@ from semloc.map.store import (
 from semloc.matching.base import build_matcher
 from semloc.pipeline.config import PipelineConfig
 from semloc.pipeline.stages import effective_localization
+from semloc.retrieval.index import load_index, pairs_from_index
 from semloc.retrieval.retrieve import QueryDescriber, read_global_descriptors, top_k
 
 logger = logging.getLogger(__name__)
@@ -288,6 +289,11 @@ class Map:
             self.global_dir / str(self.retrieval_meta["global_descriptors"]), self.reference_names
         )
         self.loc_conf = from_dict(LocalizationConfig, effective_localization(conf))
+        # the map's retrieval index (maps built before it existed rank with a plain top-k)
+        index_name = self.retrieval_meta.get("index")
+        self.index = (
+            load_index(self.global_dir / str(index_name), expect_ntotal=len(self.reference_names)) if index_name else None
+        )
         stored = features_info(self.features_path)
         try:
             self.extractor = build_extractor(conf.features)
@@ -416,7 +422,11 @@ class Map:
         desc = self.describer(feats.descriptors, feats.scores)
         k = min(self.conf.retrieval.num_loc, len(self.reference_names))
         # rank every reference (top_k skips a reference named like the query: rank under a neutral key)
-        ranked = top_k(desc[None].astype(np.float32), self.reference_descriptors, k, [""], self.reference_names)
+        query = desc[None].astype(np.float32)
+        if self.index is not None:
+            ranked = pairs_from_index(self.index, query, k, [""], self.reference_names)
+        else:
+            ranked = top_k(query, self.reference_descriptors, k, [""], self.reference_names)
         return [r for _, r in ranked]
 
     def match(self, feats: Features, reference: str) -> np.ndarray:
