@@ -17,8 +17,10 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="localize photos against a map built with 'semloc map build'",
         description=(
             "One JSON record per photo (name, success, qvec w,x,y,z and tvec world to camera, camera centre, camera "
-            "and its source exif|given|default-fov, matches, inliers, retrieved references, timings, reason on "
-            "failure). Intrinsics: --intrinsics, else EXIF, else a default field of view. The map is only read."
+            "and its source given|exif|default-fov|refined|estimated, focal length, position and rotation "
+            "uncertainty, calibrated confidence, matches, inliers, retrieved references, timings, reason on "
+            "failure). Intrinsics: --intrinsics, else EXIF (refined with --camera refine|estimate), else estimated "
+            "(--camera estimate) or a default field of view. The map is only read."
         ),
     )
     p.add_argument("--map", type=Path, required=True, help="map folder")
@@ -28,6 +30,13 @@ def register(sub: argparse._SubParsersAction) -> None:
         metavar="JSON|FILE",
         help="camera of the photos: a JSON object {model, width, height, params} (COLMAP order), a file holding "
         "one, or a file with 'name MODEL W H params...' lines (per photo, by file name)",
+    )
+    p.add_argument(
+        "--camera",
+        choices=["fixed", "refine", "estimate"],
+        help="photos without --intrinsics: fixed (EXIF / default field of view as is), refine (refine the focal "
+        "length and a radial term with the pose), estimate (as refine; without EXIF the focal length is "
+        "estimated, starting from the default field of view); default: the map's localization.camera_mode",
     )
     p.add_argument("--output", type=Path, required=True, help="results file")
     p.add_argument(
@@ -103,11 +112,16 @@ def localize_command(args: argparse.Namespace) -> int:
     m = Map.load(args.map, device=args.device)
     records, lines = [], []
     for photo, name in zip(args.photos, names, strict=True):
-        res = m.localize(photo, intrinsics=intrinsics.get(name), name=name)
+        res = m.localize(photo, intrinsics=intrinsics.get(name), name=name, camera_mode=args.camera)
         records.append(res.to_json())
         if res.success and res.pose is not None:
             lines.append(format_pose_line(res.name, res.pose))
-            print(f"{res.name}: localized, {res.num_inliers} inliers, centre {[round(c, 3) for c in res.center or []]}")
+            sigma = f" ± {res.position_uncertainty:.3g}" if res.position_uncertainty is not None else ""
+            print(
+                f"{res.name}: localized, {res.num_inliers} inliers, centre {[round(c, 3) for c in res.center or []]}"
+                f"{sigma}, {res.camera_source} focal {res.focal_length or 0:.1f} px, "
+                f"confidence {res.confidence if res.confidence is not None else 'n/a'}"
+            )
         else:
             print(f"{res.name}: NOT localized ({res.reason})")
             log.warning("%s: not localized: %s", res.name, res.reason)

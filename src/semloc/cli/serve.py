@@ -31,6 +31,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--max-concurrent", type=int, default=1, help="localizations run at once (default 1)")
     p.add_argument("--queue", type=int, default=4, help="more requests that may wait for a worker (default 4)")
     p.add_argument("--threads", type=int, help="torch threads per localization (default: cores / --max-concurrent)")
+    p.add_argument(
+        "--camera",
+        choices=["fixed", "refine", "estimate"],
+        help="photos without intrinsics: fixed (EXIF / default field of view as is), refine (refine the focal "
+        "length and a radial term), estimate (as refine; without EXIF the focal length is estimated); "
+        "default: the map's localization.camera_mode; a request's 'camera' field overrides it",
+    )
     p.add_argument("--temp-dir", type=Path, help="parent of the service's temporary folder (default: system temp)")
     p.set_defaults(func=run)
 
@@ -64,6 +71,7 @@ def run(args: argparse.Namespace) -> int:
         queue_size=args.queue,
         torch_threads=args.threads,
         temp_parent=args.temp_dir,
+        camera_mode=args.camera,
     )
     config = uvicorn.Config(
         app,

@@ -27,6 +27,9 @@ class ImageRecord:
     sequence: str = ""
     condition: str = ""  # e.g. day / night / winter; used to split evaluation
     timestamp: str = ""
+    #: where ``camera`` came from: "" or given (calibrated), exif, default-fov — with the latter two
+    #: the localization estimates the focal length with the pose (``localization.camera_mode``)
+    camera_source: str = ""
 
 
 @dataclass

@@ -167,7 +167,7 @@ def load_images(
             cam, source = _pick_camera(cams, img_name, size, Path(cameras)), "given"
         else:
             cam, source = photo_camera(path, size)
-        records.append(ImageRecord(img_name, cam, pose_map.get(img_name)))
+        records.append(ImageRecord(img_name, cam, pose_map.get(img_name), camera_source=source))
         sources[img_name] = source
     return LocalizationDataset(
         name=name or images.name,

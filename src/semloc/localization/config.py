@@ -6,6 +6,9 @@ from dataclasses import dataclass
 
 from semloc.config import FieldValueError, check_number, field
 
+#: ``camera_mode`` values: what is estimated of a query camera that was not given
+CAMERA_MODES = ("fixed", "refine", "estimate")
+
 
 @dataclass
 class LocalizationConfig:
@@ -17,7 +20,30 @@ class LocalizationConfig:
     ransac_min_trials: int = field(100, help="RANSAC: minimum number of trials")
     ransac_max_trials: int = field(10000, help="RANSAC: maximum number of trials")
     min_inliers: int = field(12, help="a pose with fewer inliers is a failure (→ fallback pose)")
-    refine_focal_length: bool = field(False, help="refine the query focal length with the pose")
+    refine_focal_length: bool = field(
+        False, help="refine the focal length of every query with the pose, given intrinsics too (see camera_mode)"
+    )
+    camera_mode: str = field(
+        "estimate",
+        help="queries without given intrinsics: fixed (use the EXIF or default-field-of-view camera as is) | "
+        "refine (refine the focal length and one radial term with the pose) | estimate (as refine, and without "
+        "an EXIF focal length RANSAC estimates it, from the default field of view); given intrinsics stay fixed",
+    )
+    radial_min_inliers: int = field(
+        100, help="camera_mode refine|estimate: refine one radial term only with at least this many inliers"
+    )
+    focal_range: list[float] = field(
+        [0.3, 4.0],
+        help="a pose whose focal length was estimated is a failure unless focal / longest image side lies in this range",
+    )
+    max_rotation_uncertainty_deg: float = field(
+        1.0, help="a pose whose rotation uncertainty (1 sigma, worst axis, degrees) is larger is a failure"
+    )
+    max_position_uncertainty_ratio: float = field(
+        0.05,
+        help="a pose whose position uncertainty (1 sigma, worst axis) exceeds this share of the median depth "
+        "of its inliers is a failure (scale-free: map units differ from map to map)",
+    )
     covisibility_clustering: bool = field(
         False, help="split retrieved images into covisible clusters, keep the cluster with most inliers"
     )
@@ -59,5 +85,16 @@ class LocalizationConfig:
             raise FieldValueError("ransac_min_trials", f"must be <= ransac_max_trials ({self.ransac_max_trials})")
         if not 0 <= self.early_stop_inlier_ratio <= 1:
             raise FieldValueError("early_stop_inlier_ratio", f"must lie in [0, 1], got {self.early_stop_inlier_ratio}")
+        if self.camera_mode not in CAMERA_MODES:
+            raise FieldValueError("camera_mode", f"must be one of {', '.join(CAMERA_MODES)}, got {self.camera_mode!r}")
+        check_number(self.radial_min_inliers, "radial_min_inliers", minimum=0)
+        if len(self.focal_range) != 2 or not 0 < self.focal_range[0] < self.focal_range[1]:
+            raise FieldValueError("focal_range", f"must be [low, high] with 0 < low < high, got {self.focal_range}")
+        check_number(
+            self.max_rotation_uncertainty_deg, "max_rotation_uncertainty_deg", minimum=0, exclusive_minimum=True
+        )
+        check_number(
+            self.max_position_uncertainty_ratio, "max_position_uncertainty_ratio", minimum=0, exclusive_minimum=True
+        )
         if self.progressive_min_correspondences < 4:
             raise FieldValueError("progressive_min_correspondences", "must be >= 4 (a PnP sample)")

@@ -24,16 +24,18 @@ import zlib
 from collections import defaultdict
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import numpy as np
 
 from semloc.geometry import COLMAP_PIXEL_OFFSET, Camera, Pose
 from semloc.io.features import Features
 from semloc.io.inliers import QueryInliers
+from semloc.localization.confidence import pose_confidence
 from semloc.localization.config import LocalizationConfig
 from semloc.localization.model import NO_POINT, ReferenceModel
-from semloc.localization.ransac import PoseEstimate, estimate_pose, weighted_ransac
+from semloc.localization.ransac import CameraFit, PoseEstimate, estimate_pose, weighted_ransac
+from semloc.localization.uncertainty import PoseUncertainty, pose_uncertainty
 
 logger = logging.getLogger(__name__)
 
@@ -69,6 +71,16 @@ class QueryResult:
     stop: str = ""  # progressive: early (the early-stop rule passed) | fallback (full top-n); "" = not progressive
     stop_reason: str = ""
     num_pnp: int = 0  # PnP-RANSAC runs
+    #: where the camera came from (given | exif | default-fov), or refined | estimated when its focal
+    #: length (and radial term) were estimated with the pose; "" = given (a dataset's intrinsics)
+    camera_source: str = ""
+    camera_params: list[float] = field(default_factory=list)  # the camera used (COLMAP order), refined if so
+    #: 1 σ along the worst axis (see semloc.localization.uncertainty); None without a pose estimate
+    position_uncertainty: float | None = None  # map units
+    rotation_uncertainty_deg: float | None = None
+    position_uncertainty_ratio: float | None = None  # position_uncertainty / median inlier depth
+    #: calibrated probability that the estimated pose is within (0.5 m, 5°) (semloc.localization.confidence)
+    confidence: float | None = None
 
     @property
     def pose(self) -> Pose:
@@ -197,6 +209,28 @@ class _Query:
     camera: object  # pycolmap camera
     seed: int
     point_weights: Mapping[int, float] | None
+    fit: CameraFit = field(default_factory=CameraFit)
+    camera_source: str = "given"
+
+
+#: camera sources of a query camera that was not given (``camera_source`` of :func:`localize_query`)
+UNGIVEN_SOURCES = ("exif", "default-fov")
+
+
+def camera_fit(camera_source: str, conf: LocalizationConfig) -> tuple[CameraFit, str]:
+    """(what to estimate of the camera, the source the result reports) for a query camera from
+    ``camera_source`` (given | exif | default-fov) under ``conf.camera_mode``. Given intrinsics are
+    kept (unless ``refine_focal_length``); an EXIF focal length is refined (refine, estimate); the
+    default field of view is refined (refine) or only the start of a focal-length RANSAC (estimate)."""
+    mode = conf.camera_mode
+    if camera_source not in UNGIVEN_SOURCES or mode == "fixed":
+        return CameraFit(), camera_source or "given"
+    radial = CameraFit(refine_focal=True, refine_radial=True, radial_min_inliers=conf.radial_min_inliers)
+    if camera_source == "exif":
+        return radial, "refined"
+    if mode == "refine":
+        return radial, "estimated"
+    return CameraFit(True, True, True, conf.radial_min_inliers), "estimated"
 
 
 def _solve(q: _Query, corr: Correspondences, model: ReferenceModel, conf: LocalizationConfig) -> PoseEstimate | None:
@@ -210,8 +244,35 @@ def _solve(q: _Query, corr: Correspondences, model: ReferenceModel, conf: Locali
         w = q.weights[corr.keypoint]
         if q.point_weights:  # reference-side weight mode: 3D points seen on dynamic objects
             w = w * np.array([q.point_weights.get(int(p), 1.0) for p in corr.point3D])
-        return weighted_ransac(p2d, p3d, w, q.camera, conf, q.seed)
-    return estimate_pose(p2d, p3d, q.camera, conf, q.seed)
+        return weighted_ransac(p2d, p3d, w, q.camera, conf, q.seed, fit=q.fit)
+    return estimate_pose(p2d, p3d, q.camera, conf, q.seed, fit=q.fit)
+
+
+def _uncertainty(q: _Query, est: PoseEstimate, corr: Correspondences, model: ReferenceModel) -> PoseUncertainty:
+    mask = est.inlier_mask
+    p2d = q.keypoints[corr.keypoint[mask]] + COLMAP_PIXEL_OFFSET
+    camera = est.camera if est.camera is not None else q.camera
+    return pose_uncertainty(est.pose, camera, p2d, model.xyz(corr.point3D[mask]), est.camera_params)
+
+
+def _finite(v: float) -> float | None:
+    return float(v) if np.isfinite(v) else None
+
+
+def _rule_failure(result: QueryResult, unc: PoseUncertainty, focal: float, longest: int, conf) -> str:
+    """Why an estimate with enough inliers is still no pose ("" when it passes the rule)."""
+    if result.camera_source == "estimated":
+        lo, hi = conf.focal_range
+        if not lo <= focal / longest <= hi:
+            return f"estimated focal length {focal:.0f} px is {focal / longest:.2f} x the longest side, outside focal_range {conf.focal_range}"
+    if not unc.rotation_deg <= conf.max_rotation_uncertainty_deg:
+        return f"rotation uncertainty {unc.rotation_deg:.3g} deg > max_rotation_uncertainty_deg={conf.max_rotation_uncertainty_deg}"
+    if not unc.position_ratio <= conf.max_position_uncertainty_ratio:
+        return (
+            f"position uncertainty {unc.position_ratio:.3g} of the scene depth > "
+            f"max_position_uncertainty_ratio={conf.max_position_uncertainty_ratio}"
+        )
+    return ""
 
 
 def _inliers(query: str, references: Sequence[str], corr: Correspondences, mask: np.ndarray) -> QueryInliers:
@@ -243,6 +304,7 @@ def _fallback_reason(result: QueryResult, best: _Best | None, retrieved: Sequenc
 
 
 def _finish(
+    q: _Query,
     result: QueryResult,
     best: _Best | None,
     refs: list[str],
@@ -251,13 +313,33 @@ def _finish(
     conf: LocalizationConfig,
     t0: float,
 ) -> LocalizedQuery:
-    """Accept the best estimate or fall back to the top retrieved image's pose; the inliers."""
+    """Accept the best estimate — enough inliers, and it passes the rule on its uncertainty and (if
+    estimated) focal length — or fall back to the top retrieved image's pose; the inliers."""
     inliers = QueryInliers(result.name)
+    camera: Any = q.camera  # a pycolmap camera
+    failure = ""
     if best is not None and best[0].num_inliers >= conf.min_inliers:
+        est = best[0]
+        if est.camera is not None:
+            camera = est.camera
+        unc = _uncertainty(q, est, best[2], model)
+        result.position_uncertainty = _finite(unc.position)
+        result.rotation_uncertainty_deg = _finite(unc.rotation_deg)
+        result.position_uncertainty_ratio = _finite(unc.position_ratio)
+        ratio = est.num_inliers / max(len(best[2]), 1)  # of the correspondences the pose was solved from
+        result.confidence = pose_confidence(est.num_inliers, ratio, unc.rotation_deg, unc.position_ratio)
+        failure = _rule_failure(result, unc, float(camera.params[0]), max(camera.width, camera.height), conf)
+    result.camera_params = [float(v) for v in np.asarray(camera.params)]
+    if best is not None and best[0].num_inliers >= conf.min_inliers and not failure:
         est, c_idx, corr, names = best
         result.num_inliers, result.cluster = est.num_inliers, c_idx
         pose = est.pose
         inliers = _inliers(result.name, names, corr, est.inlier_mask)
+    elif failure:
+        assert best is not None
+        result.fallback, result.reason = True, failure
+        result.num_inliers = best[0].num_inliers
+        pose = model.pose(refs[0]) if refs else Pose.identity()
     else:
         result.fallback = True
         result.num_inliers = best[0].num_inliers if best is not None else 0
@@ -274,6 +356,7 @@ def _pending(
     """A query's log entry before :func:`_finish` fills in the pose (or the fallback)."""
     num_matches, num_correspondences, num_clusters = corr_stats
     return QueryResult(
+        camera_source=q.camera_source,
         name=q.name,
         qvec=[],
         tvec=[],
@@ -332,7 +415,7 @@ def _progressive(
     result = _pending(q, retrieved, (corr.num_matches, len(corr), 1), names, num_pnp)
     result.stop, result.stop_reason = stop, stop_reason
     best = (est, 0, corr, names) if est is not None else None
-    return _finish(result, best, refs, retrieved, model, conf, t0)
+    return _finish(q, result, best, refs, retrieved, model, conf, t0)
 
 
 def _all_at_once(
@@ -354,7 +437,7 @@ def _all_at_once(
         if est is not None and (best is None or est.num_inliers > best[0].num_inliers):
             best = (est, c_idx, corr, list(cluster))
     result = _pending(q, retrieved, (num_matches, num_corr, len(clusters)), refs, num_pnp)
-    return _finish(result, best, refs, retrieved, model, conf, t0)
+    return _finish(q, result, best, refs, retrieved, model, conf, t0)
 
 
 def localize_query(
@@ -369,6 +452,7 @@ def localize_query(
     seed: int = 0,
     weights: np.ndarray | None = None,
     point_weights: Mapping[int, float] | None = None,
+    camera_source: str = "given",
 ) -> LocalizedQuery:
     """Localize one query against its retrieved reference images, in memory.
 
@@ -376,7 +460,9 @@ def localize_query(
     centres at integer coordinates). ``matches``: reference → (K, 2) matches in rank order, or a
     :data:`MatchFn` with ``retrieved`` in rank order. ``weights``: per-keypoint weights for weighted
     RANSAC (``conf.weighted``; uniform when not given), ``point_weights``: 3D point id → weight.
-    ``name`` keys the RANSAC seed (:func:`query_seed`). Returns the log entry and the inliers of the
+    ``name`` keys the RANSAC seed (:func:`query_seed`). ``camera_source``: where ``camera`` came from
+    (given | exif | default-fov); with ``conf.camera_mode`` it says what of the camera is estimated
+    with the pose (:func:`camera_fit`), and the result's ``camera_params`` are the camera used. Returns the log entry and the inliers of the
     accepted pose; never raises for a hard query (no matches, a degenerate configuration): that is
     a fallback."""
     kp = keypoints.keypoints if isinstance(keypoints, Features) else keypoints
@@ -388,6 +474,18 @@ def localize_query(
         weights = np.ones(len(kp)) if weights is None else np.asarray(weights, np.float64)
     else:
         weights, point_weights = None, None
-    q = _Query(name, np.asarray(kp, np.float64), weights, camera.to_pycolmap(), query_seed(seed, name), point_weights)
+    if camera_source not in ("given", "", *UNGIVEN_SOURCES):
+        raise ValueError(f"localize_query: camera_source {camera_source!r} is not given, exif or default-fov")
+    fit, source = camera_fit(camera_source, conf)
+    q = _Query(
+        name,
+        np.asarray(kp, np.float64),
+        weights,
+        camera.to_pycolmap(),
+        query_seed(seed, name),
+        point_weights,
+        fit,
+        source,
+    )
     solve = _progressive if conf.progressive else _all_at_once
     return solve(q, retrieved, model, as_match_fn(matches), conf)

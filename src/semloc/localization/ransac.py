@@ -29,13 +29,54 @@ class PoseEstimate:
     pose: Pose
     inlier_mask: np.ndarray  # (N,) bool
     num_inliers: int
+    #: the pycolmap camera the pose was refined with (its focal length / radial term estimated when
+    #: the :class:`CameraFit` asked for it); None = the camera given, unchanged
+    camera: object | None = None
+    #: indices of the camera parameters estimated with the pose
+    camera_params: tuple[int, ...] = ()
 
 
-def _estimation_options(conf: LocalizationConfig, seed: int):
+@dataclass(frozen=True)
+class CameraFit:
+    """What of the query camera is estimated with the pose.
+
+    ``estimate_focal``: RANSAC samples the focal length too (pycolmap's focal-length solver; the
+    camera's focal is only the start); ``refine_focal``: the non-linear refinement refines it;
+    ``refine_radial``: one radial term is refined as well, once the pose has at least
+    ``radial_min_inliers`` inliers (a second refinement on the inliers)."""
+
+    estimate_focal: bool = False
+    refine_focal: bool = False
+    refine_radial: bool = False
+    radial_min_inliers: int = 100
+
+    @property
+    def fixed(self) -> bool:
+        return not (self.estimate_focal or self.refine_focal or self.refine_radial)
+
+
+#: the focal length (index 0) and radial term (index 3) of a SIMPLE_RADIAL camera
+_FOCAL, _RADIAL = 0, 3
+
+
+def copy_camera(camera):
+    """A fresh pycolmap camera with the same model, size and parameters (pycolmap refines in place)."""
+    import pycolmap
+
+    return pycolmap.Camera(
+        model=camera.model,
+        width=camera.width,
+        height=camera.height,
+        params=np.asarray(camera.params, np.float64).tolist(),
+        camera_id=1,
+    )
+
+
+def _estimation_options(conf: LocalizationConfig, seed: int, estimate_focal: bool = False):
     import pycolmap
 
     opts = pycolmap.AbsolutePoseEstimationOptions()
-    opts.estimate_focal_length = conf.refine_focal_length
+    opts.estimate_focal_length = conf.refine_focal_length or estimate_focal
     opts.ransac.max_error = conf.ransac_max_error
     opts.ransac.min_inlier_ratio = conf.ransac_min_inlier_ratio
     opts.ransac.confidence = conf.ransac_confidence
@@ -46,34 +87,67 @@ def _estimation_options(conf: LocalizationConfig, seed: int):
     return opts
 
 
-def _refinement_options(conf: LocalizationConfig):
+def _refinement_options(conf: LocalizationConfig, focal: bool = False, radial: bool = False):
     import pycolmap
 
     opts = pycolmap.AbsolutePoseRefinementOptions()
-    opts.refine_focal_length = conf.refine_focal_length
-    opts.refine_extra_params = False
+    opts.refine_focal_length = conf.refine_focal_length or focal
+    opts.refine_extra_params = radial
     return opts
 
 
-def estimate_pose(
-    points2D: np.ndarray, points3D: np.ndarray, camera, conf: LocalizationConfig, seed: int
-) -> PoseEstimate | None:
-    """pycolmap ``estimate_and_refine_absolute_pose`` (LO-RANSAC + refinement), seeded."""
+def _fit_camera(
+    est: PoseEstimate, points2D: np.ndarray, points3D: np.ndarray, camera, conf: LocalizationConfig, fit: CameraFit
+) -> PoseEstimate:
+    """The radial term (and the focal length again) refined on the inliers, when asked and there are enough."""
     import pycolmap
 
-    if len(points2D) < SAMPLE_SIZE:
+    params: tuple[int, ...] = (_FOCAL,) if (fit.estimate_focal or fit.refine_focal or conf.refine_focal_length) else ()
+    model = getattr(camera.model, "name", str(camera.model))  # pycolmap: a CameraModelId
+    radial = fit.refine_radial and model == "SIMPLE_RADIAL" and est.num_inliers >= fit.radial_min_inliers
+    if radial:
+        ret = pycolmap.refine_absolute_pose(
+            est.pose.to_pycolmap(),
+            np.ascontiguousarray(points2D, np.float64),
+            np.ascontiguousarray(points3D, np.float64),
+            est.inlier_mask,
+            camera,
+            _refinement_options(conf, focal=bool(params), radial=True),
+        )
+        if ret is not None:
+            est = PoseEstimate(Pose.from_pycolmap(ret["cam_from_world"]), est.inlier_mask, est.num_inliers)
+            params = (*params, _RADIAL)
+    est.camera, est.camera_params = camera, params
+    return est
+
+
+def estimate_pose(
+    points2D: np.ndarray,
+    points3D: np.ndarray,
+    camera,
+    conf: LocalizationConfig,
+    seed: int,
+    fit: CameraFit = CameraFit(),
+) -> PoseEstimate | None:
+    """pycolmap ``estimate_and_refine_absolute_pose`` (LO-RANSAC + refinement), seeded; the camera
+    parameters ``fit`` names are estimated with the pose (on a copy: ``camera`` is not changed)."""
+    import pycolmap
+
+    if len(points2D) < SAMPLE_SIZE + int(fit.estimate_focal):
         return None
+    cam = copy_camera(camera)
     ret = pycolmap.estimate_and_refine_absolute_pose(
         np.ascontiguousarray(points2D, np.float64),
         np.ascontiguousarray(points3D, np.float64),
-        camera,
-        _estimation_options(conf, seed),
-        _refinement_options(conf),
+        cam,
+        _estimation_options(conf, seed, fit.estimate_focal),
+        _refinement_options(conf, focal=fit.estimate_focal or fit.refine_focal),
     )
     if ret is None:
         return None
     mask = np.asarray(ret["inlier_mask"], bool).reshape(-1)
-    return PoseEstimate(Pose.from_pycolmap(ret["cam_from_world"]), mask, int(mask.sum()))
+    est = PoseEstimate(Pose.from_pycolmap(ret["cam_from_world"]), mask, int(mask.sum()))
+    return _fit_camera(est, points2D, points3D, cam, conf, fit)
 
 
 def _residuals(R: np.ndarray, t: np.ndarray, rays: np.ndarray, points3D: np.ndarray) -> np.ndarray:
@@ -123,8 +197,11 @@ def weighted_ransac(
     conf: LocalizationConfig,
     seed: int,
     lo_iterations: int = 3,
+    fit: CameraFit = CameraFit(),
 ) -> PoseEstimate | None:
-    """RANSAC whose minimal samples are drawn with probability ∝ ``weights`` (seeded)."""
+    """RANSAC whose minimal samples are drawn with probability ∝ ``weights`` (seeded); the samples
+    use the camera as given, the final refinement refines the focal length when ``fit`` estimates
+    or refines it (and the radial term as :func:`estimate_pose` does)."""
     import pycolmap
 
     n = len(points2D)
@@ -170,15 +247,18 @@ def weighted_ransac(
     if best_mask is None or best_Rt is None or best_mask.sum() < SAMPLE_SIZE:
         return None
     pose = Pose(*best_Rt)
+    cam = copy_camera(camera)
     ret = pycolmap.refine_absolute_pose(
         pose.to_pycolmap(),
         np.ascontiguousarray(points2D, np.float64),
         np.ascontiguousarray(points3D, np.float64),
         best_mask,
-        camera,
-        _refinement_options(conf),
+        cam,
+        _refinement_options(conf, focal=fit.estimate_focal or fit.refine_focal),
     )
     if ret is not None:  # least squares on the inliers beats the best sample, even if a border inlier drops
         pose = Pose.from_pycolmap(ret["cam_from_world"])
-        best_mask = _residuals(pose.R, pose.t, rays, points3D) <= thresh
-    return PoseEstimate(pose, best_mask, int(best_mask.sum()))
+        rays = cam.cam_from_img(np.ascontiguousarray(points2D, np.float64))
+        best_mask = _residuals(pose.R, pose.t, rays, points3D) <= conf.ransac_max_error / cam.mean_focal_length()
+    est = PoseEstimate(pose, best_mask, int(best_mask.sum()))
+    return _fit_camera(est, points2D, points3D, cam, conf, fit)

@@ -12,6 +12,7 @@ run inference only, the reference features are read through one locked, cached r
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import math
@@ -36,6 +37,7 @@ from semloc.io.exif import ExifInfo, decode_image, default_camera, exif_camera, 
 from semloc.io.features import Features, FeaturesFile, as_stored, features_producer
 from semloc.io.images import ImageReadError, read_image
 from semloc.localization import LocalizationConfig, LocalizedQuery, localize_query, matches_as_pairs
+from semloc.localization.config import CAMERA_MODES
 from semloc.localization.model import ReferenceModel
 from semloc.map.store import (
     CONFIG,
@@ -69,7 +71,9 @@ def query_key(name: str) -> str:
     return QUERY_KEY
 
 
-CAMERA_SOURCES = ("exif", "given", "default-fov")
+#: ``camera_source`` of a record: given intrinsics, EXIF or the default field of view used as they are,
+#: or an EXIF focal length refined / a focal length estimated with the pose (``camera_mode``)
+CAMERA_SOURCES = ("exif", "given", "default-fov", "refined", "estimated")
 
 
 class IntrinsicsError(SemlocError, ValueError):
@@ -81,8 +85,16 @@ class LocalizationResult:
     """One localized photo: the JSON record of ``semloc localize`` and ``POST /localize``.
 
     ``qvec`` (w, x, y, z) and ``tvec`` map world to camera; ``center`` is the camera centre in world
-    coordinates. ``camera`` is the camera used (COLMAP model and parameters, upright image pixels) and
-    ``camera_source`` where it came from (``exif`` | ``given`` | ``default-fov``). ``inliers`` are the
+    coordinates. ``camera`` is the camera used (COLMAP model and parameters, upright image pixels; its
+    focal length and radial term as estimated with the pose when they were) and ``camera_source``
+    where it came from (``given`` | ``exif`` | ``default-fov`` as they were, ``refined`` an EXIF
+    focal length refined, ``estimated`` a focal length estimated without one; see ``camera_mode``);
+    ``focal_length`` is the camera's focal length (pixels). ``position_uncertainty`` (map units) and
+    ``rotation_uncertainty_deg`` are one standard deviation along the worst-determined axis of the
+    pose covariance (:mod:`semloc.localization.uncertainty`); ``confidence`` is the calibrated
+    probability that the pose is within (0.5 m, 5°) (:mod:`semloc.localization.confidence`; 0 without
+    a pose). ``success`` needs enough inliers, uncertainties below the map's thresholds and, for an
+    estimated focal length, one in the plausible range. ``inliers`` are the
     query keypoints of the accepted pose's RANSAC inliers ``[[x, y], ...]`` in image pixels (pixel
     centres at integer coordinates, upright image). ``timings`` are seconds per step. On failure ``success`` is false, the pose fields are
     None and ``reason`` says why.
@@ -96,6 +108,12 @@ class LocalizationResult:
     camera: dict[str, Any] = field(default_factory=dict)
     camera_source: str = ""
     camera_rule: str = ""
+    camera_mode: str = ""
+    focal_length: float | None = None
+    position_uncertainty: float | None = None
+    rotation_uncertainty_deg: float | None = None
+    position_uncertainty_ratio: float | None = None
+    confidence: float | None = 0.0
     image_size: list[int] = field(default_factory=list)
     num_keypoints: int = 0
     num_matches: int = 0
@@ -210,8 +228,15 @@ class _Clock:
 
 
 def _fill(result: LocalizationResult, located: LocalizedQuery, feats: Features) -> None:
-    """Copy a localization's statistics, pose and inlier keypoints into the record."""
+    """Copy a localization's statistics, camera, uncertainty, pose and inlier keypoints into the record."""
     res, inliers = located
+    result.camera_source = res.camera_source or result.camera_source
+    if res.camera_params:
+        result.camera = {**result.camera, "params": [float(v) for v in res.camera_params]}
+        result.focal_length = round(float(res.camera_params[0]), 3)
+    result.position_uncertainty = res.position_uncertainty
+    result.rotation_uncertainty_deg = res.rotation_uncertainty_deg
+    result.position_uncertainty_ratio = res.position_uncertainty_ratio
     result.matched = list(res.matched)
     result.seed = res.seed
     result.num_matches = res.num_matches
@@ -222,6 +247,7 @@ def _fill(result: LocalizationResult, located: LocalizedQuery, feats: Features) 
         return
     pose = res.pose
     result.success = True
+    result.confidence = res.confidence
     result.qvec = [float(v) for v in pose.qvec]
     result.tvec = [float(v) for v in pose.t]
     result.center = [float(v) for v in pose.center]
@@ -363,18 +389,38 @@ class Map:
                 return found[0], "exif", found[1]
         return default_camera(width, height), "default-fov", "focal = 1.2 x longest side"
 
+    def localization_config(self, camera_mode: str | None = None) -> LocalizationConfig:
+        """The map's localization settings, with ``camera_mode`` (fixed | refine | estimate) if given."""
+        if camera_mode is None or camera_mode == self.loc_conf.camera_mode:
+            return self.loc_conf
+        if camera_mode not in CAMERA_MODES:
+            raise SemlocError(f"camera_mode: {camera_mode!r} is not one of {', '.join(CAMERA_MODES)}")
+        return dataclasses.replace(self.loc_conf, camera_mode=camera_mode)
+
     def localize(
-        self, image: Any, intrinsics: dict[str, Any] | Camera | None = None, name: str | None = None
+        self,
+        image: Any,
+        intrinsics: dict[str, Any] | Camera | None = None,
+        name: str | None = None,
+        camera_mode: str | None = None,
     ) -> LocalizationResult:
         """Localize one photo (path, encoded bytes or H×W×3 RGB array) against the map, in memory.
+        ``camera_mode`` (fixed | refine | estimate; default the map's ``localization.camera_mode``):
+        what is estimated of a camera that was not given (see :class:`LocalizationConfig`).
         Thread-safe: several photos may be localized at once."""
         clock = _Clock()
+        loc_conf = self.localization_config(camera_mode)
         arr, exif, default_name = _load_image(image)
         h, w = arr.shape[:2]
         name = name or default_name
         camera, source, rule = self.camera_for(w, h, intrinsics, exif)
         if source == "default-fov":
-            logger.warning("%s: no intrinsics given and none in EXIF; assuming the default field of view", name)
+            if loc_conf.camera_mode == "estimate":
+                logger.info("%s: no intrinsics given and none in EXIF; estimating the focal length", name)
+            else:
+                logger.warning(
+                    "%s: no intrinsics given and none in EXIF; starting from the default field of view", name
+                )
         clock.lap("decode")
         result = LocalizationResult(
             name=name,
@@ -382,6 +428,8 @@ class Map:
             camera=camera_dict(camera),
             camera_source=source,
             camera_rule=rule,
+            camera_mode=loc_conf.camera_mode,
+            focal_length=round(float(camera.params[0]), 3),
             image_size=[int(w), int(h)],
             map=str(self.manifest.get("content_hash", "")),
         )
@@ -393,7 +441,9 @@ class Map:
         else:
             result.retrieved = self.retrieve(feats)
             clock.lap("retrieval")
-            located = self._match_and_localize(query_key(name), feats, camera, result.retrieved, clock)
+            located = self._match_and_localize(
+                query_key(name), feats, (camera, source), result.retrieved, clock, loc_conf
+            )
             _fill(result, located, feats)
         result.timings = clock.finish()
         return result
@@ -412,11 +462,18 @@ class Map:
         return matches_as_pairs(m0)
 
     def _match_and_localize(
-        self, key: str, feats: Features, camera: Camera, retrieved: list[str], clock: _Clock
+        self,
+        key: str,
+        feats: Features,
+        camera_and_source: tuple[Camera, str],
+        retrieved: list[str],
+        clock: _Clock,
+        loc_conf: LocalizationConfig,
     ) -> LocalizedQuery:
         """Match the retrieved images (all, or with ``localization.progressive`` in rank order until
         the early-stop rule passes) and localize; the matching time is lapped on its own."""
         spent = [0.0]
+        camera, source = camera_and_source
 
         def match_fn(query: str, reference: str) -> np.ndarray:
             t0 = time.perf_counter()
@@ -425,13 +482,12 @@ class Map:
             finally:
                 spent[0] += time.perf_counter() - t0
 
-        if self.loc_conf.progressive:
-            located = localize_query(
-                feats, camera, match_fn, self.model, self.loc_conf, name=key, retrieved=retrieved, seed=self.conf.seed
-            )
+        common: dict[str, Any] = {"name": key, "seed": self.conf.seed, "camera_source": source}
+        if loc_conf.progressive:
+            located = localize_query(feats, camera, match_fn, self.model, loc_conf, retrieved=retrieved, **common)
         else:
             matches = {r: match_fn(key, r) for r in retrieved}
-            located = localize_query(feats, camera, matches, self.model, self.loc_conf, name=key, seed=self.conf.seed)
+            located = localize_query(feats, camera, matches, self.model, loc_conf, **common)
         clock.lap("pose", excluding=("matching", spent[0]))
         return located
 

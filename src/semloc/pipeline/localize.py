@@ -129,6 +129,7 @@ def localize_record(
         seed=seed,
         weights=weights,
         point_weights=point_weights,
+        camera_source=query.camera_source or "given",
     )
 
 

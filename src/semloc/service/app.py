@@ -45,6 +45,7 @@ from starlette.concurrency import run_in_threadpool
 
 from semloc import __version__
 from semloc.errors import SemlocError
+from semloc.localization.config import CAMERA_MODES
 from semloc.service.overview import map_overview
 from semloc.service.upload import IMAGE_FIELD, UploadError, check_image, discard, read_multipart
 
@@ -111,6 +112,66 @@ def parse_intrinsics(text: str | None) -> dict | None:
     return value
 
 
+def parse_camera_mode(text: str | None) -> str | None:
+    """The optional ``camera`` form field: fixed | refine | estimate (None when absent)."""
+    if text is None or not text.strip():
+        return None
+    value = text.strip().lower()
+    if value not in CAMERA_MODES:
+        raise UploadError(422, f"form field 'camera': {text.strip()[:40]!r} is not one of {', '.join(CAMERA_MODES)}")
+    return value
+
+
+_NUM = {"type": "number"}
+_OPT_NUM = {"type": ["number", "null"]}
+_OPT_VEC = {"type": ["array", "null"], "items": _NUM}
+#: the JSON record of ``POST /localize`` (``semloc.map.LocalizationResult``)
+RECORD_SCHEMA: dict[str, Any] = {
+    "type": "object",
+    "required": ["name", "success"],
+    "properties": {
+        "name": {"type": "string"},
+        "success": {
+            "type": "boolean",
+            "description": "enough inliers, uncertainties below the map's thresholds, a plausible focal length",
+        },
+        "qvec": {**_OPT_VEC, "description": "world to camera rotation, quaternion w, x, y, z"},
+        "tvec": {**_OPT_VEC, "description": "world to camera translation"},
+        "center": {**_OPT_VEC, "description": "camera centre, world coordinates"},
+        "camera": {
+            "type": "object",
+            "description": "the camera used: COLMAP model, width, height, params (refined or estimated ones if so)",
+        },
+        "camera_source": {"type": "string", "enum": ["given", "exif", "default-fov", "refined", "estimated"]},
+        "camera_rule": {"type": "string"},
+        "camera_mode": {"type": "string", "enum": list(CAMERA_MODES)},
+        "focal_length": {**_OPT_NUM, "description": "focal length of the camera used (pixels)"},
+        "position_uncertainty": {
+            **_OPT_NUM,
+            "description": "1 sigma of the camera centre along its worst-determined axis (map units)",
+        },
+        "rotation_uncertainty_deg": {**_OPT_NUM, "description": "1 sigma of the rotation, worst axis (degrees)"},
+        "position_uncertainty_ratio": {**_OPT_NUM, "description": "position_uncertainty / median inlier depth"},
+        "confidence": {
+            **_OPT_NUM,
+            "description": "calibrated probability that the pose is within (0.5 m, 5 deg); 0 without a pose",
+        },
+        "image_size": {"type": "array", "items": {"type": "integer"}},
+        "num_keypoints": {"type": "integer"},
+        "num_matches": {"type": "integer"},
+        "num_correspondences": {"type": "integer"},
+        "num_inliers": {"type": "integer"},
+        "retrieved": {"type": "array", "items": {"type": "string"}},
+        "matched": {"type": "array", "items": {"type": "string"}},
+        "timings": {"type": "object", "additionalProperties": _NUM},
+        "reason": {"type": "string"},
+        "inliers": {"type": "array", "items": {"type": "array", "items": _NUM}},
+        "seed": {"type": "integer"},
+        "map": {"type": "string"},
+    },
+}
+
+
 @dataclass
 class ServiceState:
     """What the lifespan creates; ``app.state.semloc``."""
@@ -132,6 +193,7 @@ class ServiceState:
     reference_names: frozenset[str] = frozenset()
     overview: dict | None = None
     lock: threading.Lock = field(default_factory=threading.Lock)
+    camera_mode: str | None = None  # None: the map's localization.camera_mode
 
     @property
     def capacity(self) -> int:
@@ -151,13 +213,18 @@ def create_app(
     torch_threads: int | None = None,
     temp_parent: str | Path | None = None,
     loader: MapLoader | None = None,
+    camera_mode: str | None = None,
 ) -> FastAPI:
     """The service app for the map at ``map_path`` (loaded at start-up by ``loader``, default ``Map.load``).
 
     ``max_concurrent`` localizations run at once in worker threads (each with ``torch_threads``
     torch threads, default: the cores divided by ``max_concurrent``); ``queue_size`` more may wait;
     the temporary area is a fresh folder under ``temp_parent`` (default: the system temp folder).
+    ``camera_mode`` (fixed | refine | estimate) is the default for photos without intrinsics
+    (default: the map's ``localization.camera_mode``); a request's ``camera`` form field overrides it.
     """
+    if camera_mode is not None and camera_mode not in CAMERA_MODES:
+        raise SemlocError(f"camera_mode must be one of {', '.join(CAMERA_MODES)} (got {camera_mode!r})")
     if max_upload_bytes < 1:
         raise SemlocError(f"max_upload_bytes must be positive (got {max_upload_bytes})")
     if max_concurrent < 1:
@@ -196,6 +263,7 @@ def create_app(
                 max_upload_bytes=max_upload_bytes,
                 torch_threads=threads,
                 reference_names=frozenset(str(c[0]) for c in the_map.reference_cameras()),
+                camera_mode=camera_mode,
             )
             state.ready = True
             app.state.semloc = state
@@ -301,13 +369,23 @@ def create_app(
                                     "description": 'JSON {"model": "PINHOLE", "width": W, "height": H, "params": [...]}',
                                 },
                                 "name": {"type": "string", "description": "name for the record (default: file name)"},
+                                "camera": {
+                                    "type": "string",
+                                    "enum": list(CAMERA_MODES),
+                                    "description": "without intrinsics: fixed (EXIF / default field of view as is), "
+                                    "refine (refine the focal length and a radial term), estimate (as refine; "
+                                    "without EXIF the focal length is estimated); default: the server's",
+                                },
                             },
                         }
                     }
                 },
             },
             "responses": {
-                "200": {"description": "the localization record (success may be false, with a reason)"},
+                "200": {
+                    "description": "the localization record (success may be false, with a reason)",
+                    "content": {"application/json": {"schema": RECORD_SCHEMA}},
+                },
                 "413": {"description": "upload larger than the limit"},
                 "415": {"description": "not a multipart body or not an image"},
                 "422": {"description": "missing field, bad intrinsics, undecodable/truncated/too small image"},
@@ -339,11 +417,12 @@ def create_app(
                 assert upload.image_path is not None
                 name = (upload.fields.get("name") or "").strip()[:200] or upload.filename
                 intrinsics = parse_intrinsics(upload.fields.get("intrinsics"))
+                mode = parse_camera_mode(upload.fields.get("camera")) or state.camera_mode
                 await run_in_threadpool(check_image, upload.image_path, name)
                 loop = asyncio.get_running_loop()
                 t_queued = time.perf_counter()
                 record, t_started = await loop.run_in_executor(
-                    state.executor, _localize_job, state, upload.image_path, intrinsics, name
+                    state.executor, _localize_job, state, upload.image_path, intrinsics, name, mode
                 )
             finally:
                 discard(upload)
@@ -392,13 +471,15 @@ class SecurityHeaders:
         await self.app(scope, receive, send_with_headers)
 
 
-def _localize_job(state: ServiceState, path: Path, intrinsics: dict | None, name: str) -> tuple[dict, float]:
+def _localize_job(
+    state: ServiceState, path: Path, intrinsics: dict | None, name: str, camera_mode: str | None = None
+) -> tuple[dict, float]:
     """Runs in a worker thread: one localization; SemlocError (bad input) becomes a 422."""
     t_started = time.perf_counter()
     with state.lock:
         state.running += 1
     try:
-        result = state.map.localize(path, intrinsics=intrinsics, name=name)
+        result = state.map.localize(path, intrinsics=intrinsics, name=name, camera_mode=camera_mode)
     except UploadError:
         raise
     except SemlocError as err:

@@ -125,6 +125,11 @@ function drawPlot() {
       x1: X(newXY[0]), y1: Y(newXY[1]),
       x2: X(newXY[0] + newDir[0] * arrow * 1.6), y2: Y(newXY[1] + newDir[1] * arrow * 1.6), class: "new-dir",
     }));
+    const sigma = Number(rec.position_uncertainty);
+    if (Number.isFinite(sigma) && sigma > 0) {
+      // two standard deviations (worst axis) around the camera centre; at least the marker's size
+      g.appendChild(svgEl("circle", { cx: X(newXY[0]), cy: Y(newXY[1]), r: Math.max(2 * sigma * s, 9).toFixed(1), class: "new-sigma" }));
+    }
     g.appendChild(svgEl("circle", { cx: X(newXY[0]), cy: Y(newXY[1]), r: 7, class: "new" }));
     svg.appendChild(g);
   }
@@ -181,6 +186,18 @@ function showRecord(rec) {
   const src = rec.camera_source ? ` (from ${rec.camera_source})` : "";
   const params = (cam.params || []).map((p) => String(Number(Number(p).toPrecision(6)))).join(", ");
   setField("camera", cam.model ? `${cam.model} ${cam.width}×${cam.height} [${params}]${src}` : "–", cam);
+  const focal = Number(rec.focal_length);
+  const how = { estimated: "estimated", refined: "refined from EXIF", exif: "from EXIF", given: "given", "default-fov": "default field of view" };
+  setField("focal", Number.isFinite(focal) && rec.focal_length !== null ? `${focal.toFixed(1)} px (${how[rec.camera_source] || rec.camera_source})` : "–", rec.focal_length);
+  const pu = rec.position_uncertainty, ru = rec.rotation_uncertainty_deg;
+  setField(
+    "uncertainty",
+    pu !== null && pu !== undefined && ru !== null && ru !== undefined
+      ? `± ${Number(pu).toPrecision(3)} map units, ± ${Number(ru).toPrecision(3)}° (1 σ, worst axis)`
+      : "–",
+    pu,
+  );
+  setField("confidence", rec.confidence !== null && rec.confidence !== undefined ? `${(100 * Number(rec.confidence)).toFixed(0)} %` : "–", rec.confidence);
   setField("reason", rec.reason || "–");
   const t = rec.timings || {};
   setField("timings", Object.entries(t).map(([k, v]) => `${k} ${(Number(v) * 1000).toFixed(0)} ms`).join(", ") || "–", t);
@@ -204,7 +221,7 @@ function showRecord(rec) {
 }
 
 function clearRecord() {
-  for (const id of ["name", "qvec", "tvec", "center", "inliers", "matches", "camera", "reason", "timings"]) setField(id, "–");
+  for (const id of ["name", "qvec", "tvec", "center", "inliers", "matches", "camera", "focal", "uncertainty", "confidence", "reason", "timings"]) setField(id, "–");
   $("success").textContent = "–";
   $("success").className = "";
 }
@@ -226,6 +243,8 @@ async function localize(file) {
     form.append("image", file, file.name);
     const intr = $("intrinsics").value.trim();
     if (intr) form.append("intrinsics", intr);
+    const mode = $("camera-mode").value;
+    if (mode) form.append("camera", mode);
     const t0 = performance.now();
     const res = await fetch("/localize", { method: "POST", body: form });
     const body = await res.json().catch(() => ({ detail: res.statusText }));
