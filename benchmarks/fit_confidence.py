@@ -1,9 +1,11 @@
 """Fit the calibrated pose confidence (``src/semloc/localization/confidence.json``) on a rendered benchmark.
 
-    PYTHONPATH=src python benchmarks/fit_confidence.py --benchmark /tmp/synth-tiny --output /tmp/conf-run
+    PYTHONPATH=src python benchmarks/fit_confidence.py --benchmark /tmp/tiny-s0 /tmp/tiny-s1 --output /tmp/conf-run
 
-Renders the benchmark first when ``--benchmark`` holds none (``semloc.synth``, ``--preset``, seed 0),
-runs the pipeline on it with the success rule's uncertainty thresholds switched off (every PnP pose
+Renders each benchmark first when its folder holds none (``semloc.synth``, ``--preset``, the seed
+from a ``-sN`` folder suffix, else 0), runs the pipeline on each (the synth preset with ALIKED and
+mutual nearest-neighbour matching, as the tests' tiny run) with the success rule's uncertainty
+thresholds switched off (every PnP pose
 with ``min_inliers`` inliers is kept, so each can be judged), labels each pose 1 when it is within
 (0.5 m, 5°) of the ground truth, fits the logistic model of :mod:`semloc.localization.confidence`
 on (log inliers, inlier ratio, log10 rotation uncertainty, log10 position uncertainty ratio), and
@@ -25,17 +27,10 @@ import numpy as np
 from semloc.localization.confidence import FEATURES, calibration_table, features, fit_confidence, predict
 
 TABLE = Path(__file__).resolve().parents[1] / "src" / "semloc" / "localization" / "confidence.json"
-#: cheap features for the calibration run (SIFT at 320 px, mutual NN + ratio test)
+#: the preset's ALIKED features, mutual nearest-neighbour matching (cheap on a CPU)
 SETTINGS = [
-    "features.model=sift",
-    "features.variant=",
-    "features.max_keypoints=1024",
-    "features.resize_max=480",
-    "features.grayscale=true",
-    "features.remove_borders=0",
     "matching.model=nn",
     "matching.features=",
-    "matching.ratio_threshold=0.85",
     "matching.mutual=true",
     "mapping.num_threads=1",
     "localization.max_rotation_uncertainty_deg=1e9",
@@ -46,9 +41,9 @@ THRESHOLD = (0.5, 5.0)
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--benchmark", type=Path, required=True)
+    ap.add_argument("--benchmark", type=Path, nargs="+", required=True, help="rendered benchmark folder(s)")
     ap.add_argument("--preset", default="tiny")
-    ap.add_argument("--output", type=Path, required=True, help="pipeline run folder")
+    ap.add_argument("--output", type=Path, required=True, help="parent of the pipeline run folders")
     ap.add_argument("--table", type=Path, default=TABLE)
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args()
@@ -61,25 +56,27 @@ def main() -> None:
     from semloc.pipeline.presets import pipeline_preset
     from semloc.synth import generate_benchmark
 
-    if not (args.benchmark / "config.yaml").exists():
-        generate_benchmark(args.preset, args.benchmark, seed=0)
-    dataset = load_synth_dataset(args.benchmark)
     settings = [*SETTINGS, f"seed={args.seed}"]
     conf = replace(pipeline_preset(f"synth-{args.preset}"), settings)
-    result = run_pipeline(dataset, conf, args.output)
-    truth = {q.name: q.pose for q in dataset.queries}
-    X, y, rows = [], [], []
-    for line in result.log.read_text().splitlines():
-        rec = json.loads(line)
-        if rec["fallback"] or rec["rotation_uncertainty_deg"] is None or truth.get(rec["name"]) is None:
-            continue
-        dt_m, dr = pose_error(Pose.from_qt(rec["qvec"], rec["tvec"]), truth[rec["name"]])
-        ratio = rec["num_inliers"] / max(rec["num_correspondences"], 1)
-        X.append(
-            features(rec["num_inliers"], ratio, rec["rotation_uncertainty_deg"], rec["position_uncertainty_ratio"])
-        )
-        y.append(float(dt_m < THRESHOLD[0] and dr < THRESHOLD[1]))
-        rows.append((rec["name"], dt_m, dr))
+    X, y, num_queries, seeds = [], [], 0, []
+    for bench in args.benchmark:
+        bench_seed = int(bench.name.rsplit("-s", 1)[1]) if "-s" in bench.name else 0
+        seeds.append(bench_seed)
+        if not (bench / "config.yaml").exists():
+            generate_benchmark(args.preset, bench, seed=bench_seed)
+        dataset = load_synth_dataset(bench)
+        num_queries += len(dataset.queries)
+        result = run_pipeline(dataset, conf, args.output / bench.name)
+        truth = {q.name: q.pose for q in dataset.queries}
+        for line in result.log.read_text().splitlines():
+            rec = json.loads(line)
+            if rec["fallback"] or rec["rotation_uncertainty_deg"] is None or truth.get(rec["name"]) is None:
+                continue
+            dt_m, dr = pose_error(Pose.from_qt(rec["qvec"], rec["tvec"]), truth[rec["name"]])
+            ratio = rec["num_inliers"] / max(rec["num_correspondences"], 1)
+            unc = (rec["rotation_uncertainty_deg"], rec["position_uncertainty_ratio"])
+            X.append(features(rec["num_inliers"], ratio, *unc))
+            y.append(float(dt_m < THRESHOLD[0] and dr < THRESHOLD[1]))
     X_arr, y_arr = np.array(X), np.array(y)
     model = fit_confidence(X_arr, y_arr)
     p = predict(X_arr, model["coef"], model["mean"], model["scale"])
@@ -95,7 +92,7 @@ def main() -> None:
         **model,
         "threshold": {"position_m": THRESHOLD[0], "rotation_deg": THRESHOLD[1]},
         "provenance": {
-            "dataset": f"rendered benchmark '{args.preset}' (semloc.synth, seed 0), {len(dataset.queries)} queries",
+            "dataset": f"rendered benchmark '{args.preset}' (semloc.synth, seeds {seeds}), {num_queries} queries",
             "pipeline": f"synth-{args.preset} preset with {settings}",
             "seed": args.seed,
             "date": dt.date.today().isoformat(),

@@ -39,13 +39,14 @@ SIFT = [
     "retrieval.num_clusters=32",
     "mapping.num_threads=1",
 ]
-ALIKED = ["retrieval.num_loc=4", "retrieval.num_clusters=32", "mapping.num_threads=1", "features.resize_max=0"]
+ALIKED = ["retrieval.num_loc=4", "retrieval.num_clusters=32", "mapping.num_threads=1"]
 #: (label, EXIF kept, intrinsics given, camera_mode)
 CASES = [
     ("intrinsics given", True, True, "fixed"),
     ("EXIF focal, fixed", True, False, "fixed"),
     ("EXIF focal, refined", True, False, "refine"),
     ("no EXIF, focal estimated", False, False, "estimate"),
+    ("no EXIF, default field of view refined", False, False, "refine"),
     ("no EXIF, default field of view", False, False, "fixed"),
 ]
 

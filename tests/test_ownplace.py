@@ -476,7 +476,8 @@ def test_localize_never_modifies_the_map(fast_map, tmp_path):
     assert _tree_state(fast_map) == before_state
     recs = read_results(out)
     assert [r["name"] for r in recs] == ["DSC_0005.JPG", "DSC_0001.JPG"]
-    assert all(r["success"] and r["camera_source"] == "exif" for r in recs)
+    # the default camera_mode (estimate) refines the EXIF focal length with the pose
+    assert all(r["success"] and r["camera_source"] == "refined" and r["camera_mode"] == "estimate" for r in recs)
 
 
 @pytest.mark.slow  # the shared SIFT map takes ~15 s to build (~60 s on a loaded machine)
@@ -732,7 +733,7 @@ def test_exif_rotated_photo_localizes_like_the_upright_one(fast_map, tmp_path):
     Image.fromarray(upright).save(tmp_path / "upright.png", exif=src_exif)
     m = Map.load(fast_map)
     ref = m.localize(tmp_path / "upright.png", name="DSC_0005.JPG")
-    assert ref.success and ref.camera_source == "exif"
+    assert ref.success and ref.camera_source == "refined"
     for orientation in (6, 8, 3):
         res = m.localize(tmp_path / f"rot{orientation}.png", name="DSC_0005.JPG")
         assert res.success and res.image_size == [648, 968] and res.camera == ref.camera
@@ -740,7 +741,7 @@ def test_exif_rotated_photo_localizes_like_the_upright_one(fast_map, tmp_path):
         assert dt < 1e-6 and dr < 1e-6 and res.num_inliers == ref.num_inliers
     # the same photo given as bytes (as the service receives it) and as an array
     res = m.localize((tmp_path / "rot6.png").read_bytes(), name="DSC_0005.JPG")
-    assert res.camera_source == "exif" and pose_error(res.pose, ref.pose)[1] < 1e-6
+    assert res.camera_source == "refined" and pose_error(res.pose, ref.pose)[1] < 1e-6
     res = m.localize(upright, intrinsics=ref.camera, name="DSC_0005.JPG")
     assert res.camera_source == "given" and pose_error(res.pose, ref.pose)[1] < 1e-6
     # inlier keypoints lie inside the upright image
