@@ -276,6 +276,15 @@ def test_docs_and_page_are_served_without_a_cdn(server):
         assert "http://" not in body.replace("http://www.w3.org/2000/svg", "") and "https://" not in body, asset
     for ident in ('id="qvec"', 'id="tvec"', 'id="inliers"', 'id="photo"', 'id="map-plot"', 'id="retrieved"'):
         assert ident in page.text
+    # the estimated focal length, the uncertainty and the confidence: on the page and in the response schema
+    for ident in ('id="focal"', 'id="uncertainty"', 'id="confidence"', 'id="camera-mode"'):
+        assert ident in page.text
+    post = schema["paths"]["/localize"]["post"]
+    record = post["responses"]["200"]["content"]["application/json"]["schema"]["properties"]
+    new = {"focal_length", "position_uncertainty", "rotation_uncertainty_deg", "confidence", "camera_mode"}
+    assert new <= set(record) and "estimated" in record["camera_source"]["enum"]
+    form = post["requestBody"]["content"]["multipart/form-data"]["schema"]["properties"]
+    assert form["camera"]["enum"] == ["fixed", "refine", "estimate"]
 
 
 # -- bad input ------------------------------------------------------------------------------------
@@ -307,6 +316,7 @@ def _one_pixel_png() -> bytes:
         ("bad-intrinsics-json", 422, ["intrinsics", "JSON"]),
         ("wrong-intrinsics", 422, ["intrinsics"]),
         ("empty-file", 422, ["empty"]),
+        ("bad-camera-mode", 422, ["camera", "estimate"]),
     ],
 )
 def test_bad_upload_gets_a_one_line_4xx_and_the_service_keeps_answering(server, case, status, words):
@@ -335,6 +345,8 @@ def test_bad_upload_gets_a_one_line_4xx_and_the_service_keeps_answering(server, 
         res = server.post("/localize", files={"photo": ("x.jpg", photo, "image/jpeg")})
     elif case == "not-multipart":
         res = server.post("/localize", content=photo, headers={"content-type": "image/jpeg"})
+    elif case == "bad-camera-mode":
+        res = server.post("/localize", **_upload(PHOTO, camera="guess"))
     elif case == "bad-intrinsics-json":
         res = server.post("/localize", **_upload(PHOTO, intrinsics="{model: PINHOLE"))
     elif case == "wrong-intrinsics":

@@ -120,16 +120,18 @@ function drawPlot() {
   svg.appendChild(cams);
 
   if (newXY) {
+    const sigma = Number(rec.position_uncertainty);
+    if (rec.position_uncertainty !== null && Number.isFinite(sigma) && sigma > 0) {
+      // two standard deviations (worst axis) around the camera centre; at least the marker's size
+      const u = svgEl("g", { id: "plot-new-uncertainty" });
+      u.appendChild(svgEl("circle", { cx: X(newXY[0]), cy: Y(newXY[1]), r: Math.max(2 * sigma * s, 9).toFixed(1), class: "new-sigma" }));
+      svg.appendChild(u);
+    }
     const g = svgEl("g", { id: "plot-new-camera" });
     g.appendChild(svgEl("line", {
       x1: X(newXY[0]), y1: Y(newXY[1]),
       x2: X(newXY[0] + newDir[0] * arrow * 1.6), y2: Y(newXY[1] + newDir[1] * arrow * 1.6), class: "new-dir",
     }));
-    const sigma = Number(rec.position_uncertainty);
-    if (Number.isFinite(sigma) && sigma > 0) {
-      // two standard deviations (worst axis) around the camera centre; at least the marker's size
-      g.appendChild(svgEl("circle", { cx: X(newXY[0]), cy: Y(newXY[1]), r: Math.max(2 * sigma * s, 9).toFixed(1), class: "new-sigma" }));
-    }
     g.appendChild(svgEl("circle", { cx: X(newXY[0]), cy: Y(newXY[1]), r: 7, class: "new" }));
     svg.appendChild(g);
   }
