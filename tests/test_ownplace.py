@@ -742,8 +742,11 @@ def test_exif_rotated_photo_localizes_like_the_upright_one(fast_map, tmp_path):
     # the same photo given as bytes (as the service receives it) and as an array
     res = m.localize((tmp_path / "rot6.png").read_bytes(), name="DSC_0005.JPG")
     assert res.camera_source == "refined" and pose_error(res.pose, ref.pose)[1] < 1e-6
-    res = m.localize(upright, intrinsics=ref.camera, name="DSC_0005.JPG")
-    assert res.camera_source == "given" and pose_error(res.pose, ref.pose)[1] < 1e-6
+    # the EXIF camera given as intrinsics: the pose of the EXIF camera kept fixed
+    fixed = m.localize(tmp_path / "upright.png", name="DSC_0005.JPG", camera_mode="fixed")
+    assert fixed.success and fixed.camera_source == "exif" and fixed.camera_mode == "fixed"
+    res = m.localize(upright, intrinsics=fixed.camera, name="DSC_0005.JPG")
+    assert res.camera_source == "given" and pose_error(res.pose, fixed.pose)[1] < 1e-6
     # inlier keypoints lie inside the upright image
     pts = np.array(ref.inliers)
     assert len(pts) >= ref.num_inliers * 0.9 and pts.min() >= 0 and (pts.max(0) < [648, 968]).all()
