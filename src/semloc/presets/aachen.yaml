@@ -23,6 +23,7 @@ retrieval:
 localization:
   ransac_max_error: 12.0
   progressive: false   # benchmark preset: every retrieved image matched (comparable with hloc and the thesis)
+  uncertainty_rule: false   # benchmark preset: poses judged by the benchmark's thresholds (records keep the uncertainty)
   covisibility_clustering: false
 evaluation:
   thresholds: [[0.25, 2.0], [0.5, 5.0], [5.0, 10.0]]

@@ -23,4 +23,5 @@ retrieval:
 localization:
   ransac_max_error: 8.0
   progressive: false   # benchmark preset: every retrieved image matched (comparable with hloc and the thesis)
+  uncertainty_rule: false   # benchmark preset: poses judged by the benchmark's thresholds (records keep the uncertainty)
 seed: 0
