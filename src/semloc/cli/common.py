@@ -71,3 +71,31 @@ def executor_config(args: argparse.Namespace):
     from semloc.runtime.executor import ExecutorConfig
 
     return load_config(ExecutorConfig, {}, executor_overrides(args, prefix=""))
+
+
+def add_people_args(parser: argparse.ArgumentParser, side: str) -> None:
+    """``--filter people`` and its detector options (semloc.semantics.people); ``side`` says which photos."""
+    g = parser.add_argument_group("dropping keypoints on people")
+    g.add_argument(
+        "--filter",
+        choices=["none", "people"],
+        default="none",
+        help=f"people: drop the keypoints inside the person boxes of a shipped detector from {side}",
+    )
+    g.add_argument("--people-detector", choices=["ssdlite", "hog"], default="ssdlite", help="person detector")
+    g.add_argument(
+        "--people-threshold",
+        type=float,
+        default=-1.0,
+        help="minimum detection score (default: the detector's, ssdlite 0.5, hog 1.0)",
+    )
+    g.add_argument("--people-shrink", type=float, default=0.0, help="shrink each person box by this fraction")
+
+
+def people_filter(args: argparse.Namespace):
+    """The :class:`semloc.semantics.people.PeopleFilter` of ``--filter people``, else None."""
+    if getattr(args, "filter", "none") != "people":
+        return None
+    from semloc.semantics.people import PeopleFilter
+
+    return PeopleFilter(args.people_detector, args.people_threshold, args.people_shrink)

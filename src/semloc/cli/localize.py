@@ -7,6 +7,8 @@ import json
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from semloc.cli.common import add_people_args, people_filter
+
 if TYPE_CHECKING:
     from semloc.geometry import Camera
 
@@ -44,6 +46,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="name each photo by its path relative to DIR (default: its file name)",
     )
     p.add_argument("--device", help="torch device for the models (default: the map's, cpu)")
+    add_people_args(p, "each photo before matching (the record's num_dropped_people says how many)")
     p.set_defaults(func=localize_command)
 
 
@@ -101,13 +104,17 @@ def localize_command(args: argparse.Namespace) -> int:
         raise SemlocError("two photos share a name; results are keyed by name (use --relative-to)")
     intrinsics = _intrinsics(args.intrinsics, names)
     m = Map.load(args.map, device=args.device)
+    m.people_filter = people_filter(args)
     records, lines = [], []
     for photo, name in zip(args.photos, names, strict=True):
         res = m.localize(photo, intrinsics=intrinsics.get(name), name=name)
         records.append(res.to_json())
         if res.success and res.pose is not None:
             lines.append(format_pose_line(res.name, res.pose))
-            print(f"{res.name}: localized, {res.num_inliers} inliers, centre {[round(c, 3) for c in res.center or []]}")
+            dropped = f", {res.num_dropped_people} keypoints on people dropped" if m.people_filter is not None else ""
+            print(
+                f"{res.name}: localized, {res.num_inliers} inliers{dropped}, centre {[round(c, 3) for c in res.center or []]}"
+            )
         else:
             print(f"{res.name}: NOT localized ({res.reason})")
             log.warning("%s: not localized: %s", res.name, res.reason)

@@ -6,6 +6,8 @@ import argparse
 import json
 from pathlib import Path
 
+from semloc.cli.common import add_people_args, people_filter
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
@@ -50,6 +52,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         metavar="DIR",
         help="keep features and matches here so later builds over the same photos reuse them",
     )
+    add_people_args(b, "the reference photos before matching")
     b.set_defaults(func=build_command)
 
     i = msub.add_parser(
@@ -74,7 +77,14 @@ def build_command(args: argparse.Namespace) -> int:
     else:
         source = MapSource("sfm", cameras=args.cameras)
     out = build_map(
-        args.images, source, args.output, args.preset, args.overwrite, overrides=args.overrides, cache_dir=args.cache
+        args.images,
+        source,
+        args.output,
+        args.preset,
+        args.overwrite,
+        overrides=args.overrides,
+        cache_dir=args.cache,
+        people=people_filter(args),
     )
     _print_info(out, as_json=False)
     return 0

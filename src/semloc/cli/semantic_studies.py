@@ -78,7 +78,9 @@ def register_masking(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--output", type=Path, required=True, help="experiment folder")
     p.add_argument("--groups", default="hvsn", help="groups to combine (default hvsn: the thesis's 15 combinations)")
     p.add_argument("--runs", type=int, default=1, help="seeded runs per combination")
-    p.add_argument("--provider", default="labels", help="segmentation provider (labels, noisy, segformer, onnx)")
+    p.add_argument(
+        "--provider", default="labels", help="segmentation provider (labels, noisy, segformer, onnx, people)"
+    )
     p.add_argument("--config", default="", help="pipeline preset the base starts from, e.g. synth-small")
     p.add_argument("--base", type=Path, help="YAML with the base pipeline config (merged over --config)")
     p.add_argument(

@@ -9,6 +9,7 @@ import time
 from pathlib import Path
 from types import FrameType
 
+from semloc.cli.common import add_people_args, people_filter
 from semloc.errors import SemlocError
 
 logger = logging.getLogger(__name__)
@@ -32,6 +33,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--queue", type=int, default=4, help="more requests that may wait for a worker (default 4)")
     p.add_argument("--threads", type=int, help="torch threads per localization (default: cores / --max-concurrent)")
     p.add_argument("--temp-dir", type=Path, help="parent of the service's temporary folder (default: system temp)")
+    add_people_args(p, "every uploaded photo before matching (each record's num_dropped_people says how many)")
     p.set_defaults(func=run)
 
 
@@ -55,6 +57,7 @@ def run(args: argparse.Namespace) -> int:
 
     t0 = time.perf_counter()
     the_map = Map.load(args.map_path)
+    the_map.people_filter = people_filter(args)
     logger.info("map %s and its models loaded in %.1f s", args.map_path, time.perf_counter() - t0)
     app = create_app(
         args.map_path,

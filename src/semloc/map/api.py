@@ -103,6 +103,8 @@ class LocalizationResult:
     camera_rule: str = ""
     image_size: list[int] = field(default_factory=list)
     num_keypoints: int = 0
+    #: query keypoints dropped inside person boxes (``Map.people_filter``; 0 when no filter is set)
+    num_dropped_people: int = 0
     num_matches: int = 0
     num_correspondences: int = 0
     num_inliers: int = 0
@@ -209,6 +211,8 @@ class Map:
         )
         self.loc_conf = from_dict(LocalizationConfig, effective_localization(conf))
         self._lock = threading.Lock()
+        #: drops the query keypoints on people (semloc.semantics.people.PeopleFilter), set by --filter people
+        self.people_filter: Any = None
         stored = features_info(self.features_path)
         try:
             self.extractor = build_extractor(conf.features)
@@ -336,8 +340,11 @@ class Map:
             result.num_keypoints = len(feats)
             key = query_key(name)
             query_features = tmp / "query-features.h5"
+            arrays = features_to_arrays(feats, self.conf.features.as_half)
+            if self.people_filter is not None:
+                arrays, result.num_dropped_people = self.people_filter(arr, arrays)
             with H5Store(query_features, attrs={"semloc_features": self.extractor.info()}) as store:
-                store.put(key, features_to_arrays(feats, self.conf.features.as_half))
+                store.put(key, arrays)
             t = lap("features", t)
             if len(feats) == 0:
                 result.reason = "no keypoints detected in the photo"

@@ -57,6 +57,7 @@ from semloc.pipeline.presets import build_pipeline_config
 from semloc.pipeline.stages import DatasetFingerprint
 from semloc.reconstruction import build_model
 from semloc.retrieval import RetrievalConfig, retrieve
+from semloc.semantics.people import filter_map_features
 
 logger = logging.getLogger(__name__)
 
@@ -203,13 +204,16 @@ def build_map(
     *,
     overrides: list[str] | None = None,
     cache_dir: str | Path | None = None,
+    people: Any = None,
 ) -> Path:
     """Build a map folder at ``output`` from the photos in ``images`` and their ``source`` of poses.
 
     ``preset``: a packaged pipeline preset name or a YAML file (features, matcher, pairs, mapping,
     retrieval and localization settings, stored with the map). ``overrides``: ``key=value`` strings
     as ``--set``. ``cache_dir``: keep features and matches there (keyed by config and image folder)
-    so later builds over the same photos reuse them. An existing ``output`` is refused unless
+    so later builds over the same photos reuse them. ``people``: a
+    :class:`semloc.semantics.people.PeopleFilter` that drops the references' keypoints on people before
+    matching (the map keeps the filtered features). An existing ``output`` is refused unless
     ``overwrite``; it is replaced only once the new map is complete. Returns ``output``.
     """
     t0 = time.perf_counter()
@@ -240,6 +244,8 @@ def build_map(
         geometry = pose_geometry(refs) if guided else None
         geometry_key = _key(DatasetFingerprint(dataset).part("references")) if guided else ""
         feats_all, matches_path = _cached_stores(image_dir, names, conf, work, geometry_key)
+        if people is not None:  # filtered features get their own file and their own matches
+            feats_all, matches_path = filter_map_features(feats_all, matches_path, image_dir, names, people)
         map_features = _copy_features(feats_all, names, staging / FEATURES)
         # pairs depend on the references themselves (names, cameras, poses: semloc.pipeline.stages)
         pairs_key = _key(
@@ -294,6 +300,7 @@ def build_map(
                 else "the world frame and scale of the given reference poses"
             ),
             "preset": str(preset),
+            "people_filter": people.conf if people is not None else None,
             "features": {
                 "model": conf.features.model,
                 "variant": conf.features.variant,

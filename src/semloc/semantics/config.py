@@ -9,7 +9,7 @@ from semloc.config import field
 
 @dataclass
 class SegmentationConfig:
-    provider: str = field("none", help="label-map source: none | labels | noisy | segformer | onnx")
+    provider: str = field("none", help="label-map source: none | labels | noisy | segformer | onnx | people")
     labels_dir: str = field("", help="labels/noisy: folder of Cityscapes labelIds PNGs (default: the dataset's)")
     checkpoint: str = field("", help="segformer: local checkpoint dir; onnx: model file")
     class_mapping: str = field("", help="onnx: YAML/JSON file mapping model output index -> Cityscapes labelId")
@@ -28,12 +28,23 @@ class SegmentationConfig:
     mean: list[float] = field([0.485, 0.456, 0.406], help="segformer/onnx: RGB normalisation mean")
     std: list[float] = field([0.229, 0.224, 0.225], help="segformer/onnx: RGB normalisation std")
     device: str = field("cpu", help="segformer: torch device")
+    people_detector: str = field("ssdlite", help="people: person detector, ssdlite (SSDLite-MobileNetV2) | hog")
+    people_threshold: float = field(
+        -1.0, help="people: minimum detection score (-1 = the detector's default: ssdlite 0.5, hog 1.0)"
+    )
+    people_shrink: float = field(0.0, help="people: shrink every person box by this fraction of its size (0..1)")
 
     def __post_init__(self) -> None:
-        if self.provider not in ("none", "labels", "noisy", "segformer", "onnx"):
+        if self.provider not in ("none", "labels", "noisy", "segformer", "onnx", "people"):
             raise ValueError(
-                f"semantics.segmentation.provider must be none|labels|noisy|segformer|onnx, got {self.provider!r}"
+                f"semantics.segmentation.provider must be none|labels|noisy|segformer|onnx|people, got {self.provider!r}"
             )
+        if self.people_detector not in ("ssdlite", "hog"):
+            raise ValueError(
+                f"semantics.segmentation.people_detector must be ssdlite|hog, got {self.people_detector!r}"
+            )
+        if not 0.0 <= self.people_shrink < 1.0:
+            raise ValueError(f"semantics.segmentation.people_shrink must lie in [0, 1), got {self.people_shrink}")
         if not 0.0 <= self.noise_drop_prob <= 1.0 or not 0.0 <= self.noise_confuse_prob <= 1.0:
             raise ValueError("semantics.segmentation.noise_*_prob must lie in [0, 1]")
         if len(self.mean) != 3 or len(self.std) != 3:

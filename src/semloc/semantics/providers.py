@@ -10,6 +10,8 @@ Providers (``SEGMENTERS`` registry, ``SegmentationConfig.provider``):
 * ``noisy``     — the ``labels`` ground truth degraded in a seeded, parameterised way.
 * ``segformer`` — a Cityscapes SegFormer (``transformers``) loaded from a local checkpoint folder.
 * ``onnx``      — any ONNX semantic-segmentation model plus a class-mapping file.
+* ``people``    — person boxes from a detector shipped inside a wheel (``ssdlite`` or ``hog``,
+  :mod:`semloc.semantics.people`) as ``person`` pixels; every other pixel is 0 (unlabeled).
 
 No provider ever downloads anything: model files must already be on disk (see docs/semantics.md).
 """
@@ -83,7 +85,9 @@ class Segmenter(abc.ABC):
 
 def build_segmenter(conf: SegmentationConfig, label_dir: str | Path | None = None) -> Segmenter:
     if conf.provider == "none":
-        raise SegmentationError("semantics.segmentation.provider is 'none': choose labels, noisy, segformer or onnx")
+        raise SegmentationError(
+            "semantics.segmentation.provider is 'none': choose labels, noisy, segformer, onnx or people"
+        )
     return SEGMENTERS.get(conf.provider)(conf, label_dir)
 
 
@@ -463,6 +467,29 @@ class OnnxSegmenter(Segmenter):
             )
         labels = self.mapping[indices]
         return cv2.resize(labels, (w, h), interpolation=cv2.INTER_NEAREST) if labels.shape != (h, w) else labels
+
+
+@SEGMENTERS.register("people")
+class PeopleBoxes(Segmenter):
+    """Person boxes of a shipped detector as a labelIds map (``person`` inside a box, 0 elsewhere).
+
+    Only the ``human`` group is ever set; a photo without detections gets an all-zero map.
+    """
+
+    name = "people"
+
+    def __init__(self, conf: SegmentationConfig, label_dir: str | Path | None = None):
+        super().__init__(conf, label_dir)
+        from semloc.semantics.people import build_detector
+
+        self.detector = build_detector(conf.people_detector, conf.people_threshold, conf.resize_max)
+
+    def _segment(self, name: str, image: np.ndarray) -> np.ndarray:
+        from semloc.semantics.people import boxes_to_label_map
+
+        det = self.detector(image)
+        logger.debug("people: %d person box(es) in %s", len(det.boxes), name)
+        return boxes_to_label_map(det.boxes, image.shape[:2], self.conf.people_shrink)
 
 
 def write_class_mapping(path: str | Path, classes: list[str]) -> Path:
