@@ -207,3 +207,48 @@ def test_segment_cli_with_the_people_provider(tmp_path):
         assert not masks.union("astronaut.png", ["vehicle", "sky", "nature"]).any()
     info = json.dumps(__import__("semloc.semantics.masks", fromlist=["masks_info"]).masks_info(out))
     assert '"provider": "people"' in info and '"people_detector": "ssdlite"' in info
+
+
+@pytest.mark.slow  # builds a SIFT map of the 12 Lund photos (~1 min on a loaded machine)
+def test_map_build_and_localize_with_filter_people(tmp_path, capsys):
+    from semloc.cli import main
+    from semloc.io.h5 import read_attrs
+
+    fast = [
+        "features.model=sift",
+        "features.variant=",
+        "features.max_keypoints=2048",
+        "features.resize_max=0",
+        "features.grayscale=true",
+        "matching.model=nn",
+        "matching.features=",
+        "matching.ratio_threshold=0.8",
+        "matching.mutual=true",
+        "retrieval.num_loc=4",
+        "retrieval.num_clusters=32",
+        "mapping.num_threads=1",
+    ]
+    sets = [a for kv in fast for a in ("--set", kv)]
+    colmap = LUND_IMAGES.parent / "colmap"
+    out = tmp_path / "map"
+    args = ["map", "build", "--images", str(LUND_IMAGES), "--colmap", str(colmap), "--output", str(out), *sets]
+    assert main([*args, "--filter", "people", "--cache", str(tmp_path / "cache")]) == 0
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["people_filter"] == {"detector": "ssdlite", "threshold": 0.5, "shrink": 0.0}
+    filtered = sorted((tmp_path / "cache").glob("features-*-people-*.h5"))
+    assert len(filtered) == 1 and read_attrs(filtered[0])["semloc_filter"] == {"people": manifest["people_filter"]}
+    photo = tmp_path / "astronaut.png"
+    cv2.imwrite(str(photo), skimage.data.astronaut()[..., ::-1])
+    results = tmp_path / "results.jsonl"
+    door = LUND_IMAGES / "DSC_0005.JPG"
+    assert (
+        main(["localize", "--map", str(out), str(door), str(photo), "--output", str(results), "--filter", "people"])
+        == 0
+    )
+    records = {r["name"]: r for r in map(json.loads, results.read_text().splitlines())}
+    assert records["DSC_0005.JPG"]["success"] and records["DSC_0005.JPG"]["num_dropped_people"] == 0
+    astro = records["astronaut.png"]
+    assert astro["num_dropped_people"] > 0.5 * astro["num_keypoints"]
+    assert "keypoints on people dropped" in capsys.readouterr().out
+    assert main(["localize", "--map", str(out), str(photo), "--output", str(results)]) == 0
+    assert json.loads(results.read_text())["num_dropped_people"] == 0
