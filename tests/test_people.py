@@ -252,3 +252,34 @@ def test_map_build_and_localize_with_filter_people(tmp_path, capsys):
     assert "keypoints on people dropped" in capsys.readouterr().out
     assert main(["localize", "--map", str(out), str(photo), "--output", str(results)]) == 0
     assert json.loads(results.read_text())["num_dropped_people"] == 0
+
+
+def test_detector_boxes_on_the_rendered_humans(tiny_benchmark):
+    """Detector masks vs the rendered ``human`` labels of the tiny benchmark (320×240, blocky people).
+
+    Measured 2026-12-21 (all 50 images): ssdlite (0.5) IoU 0.014, recall 0.015, precision 0.26;
+    hog (1.0, images upscaled ×2) IoU 0.079, recall 0.12, precision 0.19 — both far above the human
+    pixel share, so their boxes land on people, but they miss most of these small rendered figures.
+    """
+    from PIL import Image
+
+    from semloc.io.images import read_image
+    from semloc.semantics.people import HogDetector, boxes_to_mask
+
+    detectors = {"ssdlite": SsdliteDetector(0.5), "hog": HogDetector(1.0, upscale=2.0)}
+    inter = dict.fromkeys(detectors, 0)
+    boxed = dict.fromkeys(detectors, 0)
+    human_px = total_px = 0
+    for label_file in sorted((tiny_benchmark / "labels").glob("*/*.png")):
+        name = label_file.relative_to(tiny_benchmark / "labels").as_posix()
+        human = group_mask(np.asarray(Image.open(label_file)), "human")
+        image = read_image(tiny_benchmark / "images" / name)
+        human_px, total_px = human_px + int(human.sum()), total_px + human.size
+        for key, det in detectors.items():
+            mask = boxes_to_mask(det(image).boxes, human.shape)
+            inter[key] += int((mask & human).sum())
+            boxed[key] += int(mask.sum())
+    base = human_px / total_px
+    assert 0.001 < base < 0.1
+    for key in detectors:
+        assert boxed[key] > 0 and inter[key] / boxed[key] > 5 * base, (key, inter[key], boxed[key], base)
