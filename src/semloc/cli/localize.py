@@ -7,6 +7,8 @@ import json
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from semloc.cli.common import add_people_args, people_filter
+
 if TYPE_CHECKING:
     from semloc.geometry import Camera
 
@@ -55,6 +57,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="name each photo by its path relative to DIR (default: its file name)",
     )
     p.add_argument("--device", help="torch device for the models (default: the map's, cpu)")
+    add_people_args(p, "each photo before matching (the record's num_dropped_people says how many)")
     p.set_defaults(func=localize_command)
 
 
@@ -131,6 +134,7 @@ def localize_command(args: argparse.Namespace) -> int:
         raise SemlocError("two photos share a name; results are keyed by name (use --relative-to)")
     intrinsics = _intrinsics(args.intrinsics, names)
     m = Map.load(args.map, device=args.device)
+    m.people_filter = people_filter(args)
     records, lines, results = [], [], []
     for photo, name in zip(args.photos, names, strict=True):
         res = m.localize(photo, intrinsics=intrinsics.get(name), name=name, camera_mode=args.camera)
@@ -139,8 +143,9 @@ def localize_command(args: argparse.Namespace) -> int:
         if res.success and res.pose is not None:
             lines.append(format_pose_line(res.name, res.pose))
             sigma = f" ± {res.position_uncertainty:.3g}" if res.position_uncertainty is not None else ""
+            dropped = f", {res.num_dropped_people} keypoints on people dropped" if m.people_filter is not None else ""
             print(
-                f"{res.name}: localized, {res.num_inliers} inliers, centre {[round(c, 3) for c in res.center or []]}"
+                f"{res.name}: localized, {res.num_inliers} inliers{dropped}, centre {[round(c, 3) for c in res.center or []]}"
                 f"{sigma}, {res.camera_source} focal {res.focal_length or 0:.1f} px, "
                 f"confidence {res.confidence if res.confidence is not None else 'n/a'}"
             )

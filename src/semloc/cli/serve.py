@@ -9,6 +9,7 @@ import time
 from pathlib import Path
 from types import FrameType
 
+from semloc.cli.common import add_people_args, people_filter
 from semloc.errors import SemlocError
 
 logger = logging.getLogger(__name__)
@@ -39,6 +40,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         "default: the map's localization.camera_mode; a request's 'camera' field overrides it",
     )
     p.add_argument("--temp-dir", type=Path, help="parent of the service's temporary folder (default: system temp)")
+    add_people_args(p, "every uploaded photo before matching (each record's num_dropped_people says how many)")
     p.set_defaults(func=run)
 
 
@@ -62,6 +64,7 @@ def run(args: argparse.Namespace) -> int:
 
     t0 = time.perf_counter()
     the_map = Map.load(args.map_path)
+    the_map.people_filter = people_filter(args)
     logger.info("map %s and its models loaded in %.1f s", args.map_path, time.perf_counter() - t0)
     app = create_app(
         args.map_path,

@@ -34,7 +34,7 @@ from semloc.features.base import build_extractor
 from semloc.features.extract import features_info
 from semloc.geometry import Camera, Pose
 from semloc.io.exif import ExifInfo, decode_image, default_camera, exif_camera, read_exif
-from semloc.io.features import Features, FeaturesFile, as_stored, features_producer
+from semloc.io.features import Features, FeaturesFile, as_stored, features_producer, features_to_arrays
 from semloc.io.images import ImageReadError, read_image
 from semloc.localization import LocalizationConfig, LocalizedQuery, localize_query, matches_as_pairs
 from semloc.localization.config import CAMERA_MODES
@@ -117,6 +117,8 @@ class LocalizationResult:
     confidence: float | None = 0.0
     image_size: list[int] = field(default_factory=list)
     num_keypoints: int = 0
+    #: query keypoints dropped inside person boxes (``Map.people_filter``; 0 when no filter is set)
+    num_dropped_people: int = 0
     num_matches: int = 0
     num_correspondences: int = 0
     num_inliers: int = 0
@@ -223,6 +225,12 @@ def _check_made_by(path: Path, made_by: str) -> None:
         )
 
 
+def _drop_people(people: Any, image: np.ndarray, feats: Features) -> tuple[Features, int]:
+    """A photo's features without the keypoints inside its person boxes (``--filter people``)."""
+    arrays, dropped = people(image, features_to_arrays(feats, as_half=False))
+    return Features(arrays["keypoints"], arrays["scores"], arrays["descriptors"].T, feats.image_size), dropped
+
+
 class _Clock:
     """Seconds per step of one localization (``timings``)."""
 
@@ -322,6 +330,8 @@ class Map:
             if index_name
             else None
         )
+        #: drops the query keypoints on people (semloc.semantics.people.PeopleFilter), set by --filter people
+        self.people_filter: Any = None
         stored = features_info(self.features_path)
         try:
             self.extractor = build_extractor(conf.features)
@@ -456,6 +466,8 @@ class Map:
         )
         feats = as_stored(self.extractor(arr), self.conf.features.as_half)
         result.num_keypoints = len(feats)
+        if self.people_filter is not None:
+            feats, result.num_dropped_people = _drop_people(self.people_filter, arr, feats)
         clock.lap("features")
         if len(feats) == 0:
             result.reason = "no keypoints detected in the photo"
