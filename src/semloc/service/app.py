@@ -205,35 +205,17 @@ def _error(status: int, message: str, headers: dict[str, str] | None = None) -> 
     return JSONResponse({"detail": message}, status_code=status, headers=headers)
 
 
-def create_app(
-    map_path: str | Path,
-    *,
-    max_upload_bytes: int = DEFAULT_MAX_UPLOAD_BYTES,
-    max_concurrent: int = DEFAULT_MAX_CONCURRENT,
-    queue_size: int = DEFAULT_QUEUE_SIZE,
-    torch_threads: int | None = None,
-    temp_parent: str | Path | None = None,
-    loader: MapLoader | None = None,
-    camera_mode: str | None = None,
-) -> FastAPI:
-    """The service app for the map at ``map_path`` (loaded at start-up by ``loader``, default ``Map.load``).
-
-    ``max_concurrent`` localizations run at once in worker threads (each with ``torch_threads``
-    torch threads, default: the cores divided by ``max_concurrent``); ``queue_size`` more may wait;
-    the temporary area is a fresh folder under ``temp_parent`` (default: the system temp folder).
-    ``camera_mode`` (fixed | refine | estimate) is the default for photos without intrinsics
-    (default: the map's ``localization.camera_mode``); a request's ``camera`` form field overrides it.
-    """
-    if camera_mode is not None and camera_mode not in CAMERA_MODES:
-        raise SemlocError(f"camera_mode must be one of {', '.join(CAMERA_MODES)} (got {camera_mode!r})")
-    if max_upload_bytes < 1:
-        raise SemlocError(f"max_upload_bytes must be positive (got {max_upload_bytes})")
-    if max_concurrent < 1:
-        raise SemlocError(f"max_concurrent must be at least 1 (got {max_concurrent})")
-    if queue_size < 0:
-        raise SemlocError(f"queue_size must be 0 or more (got {queue_size})")
-    map_path = Path(map_path)
-    load = loader or _default_loader
+def _lifespan(
+    map_path: Path,
+    load: MapLoader,
+    max_concurrent: int,
+    queue_size: int,
+    max_upload_bytes: int,
+    torch_threads: int | None,
+    temp_parent: str | Path | None,
+    camera_mode: str | None,
+) -> Callable[[FastAPI], Any]:
+    """The app's lifespan: a private temporary area, the thread plan, the map loaded once, the worker pool."""
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
@@ -278,17 +260,11 @@ def create_app(
             shutil.rmtree(temp_dir, ignore_errors=True)
             logger.info("temporary area %s removed", temp_dir)
 
-    app = FastAPI(
-        title="semloc localization service",
-        version=__version__,
-        description=(
-            "Localize a photo against a semloc map: `POST /localize` with a multipart `image` (and an optional "
-            "`intrinsics` JSON object) returns the pose record that `semloc localize` writes."
-        ),
-        lifespan=lifespan,
-        docs_url=None,
-        redoc_url=None,
-    )
+    return lifespan
+
+
+def _add_error_handlers(app: FastAPI) -> None:
+    """Upload errors and request-validation errors as one-line ``detail`` JSON."""
 
     @app.exception_handler(UploadError)
     async def _upload_error(request: Request, err: UploadError) -> JSONResponse:
@@ -302,10 +278,13 @@ def create_app(
             parts.append(f"{where}: {e.get('msg', 'invalid')}" if where else str(e.get("msg", "invalid")))
         return _error(422, "; ".join(parts) or "invalid request")
 
-    app.add_middleware(SecurityHeaders)
 
-    def state_of(request: Request) -> ServiceState:
-        return request.app.state.semloc
+def _state_of(request: Request) -> ServiceState:
+    return request.app.state.semloc
+
+
+def _add_status_routes(app: FastAPI) -> None:
+    """``/health`` and the read-only map endpoints."""
 
     @app.get("/health", summary="Ready state and load")
     async def health(request: Request) -> JSONResponse:
@@ -331,11 +310,11 @@ def create_app(
 
     @app.get("/map", summary="The map's manifest")
     async def manifest(request: Request) -> JSONResponse:
-        return JSONResponse(json_safe(state_of(request).map.manifest))
+        return JSONResponse(json_safe(_state_of(request).map.manifest))
 
     @app.get("/map/overview", summary="Top-down plot data: projected points, reference cameras, basis")
     async def overview(request: Request) -> JSONResponse:
-        state = state_of(request)
+        state = _state_of(request)
         if state.overview is None:
             the_map = state.map
             state.overview = await run_in_threadpool(
@@ -345,57 +324,65 @@ def create_app(
 
     @app.get("/map/thumbnail", summary="A reference image of the map, downscaled (JPEG)")
     async def thumbnail(request: Request, name: str) -> Response:
-        state = state_of(request)
+        state = _state_of(request)
         # only names of the map's reference images, looked up by the map: a name is never used as a path
         path = state.map.thumbnail(name) if name in state.reference_names else None
         if path is None:
             return _error(404, f"no reference image named {name!r} in the map")
         return FileResponse(path, media_type="image/jpeg", headers={"Cache-Control": "max-age=3600"})
 
+
+#: the OpenAPI description of ``POST /localize``'s multipart body and answers
+LOCALIZE_OPENAPI: dict[str, Any] = {
+    "requestBody": {
+        "required": True,
+        "content": {
+            "multipart/form-data": {
+                "schema": {
+                    "type": "object",
+                    "required": [IMAGE_FIELD],
+                    "properties": {
+                        IMAGE_FIELD: {"type": "string", "format": "binary", "description": "the photo"},
+                        "intrinsics": {
+                            "type": "string",
+                            "description": 'JSON {"model": "PINHOLE", "width": W, "height": H, "params": [...]}',
+                        },
+                        "name": {"type": "string", "description": "name for the record (default: file name)"},
+                        "camera": {
+                            "type": "string",
+                            "enum": list(CAMERA_MODES),
+                            "description": "without intrinsics: fixed (EXIF / default field of view as is), "
+                            "refine (refine the focal length and a radial term), estimate (as refine; "
+                            "without EXIF the focal length is estimated); default: the server's",
+                        },
+                    },
+                }
+            }
+        },
+    },
+    "responses": {
+        "200": {
+            "description": "the localization record (success may be false, with a reason)",
+            "content": {"application/json": {"schema": RECORD_SCHEMA}},
+        },
+        "413": {"description": "upload larger than the limit"},
+        "415": {"description": "not a multipart body or not an image"},
+        "422": {"description": "missing field, bad intrinsics, undecodable/truncated/too small image"},
+        "503": {"description": "all workers and queue slots busy; retry later"},
+    },
+}
+
+
+def _add_localize_route(app: FastAPI) -> None:
+    """``POST /localize``: admit or refuse at once, stream the upload, localize in the worker pool."""
+
     @app.post(
         "/localize",
         summary="Localize one photo",
-        openapi_extra={
-            "requestBody": {
-                "required": True,
-                "content": {
-                    "multipart/form-data": {
-                        "schema": {
-                            "type": "object",
-                            "required": [IMAGE_FIELD],
-                            "properties": {
-                                IMAGE_FIELD: {"type": "string", "format": "binary", "description": "the photo"},
-                                "intrinsics": {
-                                    "type": "string",
-                                    "description": 'JSON {"model": "PINHOLE", "width": W, "height": H, "params": [...]}',
-                                },
-                                "name": {"type": "string", "description": "name for the record (default: file name)"},
-                                "camera": {
-                                    "type": "string",
-                                    "enum": list(CAMERA_MODES),
-                                    "description": "without intrinsics: fixed (EXIF / default field of view as is), "
-                                    "refine (refine the focal length and a radial term), estimate (as refine; "
-                                    "without EXIF the focal length is estimated); default: the server's",
-                                },
-                            },
-                        }
-                    }
-                },
-            },
-            "responses": {
-                "200": {
-                    "description": "the localization record (success may be false, with a reason)",
-                    "content": {"application/json": {"schema": RECORD_SCHEMA}},
-                },
-                "413": {"description": "upload larger than the limit"},
-                "415": {"description": "not a multipart body or not an image"},
-                "422": {"description": "missing field, bad intrinsics, undecodable/truncated/too small image"},
-                "503": {"description": "all workers and queue slots busy; retry later"},
-            },
-        },
+        openapi_extra=LOCALIZE_OPENAPI,
     )
     async def localize(request: Request) -> JSONResponse:
-        state = state_of(request)
+        state = _state_of(request)
         if not state.ready:
             return _error(503, "the service is shutting down")
         if state.admitted >= state.capacity:
@@ -436,6 +423,55 @@ def create_app(
             f"localize;dur={1000 * (t_done - t_started):.1f}"
         )
         return JSONResponse(record, headers={"Server-Timing": timing})
+
+
+def create_app(
+    map_path: str | Path,
+    *,
+    max_upload_bytes: int = DEFAULT_MAX_UPLOAD_BYTES,
+    max_concurrent: int = DEFAULT_MAX_CONCURRENT,
+    queue_size: int = DEFAULT_QUEUE_SIZE,
+    torch_threads: int | None = None,
+    temp_parent: str | Path | None = None,
+    loader: MapLoader | None = None,
+    camera_mode: str | None = None,
+) -> FastAPI:
+    """The service app for the map at ``map_path`` (loaded at start-up by ``loader``, default ``Map.load``).
+
+    ``max_concurrent`` localizations run at once in worker threads (each with ``torch_threads``
+    torch threads, default: the cores divided by ``max_concurrent``); ``queue_size`` more may wait;
+    the temporary area is a fresh folder under ``temp_parent`` (default: the system temp folder).
+    ``camera_mode`` (fixed | refine | estimate) is the default for photos without intrinsics
+    (default: the map's ``localization.camera_mode``); a request's ``camera`` form field overrides it.
+    """
+    if camera_mode is not None and camera_mode not in CAMERA_MODES:
+        raise SemlocError(f"camera_mode must be one of {', '.join(CAMERA_MODES)} (got {camera_mode!r})")
+    if max_upload_bytes < 1:
+        raise SemlocError(f"max_upload_bytes must be positive (got {max_upload_bytes})")
+    if max_concurrent < 1:
+        raise SemlocError(f"max_concurrent must be at least 1 (got {max_concurrent})")
+    if queue_size < 0:
+        raise SemlocError(f"queue_size must be 0 or more (got {queue_size})")
+    map_path = Path(map_path)
+    load = loader or _default_loader
+
+    app = FastAPI(
+        title="semloc localization service",
+        version=__version__,
+        description=(
+            "Localize a photo against a semloc map: `POST /localize` with a multipart `image` (and an optional "
+            "`intrinsics` JSON object) returns the pose record that `semloc localize` writes."
+        ),
+        lifespan=_lifespan(
+            map_path, load, max_concurrent, queue_size, max_upload_bytes, torch_threads, temp_parent, camera_mode
+        ),
+        docs_url=None,
+        redoc_url=None,
+    )
+    _add_error_handlers(app)
+    app.add_middleware(SecurityHeaders)
+    _add_status_routes(app)
+    _add_localize_route(app)
 
     @app.get("/", include_in_schema=False)
     async def index() -> FileResponse:
