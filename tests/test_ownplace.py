@@ -356,6 +356,13 @@ def test_map_manifest_and_info(fast_map, capsys):
     assert manifest["retrieval"]["method"] == "vlad" and manifest["gauge"] == "given"
     assert manifest["content_hash"] == content_hash(fast_map)
     assert manifest["source"]["kind"] == "colmap" and manifest["camera_sources"] == {"colmap": 11}
+    # one identity rule: the manifest records the plug-in keys its stores' producers hold
+    from semloc.io.h5 import PRODUCER_ATTR, read_attrs
+    from semloc.map.build import MAP_STAGES
+
+    producer = read_attrs(fast_map / "features.h5")[PRODUCER_ATTR]
+    assert producer == {"stage": "features", **manifest["keys"]["features"]}
+    assert sorted(manifest["keys"]["stages"]) == sorted(s.name for s in MAP_STAGES)
     for rel in ("model/points3D.bin", "features.h5", "config.yaml", "global/retrieval.json", "references.txt"):
         assert (fast_map / rel).is_file(), rel
     assert sorted(p.name for p in (fast_map / "thumbnails").iterdir()) == [
@@ -407,15 +414,15 @@ def test_map_build_gives_a_pose_guided_matcher_the_reference_poses(fast_map, lun
     from semloc.matching.guided import epipolar_distances, fundamental_matrix
 
     guided = [*FAST, "matching.model=guided", "matching.options.inner=nn", "matching.options.band=2.0"]
-    before = set(lund_cache.glob("matches-*.h5"))
+    before = set(lund_cache.glob("reference_matches/*/matches.h5"))
     build_map(
         LUND_IMAGES, MapSource("colmap", model=LUND_MODEL), tmp_path / "map", overrides=guided, cache_dir=lund_cache
     )
-    new = set(lund_cache.glob("matches-*.h5")) - before
+    new = set(lund_cache.glob("reference_matches/*/matches.h5")) - before
     assert len(new) == 1 and before, (before, new)  # keyed apart from the plain NN matches of fast_map
     ds = load_colmap(LUND_IMAGES, LUND_MODEL)
     recs = {r.name: r for r in ds.references}
-    feats = next(lund_cache.glob("features-*.h5"))
+    feats = tmp_path / "map" / "features.h5"  # the map's (every photo's): the same as each stage's
     kps = {name: arrays["keypoints"].astype(np.float64) for name, arrays in iter_entries(feats)}
 
     def worst_distance(path: Path) -> float:
@@ -879,24 +886,46 @@ def test_sfm_map_without_poses(tmp_path, lund_cache, capsys):
 
 
 def test_build_cache_is_shared_across_subsets_and_dropped_when_a_photo_changes(tmp_path, caplog):
+    """The map's features stage in a ``--cache`` folder: a build over another subset of the same photos
+    extracts only the photos no finished stage made from the same file; the same subset again reuses the
+    finished stage; a photo replaced under the same name is extracted again, with a warning."""
+    import dataclasses
+
     from semloc.features.extract import read_features
     from semloc.io.h5 import list_entries
-    from semloc.map.build import _cached_stores, map_config
+    from semloc.map.build import MAP_STAGES, map_config, plan_map, stage_config
+    from semloc.pipeline.run import run_stages
 
     photos, work = tmp_path / "photos", tmp_path / "cache"
     photos.mkdir()
     for name in NAMES[:3]:
         shutil.copy(LUND_IMAGES / name, photos / name)
     conf = map_config("default", [*FAST[:5], "features.max_keypoints=256"])
-    feats, matches = _cached_stores(photos, NAMES[:2], conf, work)
-    first = read_features(feats, NAMES[0]).keypoints
-    feats2, matches2 = _cached_stores(photos, NAMES[1:3], conf, work)
-    assert (feats2, matches2) == (feats, matches)
-    assert sorted(list_entries(feats)) == NAMES[:3]  # one file; each photo extracted once
-    assert np.array_equal(read_features(feats, NAMES[0]).keypoints, first)
+
+    def features(names: list[str]):
+        ds = load_images(photos)
+        ds = dataclasses.replace(ds, references=[r for r in ds.references if r.name in names])
+        stages = plan_map(ds, conf, work, MAP_STAGES[:1])
+        caplog.clear()
+        with caplog.at_level(logging.INFO):
+            run_stages(stages, ds, stage_config(conf), work)
+        return stages["features"]
+
+    first = features(NAMES[:2])
+    kp0 = read_features(first.outputs["features"], NAMES[0]).keypoints
+    assert "extracted 2 images" in caplog.text
+    second = features(NAMES[1:3])
+    assert second.hash != first.hash and "1 image(s) reused" in caplog.text and "extracted 1 images" in caplog.text
+    assert sorted(list_entries(second.outputs["features"])) == NAMES[1:3]  # each photo extracted once
+    assert np.array_equal(
+        read_features(second.outputs["features"], NAMES[1]).keypoints,
+        read_features(first.outputs["features"], NAMES[1]).keypoints,
+    )
+    assert features(NAMES[:2]).skipped and "extracted" not in caplog.text  # the same photos: a finished stage
     shutil.copy(LUND_IMAGES / NAMES[5], photos / NAMES[0])  # another photo under the same name
-    with caplog.at_level(logging.WARNING):
-        feats3, _ = _cached_stores(photos, NAMES[:2], conf, work)
+    third = features(NAMES[:2])
+    assert third.hash not in (first.hash, second.hash)  # the photo's stamp is in the stage key
     assert "changed since their features were cached" in caplog.text and NAMES[0] in caplog.text
-    assert sorted(list_entries(feats3)) == NAMES[:2]
-    assert not np.array_equal(read_features(feats3, NAMES[0]).keypoints, first)
+    assert "extracted 1 images" in caplog.text  # the changed one; NAMES[1] reused
+    assert sorted(list_entries(third.outputs["features"])) == NAMES[:2]
+    assert not np.array_equal(read_features(third.outputs["features"], NAMES[0]).keypoints, kp0)

@@ -16,7 +16,8 @@ import cv2
 import numpy as np
 
 from semloc.config import ConfigView, check_number, field
-from semloc.io.features import Features
+from semloc.io.features import Features, set_legacy_key_rule
+from semloc.io.identity import file_stamp
 from semloc.registry import Registry
 from semloc.runtime.precision import check_precision, resolve_precision
 
@@ -42,7 +43,10 @@ SHARED_FIELDS = (
     "as_half",
 )
 #: fields that change where a model runs, not what it computes: readable by every model, never in cache keys
+#: (the precision enters a key resolved, as the one the model runs in)
 RUNTIME_FIELDS = ("device", "precision")
+#: shared fields that change no result: ``max_pixels`` only refuses images (a per-image failure)
+UNKEYED_FIELDS = ("max_pixels",)
 
 
 @dataclass
@@ -126,6 +130,8 @@ class Extractor(abc.ABC):
             "descriptor_dim": self.descriptor_dim,
             "precision": self.precision,
             "conf": dataclasses.asdict(self.conf.unwrap()),  # type: ignore[attr-defined]
+            # the one identity of these features: stage keys, the store producer and map manifests use it
+            "key": extractor_key(self.conf.unwrap()),  # type: ignore[attr-defined]
         }
 
     def too_small(self, width: int, height: int) -> str | None:
@@ -185,10 +191,36 @@ def build_extractor(conf: ExtractorConfig) -> Extractor:
 
 
 def extractor_key(conf: ExtractorConfig) -> dict[str, Any]:
-    """What identifies the features ``conf`` makes: the shared fields, the variant and the fields the
-    model in use declares (:attr:`Extractor.uses`) — not the knobs of other models, not the device."""
+    """The identity of the features ``conf`` makes, the one rule every cache uses (the features stage's
+    key, the features file's producer, the map manifest): the model, its variant, the shared fields
+    that change results (not ``max_pixels``, which only refuses images), the fields the model declares
+    (:attr:`Extractor.uses`), the stamp of its weights file when it reads one, and the precision it
+    runs in on this machine. Not the knobs of other models, not the device."""
     cls = EXTRACTORS.get(conf.model)
-    key: dict[str, Any] = {f: getattr(conf, f) for f in (*SHARED_FIELDS, "variant", *cls.uses)}
+    fields = [f for f in (*SHARED_FIELDS, "variant", *cls.uses) if f not in UNKEYED_FIELDS]
+    key: dict[str, Any] = {f: getattr(conf, f) for f in dict.fromkeys(fields)}
+    if "weights" in cls.uses:
+        key["weights_stamp"] = file_stamp(conf.weights)
     # the precision it runs in, resolved on this machine ("auto" is bf16 on some CPUs only)
     key["precision"] = resolve_precision(conf.precision, conf.device) if cls.uses_precision else "float32"
     return key
+
+
+def _legacy_info_key(info: dict[str, Any]) -> dict[str, Any] | None:
+    """The key of features described by a file of semloc 0.1.x (no ``key`` recorded): recomputed from
+    the config it recorded, with the precision it recorded. Such a file is accepted as made by the same
+    extractor when the fields the model uses agree (its weights file, unrecorded, is taken as today's)."""
+    stored = info.get("conf")
+    if not isinstance(stored, dict) or not EXTRACTORS.known(str(stored.get("model", ""))):
+        return None
+    known = {f.name for f in dataclasses.fields(ExtractorConfig)}
+    try:
+        conf = ExtractorConfig(**{k: v for k, v in stored.items() if k in known})
+    except (TypeError, ValueError):
+        return None
+    key = extractor_key(dataclasses.replace(conf, precision="float32"))
+    key["precision"] = str(info.get("precision", key["precision"]))
+    return key
+
+
+set_legacy_key_rule(_legacy_info_key)

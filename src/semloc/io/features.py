@@ -8,6 +8,7 @@ weight mode. The root attribute ``semloc_features`` describes the extractor and 
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -82,11 +83,27 @@ def _read_group(fh: h5py.File, name: str, path: Path) -> Features:
     return Features(kpts, scores, desc, (w, h))
 
 
+#: how the key of an extractor description without one (a file of semloc 0.1.x) is recomputed from the
+#: config it recorded; set by :mod:`semloc.features.base`, which knows the models (this layer does not)
+_LEGACY_KEY_RULE: list[Callable[[dict], dict | None]] = []
+
+
+def set_legacy_key_rule(rule: Callable[[dict], dict | None]) -> None:
+    """Install the features layer's conversion of a 0.1.x extractor description into its key."""
+    _LEGACY_KEY_RULE[:] = [rule]
+
+
 def features_producer(info: dict) -> dict:
-    """The identity a features file is made with: the extractor description without the device
-    (which only changes where the model runs, not what it computes)."""
-    # the device only changes where the model runs; max_pixels only which images are refused
-    # ("precision" as configured may be "auto": the resolved one is recorded beside the conf)
+    """The identity a features file is made with: ``{"stage": "features", **key}``, where ``key`` is the
+    extractor's one key (:func:`semloc.features.base.extractor_key`: the used config, weights stamp and
+    precision) recorded in ``info``. A description written by semloc 0.1.x records no key: it is
+    recomputed from the config it recorded, so a finished file of that version is accepted as it is."""
+    key = info.get("key")
+    if not isinstance(key, dict) and _LEGACY_KEY_RULE:
+        key = _LEGACY_KEY_RULE[0](info)
+    if isinstance(key, dict):
+        return {"stage": "features", **key}
+    # no key and no known model: the whole description, less what changes where or how much it runs
     skip = ("device", "max_pixels", "precision")
     conf = {k: v for k, v in dict(info.get("conf") or {}).items() if k not in skip}
     return {"stage": "features", **{k: v for k, v in info.items() if k != "conf"}, "conf": conf}

@@ -1,14 +1,18 @@
 """``build_map``: a user's photos (+ COLMAP model, poses file, or nothing) → one self-contained map folder.
 
-The stages are semloc's own: :func:`semloc.features.extract.extract`, :func:`semloc.pairs.make_pairs`,
-:func:`semloc.matching.match.match`, :func:`semloc.reconstruction.build_model` (triangulation from the
-given poses, or incremental SfM) and :func:`semloc.retrieval.retrieve` (the references' global
-descriptors). The map is assembled in a hidden sibling folder and renamed into place at the end, so
+A map is the pipeline's stage table (:data:`semloc.pipeline.stages.STAGES`) run by the one orchestrator
+(:func:`semloc.pipeline.run.run_stages`) on a references-only view of the photos: features, reference
+pairs, reference matches and mapping (triangulation from the given poses, or SfM), plus a
+retrieval-index stage (:data:`RETRIEVAL_INDEX`: the references' global descriptors). The stages run in
+the ``--cache`` folder (or a temporary one) with the table's keys, so builds over the same photos reuse
+finished stages, and builds over subsets of one folder extract each photo once. Their outputs are then
+packed into the map folder, assembled in a hidden sibling folder and renamed into place at the end, so
 an interrupted build never leaves a half-written map (nor destroys the old one with ``overwrite``).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import os
@@ -21,15 +25,13 @@ from typing import Any
 from PIL import Image, ImageOps
 
 from semloc import __version__
-from semloc.config import config_hash, save_yaml, to_dict
-from semloc.datasets.base import ImageRecord, LocalizationDataset
+from semloc.config import save_yaml, to_dict
+from semloc.datasets.base import LocalizationDataset
 from semloc.datasets.colmap import load_colmap
 from semloc.datasets.images import load_images
 from semloc.features.base import extractor_key
-from semloc.features.extract import extract
 from semloc.geometry import Pose
 from semloc.io.atomic import atomic_write_text
-from semloc.io.h5 import H5Store, read_attrs, read_entry, remove_store
 from semloc.io.identity import file_stamp
 from semloc.io.poses import write_submission
 from semloc.map.store import (
@@ -48,21 +50,17 @@ from semloc.map.store import (
     content_hash,
     thumbnail_name,
 )
-from semloc.matching.base import MATCHERS, matcher_key
-from semloc.matching.guided import pose_geometry
-from semloc.matching.match import match
-from semloc.pairs import make_pairs, pairs_exhaustive
+from semloc.matching.base import matcher_key
 from semloc.pipeline.config import PipelineConfig
 from semloc.pipeline.presets import build_pipeline_config
-from semloc.pipeline.stages import DatasetFingerprint
-from semloc.reconstruction import build_model
-from semloc.retrieval import RetrievalConfig, retrieve
+from semloc.pipeline.run import run_stages
+from semloc.pipeline.stages import STAGES, Stage, StageRun, StageSpec, plan_stages
+from semloc.retrieval import retrieve
+from semloc.semantics.config import SemanticsConfig
 
 logger = logging.getLogger(__name__)
 
 SOURCE_KINDS = ("colmap", "poses", "sfm")
-#: SfM matches every pair up to this many photos, beyond it each photo's retrieved neighbours
-SFM_EXHAUSTIVE_MAX = 60
 THUMBNAIL_SIZE = 320
 
 
@@ -108,18 +106,6 @@ def map_config(preset: str | Path = "default", overrides: list[str] | None = Non
     return conf
 
 
-def _key(*parts: Any) -> str:
-    return config_hash(json.loads(json.dumps(parts, default=str)))
-
-
-def _copy_features(src: Path, names: list[str], dst: Path) -> Path:
-    """The entries ``names`` of features file ``src`` into a new features file ``dst`` (same attributes)."""
-    with H5Store(dst, attrs=read_attrs(src)) as store:
-        for name in names:
-            store.put(name, read_entry(src, name))
-    return dst
-
-
 def _thumbnails(images: Path, names: list[str], out: Path) -> None:
     for name in names:
         dst = out / thumbnail_name(name)
@@ -130,17 +116,6 @@ def _thumbnails(images: Path, names: list[str], out: Path) -> None:
             thumb.save(dst, quality=80)
 
 
-def _reference_pairs(refs: list[ImageRecord], conf: PipelineConfig, features: Path, work: Path) -> Path:
-    names = [r.name for r in refs]
-    if conf.mapping.method != "sfm":
-        return make_pairs(refs, conf.reference_pairs, work / "pairs-ref.txt")
-    if len(names) <= SFM_EXHAUSTIVE_MAX:
-        return pairs_exhaustive(names, work / "pairs-ref.txt")
-    # no poses: each photo's most similar photos by global descriptor
-    rconf = RetrievalConfig(**{**to_dict(conf.retrieval), "num_loc": conf.reference_pairs.num_pairs})
-    return retrieve(features, names, names, rconf, work / "sfm-pairs")
-
-
 def _model_poses(model_dir: Path) -> dict[str, Pose]:
     import pycolmap
 
@@ -148,50 +123,177 @@ def _model_poses(model_dir: Path) -> dict[str, Pose]:
     return {im.name: Pose.from_pycolmap(im.cam_from_world()) for im in rec.images.values() if im.has_pose}
 
 
-def _retrieval_meta(global_dir: Path) -> dict[str, Any]:
-    metas = sorted(global_dir.glob("pairs-query-*.json"))
+# -- the map's stage table: the pipeline's reference side + a retrieval index -------------------------
+
+
+def _retrieval_index(run: StageRun) -> dict[str, Path]:
+    """Global descriptors (and vocabulary) of the references the model registered, with their record
+    as ``retrieval.json``: the map's ``global/`` folder."""
+    out = run.dir / GLOBAL_DIR
+    registered = sorted(_model_poses(run.input("model")))
+    retrieve(run.input("features"), registered, [], run.conf.retrieval, out, images=run.dataset.image_dir)
+    metas = sorted(out.glob("pairs-query-*.json"))
     if len(metas) != 1:
-        raise RuntimeError(f"{global_dir}: expected one retrieval record, found {len(metas)}")
+        raise RuntimeError(f"{out}: expected one retrieval record, found {len(metas)}")
     meta = json.loads(metas[0].read_text())
     # the (empty) pairs file of a reference-only retrieval run is of no use in a map
-    (global_dir / meta["pairs"]).unlink(missing_ok=True)
-    metas[0].rename(global_dir / RETRIEVAL_META)
-    return meta
+    (out / meta["pairs"]).unlink(missing_ok=True)
+    metas[0].rename(out / RETRIEVAL_META)
+    return {"global": out, "meta": out / RETRIEVAL_META}
 
 
-def _cached_stores(
-    image_dir: Path, names: list[str], conf: PipelineConfig, work: Path, geometry_key: str = ""
-) -> tuple[Path, Path]:
-    """(features file holding ``names``, matches file) in the build's work or ``--cache`` folder.
+#: the map's retrieval-index stage (the query side of ``semloc run`` retrieves at localization time)
+RETRIEVAL_INDEX = StageSpec(
+    "retrieval_index",
+    _retrieval_index,
+    config=lambda c: {"retrieval": to_dict(c.retrieval), "checkpoint": file_stamp(c.retrieval.checkpoint)},
+    outputs=("global", "meta"),
+    inputs=lambda c: {"features": "features.features", "model": "mapping.model"},
+    help="global descriptors of the registered references (retrieval), the map's retrieval index",
+)
 
-    Both files are keyed by the semloc version, the image folder and the extractor / matcher identity,
-    not by which photos a build uses, so builds over subsets or supersets of a folder share them (each
-    entry is computed once). A sidecar records every photo's size and mtime when its features were
-    made; if a photo changed since, both files are discarded and rebuilt (features and the matches
-    made from them would be stale). ``geometry_key``: for a matcher guided by the reference poses,
-    a fingerprint of those poses (its matches depend on them).
-    """
-    feats_key = _key(__version__, str(image_dir.resolve()), extractor_key(conf.features))
-    features = work / f"features-{feats_key}.h5"
-    matches = work / f"matches-{_key(feats_key, matcher_key(conf.matching), geometry_key)}.h5"
-    stamps_path = work / f"features-{feats_key}.stamps.json"
-    stamps: dict[str, Any] = json.loads(stamps_path.read_text()) if stamps_path.exists() else {}
-    current = {n: file_stamp(image_dir / n) or [] for n in names}
-    changed = sorted(n for n in names if n in stamps and stamps[n] != current[n])
-    if changed or (features.exists() and not stamps_path.exists()):
+#: the rows of :data:`STAGES` a map is made of (no semantics, no query side)
+MAP_ROWS = ("features", "reference_pairs", "reference_matches", "mapping")
+#: ``semloc map build``'s stage table
+MAP_STAGES: tuple[StageSpec, ...] = (*(s for s in STAGES if s.name in MAP_ROWS), RETRIEVAL_INDEX)
+
+
+def references_view(dataset: LocalizationDataset) -> LocalizationDataset:
+    """The dataset a map is built from: its references (sorted by name), no queries."""
+    refs = sorted(dataset.references, key=lambda r: r.name)
+    return dataclasses.replace(dataset, references=refs, queries=[])
+
+
+def stage_config(conf: PipelineConfig) -> PipelineConfig:
+    """The config the map's stages run with: ``conf`` less ``semantics`` (a map's features are unmasked
+    and unfiltered; ``semantics.*`` is said to be ignored)."""
+    if not conf.semantics.enabled:
+        return conf
+    logger.warning("map build: semantics.* is not applied to a map (its features are unmasked and unfiltered)")
+    return dataclasses.replace(conf, semantics=SemanticsConfig())
+
+
+def plan_map(
+    dataset: LocalizationDataset, conf: PipelineConfig, root: Path, table: tuple[StageSpec, ...] = MAP_STAGES
+) -> dict[str, Stage]:
+    """The map's stages (``table``, default :data:`MAP_STAGES`) planned on the references-only view
+    of ``dataset`` in ``root``, with their keys; run them with :func:`semloc.pipeline.run.run_stages`
+    and :func:`stage_config`."""
+    return plan_stages(stage_config(conf), references_view(dataset), root, table)
+
+
+def plugin_keys(conf: PipelineConfig) -> dict[str, Any]:
+    """The plug-in keys a map records (the same ones its stages' keys and its stores' producers hold)."""
+    return {"features": extractor_key(conf.features), "matcher": matcher_key(conf.matching)}
+
+
+def _warn_old_cache(root: Path) -> None:
+    old = sorted(root.glob("features-*.stamps.json"))
+    if old:
         logger.warning(
-            "%s: %d photo(s) changed since their features were cached (first: %s); discarding the cache",
-            work,
-            len(changed),
-            changed[0] if changed else "?",
+            "%s: %d cache file set(s) of the previous map-build layout (features-*.h5, matches-*.h5, "
+            "*.stamps.json) are no longer read: their photos are extracted again into %s/features/; delete them",
+            root,
+            len(old),
+            root,
         )
-        remove_store(features)
-        remove_store(matches)
-        stamps = {}
-    extract(image_dir, conf.features, features, names=names, strict=True)
-    stamps.update(current)
-    atomic_write_text(stamps_path, json.dumps(stamps, indent=0, sort_keys=True) + "\n")
-    return features, matches
+
+
+# -- packing the stages' outputs into a map folder ----------------------------------------------------
+
+
+def _check_output(output: Path, overwrite: bool) -> None:
+    if output.exists() and not overwrite:
+        raise MapError(f"{output} exists; pass --overwrite (overwrite=True) to replace it")
+    if output.exists() and not (output / MANIFEST).exists() and any(output.iterdir()):
+        raise MapError(f"{output} exists and is not a semloc map; refusing to replace it")
+
+
+def _pack(stages: dict[str, Stage], image_dir: Path, conf: PipelineConfig, staging: Path) -> list[str]:
+    """The stages' outputs copied into the map layout (:mod:`semloc.map.store`); returns the names of
+    the registered references."""
+    out = {name: stage.outputs for name, stage in stages.items()}
+    shutil.copyfile(out["features"]["features"], staging / FEATURES)
+    shutil.copytree(out["mapping"]["model"], staging / MODEL_DIR)
+    shutil.copyfile(out["mapping"]["stats"], staging / STATS)
+    shutil.copytree(out["retrieval_index"]["global"], staging / GLOBAL_DIR, ignore=shutil.ignore_patterns("*.lock"))
+    poses = _model_poses(staging / MODEL_DIR)
+    registered = sorted(poses)
+    if len(registered) < 2:
+        raise MapError(
+            f"{image_dir}: only {len(registered)} photo(s) ended up in the model; nothing to localize against"
+        )
+    write_submission(staging / REFERENCES, poses, name_style="full")
+    _thumbnails(image_dir, registered, staging / THUMBNAILS)
+    save_yaml(conf, staging / CONFIG)
+    return registered
+
+
+def _manifest(
+    output: Path,
+    source: MapSource | LocalizationDataset,
+    dataset: LocalizationDataset,
+    conf: PipelineConfig,
+    preset: str | Path,
+    stages: dict[str, Stage],
+    staging: Path,
+) -> dict[str, Any]:
+    """The map's manifest (docs/ownplace.md), less its build time and content hash."""
+    sfm = conf.mapping.method == "sfm"
+    stats = json.loads((staging / STATS).read_text())
+    retrieval_meta = json.loads((staging / GLOBAL_DIR / RETRIEVAL_META).read_text())
+    sources: dict[str, int] = {}
+    for ref in dataset.references:
+        src = dataset.meta.get("camera_sources", {}).get(ref.name, "unknown")
+        sources[src] = sources.get(src, 0) + 1
+    return {
+        "format": MAP_FORMAT,
+        "format_version": MAP_FORMAT_VERSION,
+        "semloc_version": __version__,
+        "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        "name": output.name,
+        "source": {
+            **(source.describe() if isinstance(source, MapSource) else {"kind": "dataset"}),
+            "images": str(Path(dataset.image_dir).resolve()),
+        },
+        "gauge": "free" if sfm else "given",
+        "gauge_note": (
+            "structure-from-motion: scale, position and orientation of the world frame are arbitrary"
+            if sfm
+            else "the world frame and scale of the given reference poses"
+        ),
+        "preset": str(preset),
+        "features": {
+            "model": conf.features.model,
+            "variant": conf.features.variant,
+            "max_keypoints": conf.features.max_keypoints,
+            "resize_max": conf.features.resize_max,
+        },
+        "matcher": {"model": conf.matching.model, "features": conf.matching.features},
+        "retrieval": {
+            "method": conf.retrieval.method,
+            "num_loc": conf.retrieval.num_loc,
+            "num_clusters": conf.retrieval.num_clusters,
+            **{k: retrieval_meta.get(k) for k in ("vocabulary", "global_descriptors", "descriptor_dim")},
+        },
+        "mapping": {"method": conf.mapping.method, "seed": conf.mapping.seed},
+        "keys": {**plugin_keys(conf), "stages": {name: stage.hash for name, stage in stages.items()}},
+        "num_images": len(dataset.references),
+        "num_registered_images": len(_model_poses(staging / MODEL_DIR)),
+        "num_points3D": int(stats.get("num_points3D", 0)),
+        "model_stats": stats,
+        "camera_sources": sources,
+    }
+
+
+def _move_into_place(staging: Path, output: Path) -> None:
+    if output.exists():
+        old = output.parent / f".{output.name}.old-{os.getpid()}"
+        output.rename(old)
+        staging.rename(output)
+        shutil.rmtree(old)
+    else:
+        staging.rename(output)
 
 
 def build_map(
@@ -208,124 +310,38 @@ def build_map(
 
     ``preset``: a packaged pipeline preset name or a YAML file (features, matcher, pairs, mapping,
     retrieval and localization settings, stored with the map). ``overrides``: ``key=value`` strings
-    as ``--set``. ``cache_dir``: keep features and matches there (keyed by config and image folder)
-    so later builds over the same photos reuse them. An existing ``output`` is refused unless
-    ``overwrite``; it is replaced only once the new map is complete. Returns ``output``.
+    as ``--set``. ``cache_dir``: the stage table's folder (see the module doc), kept so that later
+    builds over the same photos reuse finished stages; a changed photo changes the stage keys. An
+    existing ``output`` is refused unless ``overwrite``; it is replaced only once the new map is
+    complete. Returns ``output``.
     """
     t0 = time.perf_counter()
     images, output = Path(images), Path(output)
-    if output.exists() and not overwrite:
-        raise MapError(f"{output} exists; pass --overwrite (overwrite=True) to replace it")
-    if output.exists() and not (output / MANIFEST).exists() and any(output.iterdir()):
-        raise MapError(f"{output} exists and is not a semloc map; refusing to replace it")
-    dataset = source.read(images) if isinstance(source, MapSource) else source
-    sfm = isinstance(source, MapSource) and source.kind == "sfm"
-    conf = map_config(preset, overrides, sfm=sfm)
-    refs = sorted(dataset.references, key=lambda r: r.name)
-    if len(refs) < 2:
-        raise MapError(f"{images}: a map needs at least 2 reference photos, got {len(refs)}")
-    names = [r.name for r in refs]
-    image_dir = Path(dataset.image_dir)
-
+    _check_output(output, overwrite)
+    dataset = references_view(source.read(images) if isinstance(source, MapSource) else source)
+    conf = map_config(preset, overrides, sfm=isinstance(source, MapSource) and source.kind == "sfm")
+    if len(dataset.references) < 2:
+        raise MapError(f"{images}: a map needs at least 2 reference photos, got {len(dataset.references)}")
     output.parent.mkdir(parents=True, exist_ok=True)
     staging = output.parent / f".{output.name}.building-{os.getpid()}"
     if staging.exists():
         shutil.rmtree(staging)
     staging.mkdir()
-    work = Path(cache_dir) if cache_dir is not None else staging / ".work"
-    work.mkdir(parents=True, exist_ok=True)
+    root = Path(cache_dir) if cache_dir is not None else staging / ".work"
+    root.mkdir(parents=True, exist_ok=True)
     try:
-        # a matcher guided by the known poses (epipolar band) gets them, and its matches are keyed by them
-        guided = bool(MATCHERS.get(conf.matching.model).uses_geometry) and all(r.pose is not None for r in refs)
-        geometry = pose_geometry(refs) if guided else None
-        geometry_key = _key(DatasetFingerprint(dataset).part("references")) if guided else ""
-        feats_all, matches_path = _cached_stores(image_dir, names, conf, work, geometry_key)
-        map_features = _copy_features(feats_all, names, staging / FEATURES)
-        # pairs depend on the references themselves (names, cameras, poses: semloc.pipeline.stages)
-        pairs_key = _key(
-            __version__,
-            DatasetFingerprint(dataset).part("references"),
-            to_dict(conf.reference_pairs),
-            conf.mapping.method,
-        )
-        pairs = _reference_pairs(refs, conf, map_features, work / f"pairs-{pairs_key}")
-        matches = match(pairs, feats_all, conf.matching, matches_path, geometry=geometry)
-        mapping_dir = staging / ".mapping"
-        model_dir = build_model(
-            refs, image_dir, map_features, matches, pairs, conf.mapping, mapping_dir, seed=conf.mapping.seed
-        )
-        model_dir.rename(staging / MODEL_DIR)
-        (mapping_dir / "stats.json").rename(staging / STATS)
-        shutil.rmtree(mapping_dir)
-        poses = _model_poses(staging / MODEL_DIR)
-        registered = sorted(poses)
-        if len(registered) < 2:
-            raise MapError(
-                f"{images}: only {len(registered)} photo(s) ended up in the model; nothing to localize against"
-            )
-        write_submission(staging / REFERENCES, poses, name_style="full")
-        retrieve(staging / FEATURES, registered, [], conf.retrieval, staging / GLOBAL_DIR)
-        retrieval_meta = _retrieval_meta(staging / GLOBAL_DIR)
-        _thumbnails(image_dir, registered, staging / THUMBNAILS)
-        save_yaml(conf, staging / CONFIG)
+        _warn_old_cache(root)
+        run_conf = stage_config(conf)
+        stages = plan_map(dataset, run_conf, root)
+        run_stages(stages, dataset, run_conf, root)
+        _pack(stages, Path(dataset.image_dir), conf, staging)
+        manifest = _manifest(output, source, dataset, conf, preset, stages, staging)
         if cache_dir is None:
-            shutil.rmtree(work)
-        for lock in staging.rglob("*.lock"):
-            lock.unlink()
-        stats = json.loads((staging / STATS).read_text())
-        sources: dict[str, int] = {}
-        for name in names:
-            src = dataset.meta.get("camera_sources", {}).get(name, "unknown")
-            sources[src] = sources.get(src, 0) + 1
-        manifest = {
-            "format": MAP_FORMAT,
-            "format_version": MAP_FORMAT_VERSION,
-            "semloc_version": __version__,
-            "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-            "name": output.name,
-            "source": {
-                **(source.describe() if isinstance(source, MapSource) else {"kind": "dataset"}),
-                "images": str(image_dir.resolve()),
-            },
-            "gauge": "free" if conf.mapping.method == "sfm" else "given",
-            "gauge_note": (
-                "structure-from-motion: scale, position and orientation of the world frame are arbitrary"
-                if conf.mapping.method == "sfm"
-                else "the world frame and scale of the given reference poses"
-            ),
-            "preset": str(preset),
-            "features": {
-                "model": conf.features.model,
-                "variant": conf.features.variant,
-                "max_keypoints": conf.features.max_keypoints,
-                "resize_max": conf.features.resize_max,
-            },
-            "matcher": {"model": conf.matching.model, "features": conf.matching.features},
-            "retrieval": {
-                "method": conf.retrieval.method,
-                "num_loc": conf.retrieval.num_loc,
-                "num_clusters": conf.retrieval.num_clusters,
-                "vocabulary": retrieval_meta.get("vocabulary"),
-                "global_descriptors": retrieval_meta.get("global_descriptors"),
-                "descriptor_dim": retrieval_meta.get("descriptor_dim"),
-            },
-            "mapping": {"method": conf.mapping.method, "seed": conf.mapping.seed},
-            "num_images": len(names),
-            "num_registered_images": len(registered),
-            "num_points3D": int(stats.get("num_points3D", 0)),
-            "model_stats": stats,
-            "camera_sources": sources,
-            "build_seconds": round(time.perf_counter() - t0, 2),
-        }
+            shutil.rmtree(root)
+        manifest["build_seconds"] = round(time.perf_counter() - t0, 2)
         manifest["content_hash"] = content_hash(staging)
         atomic_write_text(staging / MANIFEST, json.dumps(manifest, indent=2, default=str) + "\n")
-        if output.exists():
-            old = output.parent / f".{output.name}.old-{os.getpid()}"
-            output.rename(old)
-            staging.rename(output)
-            shutil.rmtree(old)
-        else:
-            staging.rename(output)
+        _move_into_place(staging, output)
     except BaseException:
         shutil.rmtree(staging, ignore_errors=True)
         raise

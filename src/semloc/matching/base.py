@@ -11,6 +11,7 @@ import numpy as np
 from semloc.config import ConfigView, FieldValueError, check_number, field
 from semloc.errors import SemlocError
 from semloc.features.base import Features
+from semloc.io.identity import file_stamp
 from semloc.registry import Registry
 from semloc.runtime.precision import check_precision, resolve_precision
 
@@ -133,10 +134,15 @@ def build_matcher(conf: MatcherConfig) -> Matcher:
 
 
 def matcher_key(conf: MatcherConfig) -> dict[str, Any]:
-    """What identifies the matches ``conf`` makes: the model and the fields it declares
-    (:attr:`Matcher.uses`) — a change to ``ratio_threshold`` under LightGlue changes nothing."""
+    """The identity of the matches ``conf`` makes, the one rule every cache uses (the matching stages'
+    keys, the matches file's producer, the map manifest): the model, the fields it reads
+    (:meth:`Matcher.fields_read`; a change to ``ratio_threshold`` under LightGlue changes nothing), the
+    stamp of its weights file when it reads one, and the precision it runs in on this machine."""
     cls = MATCHERS.get(conf.model)
-    key: dict[str, Any] = {f: getattr(conf, f) for f in ("model", *cls.fields_read(conf))}
+    fields = tuple(dict.fromkeys(("model", *cls.fields_read(conf))))
+    key: dict[str, Any] = {f: getattr(conf, f) for f in fields}
+    if "weights" in fields:
+        key["weights_stamp"] = file_stamp(conf.weights)
     # the precision it runs in, resolved on this machine ("auto" is bf16 on some CPUs only)
     key["precision"] = resolve_precision(conf.precision, conf.device) if cls.uses_precision else "float32"
     return key

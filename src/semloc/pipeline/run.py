@@ -111,14 +111,29 @@ def _write_submissions(dataset: LocalizationDataset, conf: PipelineConfig, poses
 
 
 def _stage_fn(
-    spec: StageSpec, dataset: LocalizationDataset, conf: PipelineConfig, inputs: dict[str, Path], executor: Executor
+    stage: Stage, dataset: LocalizationDataset, conf: PipelineConfig, inputs: dict[str, Path], executor: Executor
 ) -> Callable[[Path], dict[str, Path]]:
     """The stage's function bound to everything but its folder (what :func:`run_stage` calls)."""
+    spec = stage.spec
+    assert spec is not None
 
     def run(folder: Path) -> dict[str, Path]:
-        return spec.fn(StageRun(spec, dataset, conf, folder, inputs, executor))
+        return spec.fn(StageRun(spec, dataset, conf, folder, inputs, executor, stage.key))
 
     return run
+
+
+def run_stages(stages: dict[str, Stage], dataset: LocalizationDataset, conf: PipelineConfig, output_dir: Path) -> None:
+    """Run (or reuse) the planned ``stages`` (:func:`~semloc.pipeline.stages.plan_stages`) in order,
+    each given its upstream stages' outputs: the one orchestrator of ``semloc run`` and ``semloc map
+    build`` (which plans a references-only table, :mod:`semloc.map.build`)."""
+    executor = build_executor(conf.executor, Path(output_dir) / "ray")
+    try:
+        for stage in stages.values():
+            inputs = {arg: stages[ref.split(".")[0]].outputs[ref.split(".", 1)[1]] for arg, ref in stage.inputs.items()}
+            run_stage(stage, _stage_fn(stage, dataset, conf, inputs, executor))
+    finally:
+        executor.close()
 
 
 def run_pipeline(
@@ -140,16 +155,7 @@ def run_pipeline(
     identity = {k: v for k, v in to_dict(conf).items() if k != "executor"}
     run_dir = output_dir / "runs" / config_hash({"config": identity, "stages": {n: s.hash for n, s in stages.items()}})
     save_yaml(conf, run_dir / "config.yaml")
-
-    executor = build_executor(conf.executor, output_dir / "ray")
-    try:
-        for stage in stages.values():
-            spec = stage.spec
-            assert spec is not None
-            inputs = {arg: stages[ref.split(".")[0]].outputs[ref.split(".", 1)[1]] for arg, ref in stage.inputs.items()}
-            run_stage(stage, _stage_fn(spec, dataset, conf, inputs, executor))
-    finally:
-        executor.close()
+    run_stages(stages, dataset, conf, output_dir)
     if "localization" not in stages:
         raise StageTableError("the stage table has no localization stage")
     loc = stages["localization"].outputs

@@ -43,7 +43,7 @@ from semloc.errors import SemlocError
 from semloc.features.base import extractor_key
 from semloc.features.extract import extract
 from semloc.io.atomic import atomic_write_text
-from semloc.io.h5 import StoreError, check_store
+from semloc.io.h5 import H5Store, StoreError, check_store, read_attrs, read_entry
 from semloc.io.identity import file_stamp as stamp_of
 from semloc.io.inliers import INLIERS_FILE
 from semloc.io.locks import folder_lock
@@ -57,7 +57,7 @@ from semloc.pipeline.config import PipelineConfig
 from semloc.pipeline.localize import localize
 from semloc.pipeline.progressive import OnDemandMatcher
 from semloc.reconstruction import build_model
-from semloc.retrieval import retrieve
+from semloc.retrieval import RetrievalConfig, retrieve
 from semloc.runtime.executor import Executor
 from semloc.semantics.filtering import filter_features, reference_point_weights
 from semloc.semantics.image_masking import MaskImages
@@ -67,6 +67,10 @@ from semloc.semantics.providers import build_segmenter
 logger = logging.getLogger(__name__)
 
 MARKER = "stage.json"
+#: beside a finished features stage's file: the image file (path, size, mtime) each entry was made from
+SOURCES = "sources.json"
+#: SfM (no poses) matches every reference pair up to this many photos, beyond it retrieved neighbours
+SFM_EXHAUSTIVE_MAX = 60
 
 
 class StageTableError(SemlocError, ValueError):
@@ -155,6 +159,8 @@ class StageRun:
     inputs: dict[str, Path]
     #: where the stage's work units run (local or Ray); never part of a key
     executor: Executor | None = None
+    #: the stage's cache key (:func:`stage_key`), for stage functions that reuse finished siblings' work
+    key: dict[str, Any] = field(default_factory=dict)
 
     def input(self, name: str) -> Path:
         return self.inputs[name]
@@ -276,6 +282,7 @@ def run_stage(stage: Stage, fn: Callable[[Path], dict[str, Path]]) -> dict[str, 
             stage.seconds, stage.skipped = float(info.get("seconds", 0.0)), True
             logger.info("stage %-17s %s: finished before, skipped", stage.name, stage.hash)
             return stage.outputs
+    _note_previous_keys(stage)
     logger.info("stage %-17s %s: running", stage.name, stage.hash)
     stage.dir.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
@@ -295,6 +302,30 @@ def run_stage(stage: Stage, fn: Callable[[Path], dict[str, Path]]) -> dict[str, 
     atomic_write_text(marker, json.dumps(info, indent=2, default=str) + "\n")
     logger.info("stage %-17s %s: done in %.1f s", stage.name, stage.hash, stage.seconds)
     return stage.outputs
+
+
+def _note_previous_keys(stage: Stage) -> None:
+    """Say so when a stage runs although finished folders of it exist that were keyed by the previous
+    plug-in key rule (a separate ``weights`` stamp beside the extractor / matcher key): their results
+    are not reused, the stage is computed again into a new folder."""
+    old = []
+    for marker in sorted((stage.root / stage.name).glob(f"*/{MARKER}")):
+        try:
+            config = json.loads(marker.read_text()).get("key", {}).get("config")
+        except (OSError, json.JSONDecodeError, UnicodeDecodeError):
+            continue
+        if isinstance(config, dict) and "weights" in config and ("features" in config or "matching" in config):
+            old.append(marker.parent.name)
+    if old:
+        logger.warning(
+            "stage %s: %d finished folder(s) under %s (first: %s) were keyed by the plug-in key of semloc "
+            "before its one identity rule (max_pixels and a separate weights stamp); not reused, computing "
+            "again (delete them to free space)",
+            stage.name,
+            len(old),
+            stage.root / stage.name,
+            old[0],
+        )
 
 
 # -- what each stage reads from the config ------------------------------------------------------------
@@ -338,15 +369,30 @@ def _masking(conf: PipelineConfig) -> bool:
 def _features_config(conf: PipelineConfig) -> dict[str, Any]:
     sem = conf.semantics
     masking = {"groups": list(sem.mask_groups), "side": sem.mask_side} if _masking(conf) else None
-    return {
-        "features": extractor_key(conf.features),
-        "weights": file_stamp(conf.features.weights),
-        "masking": masking,
-    }
+    # the extractor's one key (used config + weights stamp + precision): the features file's producer too
+    return {"features": extractor_key(conf.features), "masking": masking}
 
 
 def _matching_config(conf: PipelineConfig) -> dict[str, Any]:
-    return {"matching": matcher_key(conf.matching), "weights": file_stamp(conf.matching.weights)}
+    # the matcher's one key (used config + weights stamp + precision): the matches file's producer too
+    return {"matching": matcher_key(conf.matching)}
+
+
+def _sfm(conf: PipelineConfig) -> bool:
+    return conf.mapping.method == "sfm"
+
+
+def _reference_pairs_config(conf: PipelineConfig) -> dict[str, Any]:
+    if not _sfm(conf):  # the pairs follow from the known poses
+        return to_dict(conf.reference_pairs)
+    # no poses: every pair up to SFM_EXHAUSTIVE_MAX photos, beyond it each photo's retrieved neighbours
+    return {
+        "reference_pairs": to_dict(conf.reference_pairs),
+        "method": "sfm",
+        "exhaustive_max": SFM_EXHAUSTIVE_MAX,
+        "retrieval": to_dict(conf.retrieval),
+        "checkpoint": file_stamp(conf.retrieval.checkpoint),
+    }
 
 
 def _query_pairs_config(conf: PipelineConfig) -> dict[str, Any]:
@@ -386,23 +432,74 @@ def _segmentation(run: StageRun) -> dict[str, Path]:
     return {"masks": write_masks(ds.image_dir, segmenter, run.dir / "masks.h5", _all_names(ds), sem.all_groups())}
 
 
+def _image_sources(dataset: LocalizationDataset, names: Sequence[str]) -> dict[str, list[Any]]:
+    """``{name: [resolved path, size, mtime_ns]}``: which file each image's features are made from."""
+    root = Path(dataset.image_dir)
+    return {n: [str((root / n).resolve()), *(stamp_of(root / n) or [])] for n in names}
+
+
+def _finished_siblings(run: StageRun) -> list[tuple[Path, dict[str, Any]]]:
+    """Finished folders of this stage whose key differs from this one's in the dataset part only (same
+    config, inputs, stage and semloc version): their per-image work is this stage's for the same file."""
+    same = {k: v for k, v in json.loads(json.dumps(run.key, default=str)).items() if k != "dataset"}
+    found = []
+    for marker in sorted(run.dir.parent.glob(f"*/{MARKER}")):
+        if marker.parent == run.dir or not (marker.parent / SOURCES).exists():
+            continue
+        try:
+            info = json.loads(marker.read_text())
+            sources = json.loads((marker.parent / SOURCES).read_text())
+        except (OSError, json.JSONDecodeError, UnicodeDecodeError):
+            continue
+        key = {k: v for k, v in info.get("key", {}).items() if k != "dataset"}
+        if same and key == same and "features" in info.get("outputs", {}):
+            found.append((marker.parent / info["outputs"]["features"], sources))
+    return found
+
+
+def _seed_features(run: StageRun, names: Sequence[str], output: Path) -> None:
+    """Copy into a new features file the entries that finished siblings (:func:`_finished_siblings`)
+    made from the very same image files, so runs over subsets of one folder extract each photo once; a
+    photo whose file changed since (size or mtime) is extracted again, with a warning."""
+    if output.exists() or not run.key:
+        return
+    want, todo = _image_sources(run.dataset, names), set(names)
+    changed: set[str] = set()
+    for path, sources in _finished_siblings(run):
+        take = sorted(n for n in todo if sources.get(n) == want[n])
+        changed |= {n for n in todo if n in sources and sources[n][0] == want[n][0] and sources[n] != want[n]}
+        if not take:
+            continue
+        with H5Store(output, attrs=read_attrs(path)) as store:
+            for name in take:
+                store.put(name, read_entry(path, name))
+        todo -= set(take)
+        logger.info("%s: %d image(s) reused from finished stage %s", output.name, len(take), path.parent.name)
+    changed &= todo
+    if changed:
+        logger.warning(
+            "%s: %d photo(s) changed since their features were cached (first: %s); extracting them again",
+            run.dir,
+            len(changed),
+            min(changed),
+        )
+
+
 def _features(run: StageRun) -> dict[str, Path]:
     sem, ds = run.conf.semantics, run.dataset
+    names, output = _all_names(ds), run.dir / "features.h5"
+    _seed_features(run, names, output)
     transform = None
     if "masks" in run.inputs:
         transform = MaskImages(run.input("masks"), sem.mask_groups, _side_names(ds, sem.mask_side))
     try:
         path = extract(
-            ds.image_dir,
-            run.conf.features,
-            run.dir / "features.h5",
-            names=_all_names(ds),
-            image_transform=transform,
-            executor=run.executor,
+            ds.image_dir, run.conf.features, output, names=names, image_transform=transform, executor=run.executor
         )
     finally:
         if transform is not None:
             transform.close()
+    atomic_write_text(run.dir / SOURCES, json.dumps(_image_sources(ds, names), indent=0, sort_keys=True) + "\n")
     return {"features": path}
 
 
@@ -415,38 +512,40 @@ def _filter(run: StageRun) -> dict[str, Path]:
 
 
 def _reference_pairs(run: StageRun) -> dict[str, Path]:
-    return {"pairs": make_pairs(run.dataset.references, run.conf.reference_pairs, run.dir / "pairs-ref.txt")}
+    conf, refs, out = run.conf, run.dataset.references, run.dir / "pairs-ref.txt"
+    if not _sfm(conf):
+        return {"pairs": make_pairs(refs, conf.reference_pairs, out)}
+    names = sorted(r.name for r in refs)
+    if len(names) <= SFM_EXHAUSTIVE_MAX:
+        return {"pairs": pairs_exhaustive(names, out)}
+    rconf = from_dict(RetrievalConfig, {**to_dict(conf.retrieval), "num_loc": conf.reference_pairs.num_pairs})
+    pairs = retrieve(run.input("features"), names, names, rconf, run.dir, images=run.dataset.image_dir)
+    return {"pairs": pairs}
 
 
-def _match(run: StageRun) -> dict[str, Path]:
-    matches = match(
-        run.input("pairs"),
-        run.input("features"),
-        run.conf.matching,
-        run.dir / "matches.h5",
-        features_ref=run.input("features_ref"),
-        executor=run.executor,
-    )
-    return {"matches": matches}
-
-
-def _match_references(run: StageRun) -> dict[str, Path]:
-    """Reference pairs matched; a matcher that uses geometry (``matching.model: guided``) gets the
-    fundamental matrix of each pair from the known reference poses."""
-    matches = match(
-        run.input("pairs"),
-        run.input("features"),
-        run.conf.matching,
-        run.dir / "matches.h5",
-        features_ref=run.input("features_ref"),
-        geometry=pose_geometry(run.dataset.references),
-        executor=run.executor,
-    )
-    return {"matches": matches}
+def _reference_pairs_inputs(conf: PipelineConfig) -> dict[str, str]:
+    return {"features": _ref_features(conf)} if _sfm(conf) else {}
 
 
 def _uses_geometry(conf: PipelineConfig) -> bool:
     return bool(MATCHERS.get(conf.matching.model).uses_geometry)
+
+
+def _match(run: StageRun) -> dict[str, Path]:
+    """Pairs matched. A matcher that uses geometry (``matching.model: guided``) gets, for reference
+    pairs, the fundamental matrix of each pair from the known reference poses."""
+    reference_pairs = run.spec.inputs(run.conf).get("pairs") == "reference_pairs.pairs"
+    geometry = pose_geometry(run.dataset.references) if reference_pairs and _uses_geometry(run.conf) else None
+    matches = match(
+        run.input("pairs"),
+        run.input("features"),
+        run.conf.matching,
+        run.dir / "matches.h5",
+        features_ref=run.input("features_ref"),
+        geometry=geometry,
+        executor=run.executor,
+    )
+    return {"matches": matches}
 
 
 def _mapping(run: StageRun) -> dict[str, Path]:
@@ -585,14 +684,15 @@ STAGES: tuple[StageSpec, ...] = (
     StageSpec(
         "reference_pairs",
         _reference_pairs,
-        config=lambda c: to_dict(c.reference_pairs),
+        config=_reference_pairs_config,
         outputs=("pairs",),
+        inputs=_reference_pairs_inputs,
         dataset=("references",),
-        help="which reference images are matched for the model (reference_pairs)",
+        help="which reference images are matched for the model (reference_pairs; all or retrieved ones for SfM)",
     ),
     StageSpec(
         "reference_matches",
-        _match_references,
+        _match,
         config=_matching_config,
         outputs=("matches",),
         inputs=lambda c: {

@@ -20,6 +20,7 @@ import json
 import logging
 from collections.abc import Callable, Iterable
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from tqdm import tqdm
@@ -92,10 +93,12 @@ def select_local(desc: np.ndarray, scores: np.ndarray | None, conf: RetrievalCon
 
 
 def _features_fingerprint(path: Path) -> dict:
-    from semloc.io.h5 import read_attrs
+    """The features a vocabulary or descriptors are made from: the file's name and the extractor's key
+    (the store producer: the one identity rule, :func:`semloc.features.base.extractor_key`)."""
+    from semloc.io.features import features_info, features_producer
 
-    info = read_attrs(path).get("semloc_features")
-    return {"file": path.name, "extractor": info if isinstance(info, dict) else None}
+    info = features_info(path)
+    return {"file": path.name, "extractor": features_producer(info) if info else None}
 
 
 def _names_digest(names: Iterable[str]) -> str:
@@ -353,6 +356,34 @@ def _check_names(ref_names: list[str], query_names: list[str]) -> None:
 # -- the step --------------------------------------------------------------------------------------
 
 
+def _descriptor_identity(
+    features: Path, ref_names: list[str], conf: RetrievalConfig, output_dir: Path
+) -> tuple[np.ndarray | None, float, dict, str]:
+    """``(centroids, alpha, record, key)`` of the global descriptors ``conf`` makes from ``features``:
+    for VLAD / NetVLAD the (cached) vocabulary and its key, for a checkpoint its stamp (no vocabulary)."""
+    if conf.method in ("vlad", "netvlad"):
+        centroids, alpha, vocab_path = build_vocabulary(features, ref_names, conf, output_dir)
+        if conf.netvlad_alpha > 0:
+            alpha = conf.netvlad_alpha
+        extra: dict[str, Any] = {"vocabulary": vocab_path.name, "alpha": alpha if conf.method == "netvlad" else None}
+        return (
+            centroids,
+            alpha,
+            extra,
+            _key(vocab_path.name, conf.method, conf.intra_norm, conf.power_norm, extra["alpha"]),
+        )
+    extra = {"checkpoint": _checkpoint_fingerprint(conf.checkpoint)}
+    key = _key(
+        _features_fingerprint(features),
+        extra,
+        conf.checkpoint_input,
+        conf.image_resize,
+        conf.local_norm,
+        conf.max_descriptors_per_image,
+    )
+    return None, 0.0, extra, key
+
+
 def retrieve(
     features: Path,
     ref_names: list[str],
@@ -375,23 +406,7 @@ def retrieve(
         raise FileNotFoundError(f"features file not found: {features}")
     _check_names(ref_names, query_names)
     output_dir.mkdir(parents=True, exist_ok=True)
-    extra: dict = {}
-    if conf.method in ("vlad", "netvlad"):
-        centroids, alpha, vocab_path = build_vocabulary(features, ref_names, conf, output_dir)
-        if conf.netvlad_alpha > 0:
-            alpha = conf.netvlad_alpha
-        extra = {"vocabulary": vocab_path.name, "alpha": alpha if conf.method == "netvlad" else None}
-        desc_key = _key(vocab_path.name, conf.method, conf.intra_norm, conf.power_norm, extra["alpha"])
-    else:
-        extra = {"checkpoint": _checkpoint_fingerprint(conf.checkpoint)}
-        desc_key = _key(
-            _features_fingerprint(features),
-            extra,
-            conf.checkpoint_input,
-            conf.image_resize,
-            conf.local_norm,
-            conf.max_descriptors_per_image,
-        )
+    centroids, alpha, extra, desc_key = _descriptor_identity(features, ref_names, conf, output_dir)
     # what the descriptors depend on (not num_loc / device, so changing those reuses the file untouched)
     desc_conf = {k: v for k, v in to_dict(conf).items() if k not in ("num_loc", "device")}
     attrs = {"semloc_retrieval": {"conf": desc_conf, "seed": conf.seed, **extra}}
