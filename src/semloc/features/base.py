@@ -17,7 +17,8 @@ import cv2
 import numpy as np
 
 from semloc.config import ConfigError, ConfigView, check_number, field, plugin_options, plugin_options_help, to_dict
-from semloc.io.features import Features
+from semloc.io.features import Features, set_legacy_key_rule
+from semloc.io.identity import file_stamp
 from semloc.registry import Registry
 from semloc.runtime.precision import check_precision, resolve_precision
 
@@ -49,6 +50,8 @@ SHARED_FIELDS = (
 RUNTIME_FIELDS = ("device", "precision", "runtime")
 #: ``runtime`` values (semloc.features.compiled): the engine that runs a model's network
 RUNTIMES = ("torch", "onnxruntime", "openvino", "auto")
+#: shared fields that change no result: ``max_pixels`` only refuses images (a per-image failure)
+UNKEYED_FIELDS = ("max_pixels",)
 
 
 @dataclass
@@ -154,6 +157,8 @@ class Extractor(abc.ABC):
             "precision": self.precision,
             "runtime": self.runtime,
             "conf": dataclasses.asdict(self.conf.unwrap()),  # type: ignore[attr-defined]
+            # the one identity of these features: stage keys, the store producer and map manifests use it
+            "key": extractor_key(self.conf.unwrap()),  # type: ignore[attr-defined]
         }
 
     def too_small(self, width: int, height: int) -> str | None:
@@ -253,12 +258,18 @@ def resolve_extractor_runtime(cls: type[Extractor], conf: ExtractorConfig) -> st
 
 
 def extractor_key(conf: ExtractorConfig) -> dict[str, Any]:
-    """What identifies the features ``conf`` makes: the shared fields, the variant and the fields the
-    model in use declares (:attr:`Extractor.uses`) — not the knobs of other models, not the device."""
+    """The identity of the features ``conf`` makes, the one rule every cache uses (the features stage's
+    key, the features file's producer, the map manifest): the model, its variant, the shared fields
+    that change results (not ``max_pixels``, which only refuses images), the fields the model declares
+    (:attr:`Extractor.uses`), the stamp of its weights file when it reads one, and the precision it
+    runs in on this machine. Not the knobs of other models, not the device."""
     cls = EXTRACTORS.get(conf.model)
-    key: dict[str, Any] = {f: getattr(conf, f) for f in (*SHARED_FIELDS, "variant", *_used_fields(cls))}
+    fields = [f for f in (*SHARED_FIELDS, "variant", *_used_fields(cls)) if f not in UNKEYED_FIELDS]
+    key: dict[str, Any] = {f: getattr(conf, f) for f in dict.fromkeys(fields)}
     if cls.Options is not None:  # the options as the model reads them: defaults filled in
         key["options"] = to_dict(_resolved_options(cls, conf))
+    if "weights" in cls.uses:
+        key["weights_stamp"] = file_stamp(conf.weights)
     # the precision it runs in, resolved on this machine ("auto" is bf16 on some CPUs only)
     key["precision"] = resolve_precision(conf.precision, conf.device) if cls.uses_precision else "float32"
     # the runtime it runs on, resolved; torch (the reference) leaves the key as it was before runtimes
@@ -266,3 +277,23 @@ def extractor_key(conf: ExtractorConfig) -> dict[str, Any]:
     if runtime != "torch":
         key["runtime"] = runtime
     return key
+
+
+def _legacy_info_key(info: dict[str, Any]) -> dict[str, Any] | None:
+    """The key of features described by a file of semloc 0.1.x (no ``key`` recorded): recomputed from
+    the config it recorded, with the precision it recorded. Such a file is accepted as made by the same
+    extractor when the fields the model uses agree (its weights file, unrecorded, is taken as today's)."""
+    stored = info.get("conf")
+    if not isinstance(stored, dict) or not EXTRACTORS.known(str(stored.get("model", ""))):
+        return None
+    known = {f.name for f in dataclasses.fields(ExtractorConfig)}
+    try:
+        conf = ExtractorConfig(**{k: v for k, v in stored.items() if k in known})
+    except (TypeError, ValueError):
+        return None
+    key = extractor_key(dataclasses.replace(conf, precision="float32"))
+    key["precision"] = str(info.get("precision", key["precision"]))
+    return key
+
+
+set_legacy_key_rule(_legacy_info_key)
