@@ -212,7 +212,6 @@ def test_segment_cli_with_the_people_provider(tmp_path):
 @pytest.mark.slow  # builds a SIFT map of the 12 Lund photos (~1 min on a loaded machine)
 def test_map_build_and_localize_with_filter_people(tmp_path, capsys):
     from semloc.cli import main
-    from semloc.io.h5 import read_attrs
 
     fast = [
         "features.model=sift",
@@ -235,8 +234,11 @@ def test_map_build_and_localize_with_filter_people(tmp_path, capsys):
     assert main([*args, "--filter", "people", "--cache", str(tmp_path / "cache")]) == 0
     manifest = json.loads((out / "manifest.json").read_text())
     assert manifest["people_filter"] == {"detector": "ssdlite", "threshold": 0.5, "shrink": 0.0}
-    filtered = sorted((tmp_path / "cache").glob("features-*-people-*.h5"))
-    assert len(filtered) == 1 and read_attrs(filtered[0])["semloc_filter"] == {"people": manifest["people_filter"]}
+    # the map's stage table ran the people provider and a reference-side drop filter; the map keeps
+    # the filtered features (those the model was triangulated with)
+    filtered = sorted((tmp_path / "cache" / "filter").glob("*/features.h5"))
+    assert len(filtered) == 1 and (out / "features.h5").read_bytes() == filtered[0].read_bytes()
+    assert sorted((tmp_path / "cache" / "segmentation").glob("*/masks.h5"))
     photo = tmp_path / "astronaut.png"
     cv2.imwrite(str(photo), skimage.data.astronaut()[..., ::-1])
     results = tmp_path / "results.jsonl"
