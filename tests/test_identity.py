@@ -134,7 +134,7 @@ def test_real_stores_record_the_key_and_reuse_on_an_unused_knob(homography_image
 def test_the_map_table_is_the_reference_side_plus_a_retrieval_index(homography_images, tmp_path):
     ds = _dataset(homography_images)
     stages = plan_map(ds, pipeline_preset("default"), tmp_path)
-    assert list(stages) == [s.name for s in MAP_STAGES]
+    assert list(stages) == [s.name for s in MAP_STAGES if s.name not in ("segmentation", "filter")]  # no filter set
     assert stages["retrieval_index"].inputs == {"features": "features.features", "model": "mapping.model"}
     # the references-only view: the query photo is not part of the features stage's identity
     full = plan_stages(pipeline_preset("default"), ds, tmp_path)
@@ -153,7 +153,7 @@ def test_a_stage_keyed_by_the_previous_rule_is_said_to_be_recomputed(homography_
     ds = _dataset(homography_images)
     conf = pipeline_preset("default")
     conf.features = dataclasses.replace(extractor_preset("sift"), max_keypoints=128, resize_max=256)
-    stages = plan_map(ds, conf, tmp_path, MAP_STAGES[:1])
+    stages = plan_map(ds, conf, tmp_path, tuple(s for s in MAP_STAGES if s.name == "features"))
     run_stages(stages, ds, stage_config(conf), tmp_path)
     marker = stages["features"].dir / "stage.json"
     info = json.loads(marker.read_text())
@@ -161,7 +161,7 @@ def test_a_stage_keyed_by_the_previous_rule_is_said_to_be_recomputed(homography_
     info["key"]["config"] = {"features": old, "weights": None, "masking": None}
     marker.write_text(json.dumps(info))
     conf.features = dataclasses.replace(conf.features, resize_max=200)
-    stages = plan_map(ds, conf, tmp_path, MAP_STAGES[:1])
+    stages = plan_map(ds, conf, tmp_path, tuple(s for s in MAP_STAGES if s.name == "features"))
     with caplog.at_level(logging.WARNING):
         run_stages(stages, ds, stage_config(conf), tmp_path)
     assert "before its one identity rule" in caplog.text and info["hash"] in caplog.text

@@ -362,7 +362,9 @@ def test_map_manifest_and_info(fast_map, capsys):
 
     producer = read_attrs(fast_map / "features.h5")[PRODUCER_ATTR]
     assert producer == {"stage": "features", **manifest["keys"]["features"]}
-    assert sorted(manifest["keys"]["stages"]) == sorted(s.name for s in MAP_STAGES)
+    assert sorted(manifest["keys"]["stages"]) == sorted(
+        s.name for s in MAP_STAGES if s.name not in ("segmentation", "filter")
+    )
     for rel in ("model/points3D.bin", "features.h5", "config.yaml", "global/retrieval.json", "references.txt"):
         assert (fast_map / rel).is_file(), rel
     assert sorted(p.name for p in (fast_map / "thumbnails").iterdir()) == [
@@ -912,7 +914,7 @@ def test_build_cache_is_shared_across_subsets_and_dropped_when_a_photo_changes(t
     def features(names: list[str]):
         ds = load_images(photos)
         ds = dataclasses.replace(ds, references=[r for r in ds.references if r.name in names])
-        stages = plan_map(ds, conf, work, MAP_STAGES[:1])
+        stages = plan_map(ds, conf, work, tuple(s for s in MAP_STAGES if s.name == "features"))
         caplog.clear()
         with caplog.at_level(logging.INFO):
             run_stages(stages, ds, stage_config(conf), work)
