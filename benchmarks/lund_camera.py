@@ -22,23 +22,12 @@ from pathlib import Path
 
 import numpy as np
 
+from semloc.testing import LUND_SIFT_MAP
+
 ROOT = Path(__file__).resolve().parents[1]
 LUND = ROOT / "tests" / "data" / "lund_door"
 NAMES = [f"DSC_{i:04d}.JPG" for i in range(1, 13)]
-SIFT = [
-    "features.model=sift",
-    "features.variant=",
-    "features.max_keypoints=2048",
-    "features.resize_max=0",
-    "features.grayscale=true",
-    "matching.model=nn",
-    "matching.features=",
-    "matching.ratio_threshold=0.8",
-    "matching.mutual=true",
-    "retrieval.num_loc=4",
-    "retrieval.num_clusters=32",
-    "mapping.num_threads=1",
-]
+SIFT = LUND_SIFT_MAP
 ALIKED = ["retrieval.num_loc=4", "retrieval.num_clusters=32", "mapping.num_threads=1"]
 #: (label, EXIF kept, intrinsics given, camera_mode)
 CASES = [

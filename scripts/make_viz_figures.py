@@ -24,25 +24,13 @@ import cv2
 import numpy as np
 
 from semloc import viz
+from semloc.testing import LUND_SIFT_MAP, with_overrides
 
 ROOT = Path(__file__).resolve().parents[1]
 LUND = ROOT / "tests" / "data" / "lund_door"
 IMAGES = LUND / "images"
 HOLD_OUT = "DSC_0006.JPG"
-MAP_SETTINGS = [
-    "features.model=sift",
-    "features.variant=",
-    "features.max_keypoints=1024",
-    "features.resize_max=0",
-    "features.grayscale=true",
-    "matching.model=nn",
-    "matching.features=",
-    "matching.ratio_threshold=0.8",
-    "matching.mutual=true",
-    "retrieval.num_loc=4",
-    "retrieval.num_clusters=32",
-    "mapping.num_threads=1",
-]
+MAP_SETTINGS = with_overrides(LUND_SIFT_MAP, "features.max_keypoints=1024")
 DPI = 70
 log = logging.getLogger("make_viz_figures")
 

@@ -37,6 +37,7 @@ from semloc.io.exif import (
 )
 from semloc.io.images import image_size, read_image
 from semloc.io.poses import PoseFileError, write_submission
+from semloc.testing import LUND_SIFT_MAP
 
 LUND = Path(__file__).parent / "data" / "lund_door"
 LUND_IMAGES = LUND / "images"
@@ -44,20 +45,7 @@ LUND_MODEL = LUND / "colmap"
 NAMES = [f"DSC_{i:04d}.JPG" for i in range(1, 13)]
 
 #: a fast map preset for the Lund photos: OpenCV SIFT at full size, mutual NN + ratio test, 4 retrieved images
-FAST = [
-    "features.model=sift",
-    "features.variant=",
-    "features.max_keypoints=2048",
-    "features.resize_max=0",
-    "features.grayscale=true",
-    "matching.model=nn",
-    "matching.features=",
-    "matching.ratio_threshold=0.8",
-    "matching.mutual=true",
-    "retrieval.num_loc=4",
-    "retrieval.num_clusters=32",
-    "mapping.num_threads=1",
-]
+FAST = LUND_SIFT_MAP
 SET_FAST = [a for kv in FAST for a in ("--set", kv)]
 
 

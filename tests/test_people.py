@@ -32,6 +32,7 @@ from semloc.semantics.people import (
     ssdlite_onnx,
 )
 from semloc.semantics.providers import build_segmenter
+from semloc.testing import LUND_SIFT_MAP
 
 LUND_IMAGES = Path(__file__).parent / "data" / "lund_door" / "images"
 
@@ -213,20 +214,7 @@ def test_segment_cli_with_the_people_provider(tmp_path):
 def test_map_build_and_localize_with_filter_people(tmp_path, capsys):
     from semloc.cli import main
 
-    fast = [
-        "features.model=sift",
-        "features.variant=",
-        "features.max_keypoints=2048",
-        "features.resize_max=0",
-        "features.grayscale=true",
-        "matching.model=nn",
-        "matching.features=",
-        "matching.ratio_threshold=0.8",
-        "matching.mutual=true",
-        "retrieval.num_loc=4",
-        "retrieval.num_clusters=32",
-        "mapping.num_threads=1",
-    ]
+    fast = LUND_SIFT_MAP
     sets = [a for kv in fast for a in ("--set", kv)]
     colmap = LUND_IMAGES.parent / "colmap"
     out = tmp_path / "map"

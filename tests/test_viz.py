@@ -21,25 +21,13 @@ import numpy as np
 import pytest
 
 from semloc import viz
+from semloc.testing import LUND_SIFT_MAP, with_overrides
 
 LUND = Path(__file__).parent / "data" / "lund_door"
 IMAGES = LUND / "images"
 HOLD_OUT = "DSC_0006.JPG"
 #: the own-place tests' cheap map settings (tests/test_ownplace.py FAST) with fewer keypoints
-MAP_SETTINGS = [
-    "features.model=sift",
-    "features.variant=",
-    "features.max_keypoints=1024",
-    "features.resize_max=0",
-    "features.grayscale=true",
-    "matching.model=nn",
-    "matching.features=",
-    "matching.ratio_threshold=0.8",
-    "matching.mutual=true",
-    "retrieval.num_loc=4",
-    "retrieval.num_clusters=32",
-    "mapping.num_threads=1",
-]
+MAP_SETTINGS = with_overrides(LUND_SIFT_MAP, "features.max_keypoints=1024")
 
 
 def near(pixels: np.ndarray, color: tuple[int, int, int], tol: int = 40) -> np.ndarray:

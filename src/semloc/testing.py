@@ -90,3 +90,26 @@ SIFT_NN_FEATURES = [
 ]
 #: the same with Lowe's ratio test (0.8) on the nearest neighbours
 SIFT_NN_RATIO = [*SIFT_NN_FEATURES, "matching.ratio_threshold=0.8"]
+
+#: a cheap map of the Lund door photos (tests, benchmarks and figure scripts): OpenCV SIFT at full size
+#: (2048 keypoints, grayscale), mutual nearest neighbours with the ratio test, 4 retrieved images
+LUND_SIFT_MAP = [
+    "features.model=sift",
+    "features.variant=",
+    "features.max_keypoints=2048",
+    "features.resize_max=0",
+    "features.grayscale=true",
+    "matching.model=nn",
+    "matching.features=",
+    "matching.ratio_threshold=0.8",
+    "matching.mutual=true",
+    "retrieval.num_loc=4",
+    "retrieval.num_clusters=32",
+    "mapping.num_threads=1",
+]
+
+
+def with_overrides(base: list[str], *changes: str) -> list[str]:
+    """``base`` (``key=value`` overrides) with the keys of ``changes`` replaced by theirs."""
+    keys = {c.split("=", 1)[0] for c in changes}
+    return [kv for kv in base if kv.split("=", 1)[0] not in keys] + list(changes)

@@ -158,7 +158,7 @@ class Extractor(abc.ABC):
             "runtime": self.runtime,
             "conf": dataclasses.asdict(self.conf.unwrap()),  # type: ignore[attr-defined]
             # the one identity of these features: stage keys, the store producer and map manifests use it
-            "key": extractor_key(self.conf.unwrap()),  # type: ignore[attr-defined]
+            "key": model_key(type(self), self.conf.unwrap()),  # type: ignore[attr-defined]
         }
 
     def too_small(self, width: int, height: int) -> str | None:
@@ -263,7 +263,12 @@ def extractor_key(conf: ExtractorConfig) -> dict[str, Any]:
     that change results (not ``max_pixels``, which only refuses images), the fields the model declares
     (:attr:`Extractor.uses`), the stamp of its weights file when it reads one, and the precision it
     runs in on this machine. Not the knobs of other models, not the device."""
-    cls = EXTRACTORS.get(conf.model)
+    return model_key(EXTRACTORS.get(conf.model), conf)
+
+
+def model_key(cls: type[Extractor], conf: ExtractorConfig) -> dict[str, Any]:
+    """:func:`extractor_key` for extractor class ``cls`` (also one that is not registered, e.g. a
+    caller's own instance passed to :func:`semloc.features.extract.extract`)."""
     fields = [f for f in (*SHARED_FIELDS, "variant", *_used_fields(cls)) if f not in UNKEYED_FIELDS]
     key: dict[str, Any] = {f: getattr(conf, f) for f in dict.fromkeys(fields)}
     if cls.Options is not None:  # the options as the model reads them: defaults filled in
