@@ -6,9 +6,11 @@
 For each N a fresh `semloc serve` process starts (no `--threads`: the service's thread policy gives
 each of the N workers cores ÷ N torch threads), answers one warm-up request, then ``--clients``
 threads send ``--requests`` photos in all (round robin over the photos) as fast as they are answered.
-Reported per N: wall time, throughput (photos/s), p50 and p95 request latency, and whether every
-answer equals the serial answer (the same photo POSTed alone to the N = 1 service before the
-concurrent run; the records are compared without their timings). ``--src DIR`` runs another source
+Reported per N: wall time, throughput (photos/s), p50 and p95 request latency, whether every answer
+equals the serial answer (the same photo POSTed alone to the same service before the concurrent run:
+concurrency changes nothing), and whether it equals the N = 1 service's answer (it may not: N workers
+get cores ÷ N torch threads each, and fewer threads round the network's sums differently). Records
+are compared without their timings. ``--src DIR`` runs another source
 tree (e.g. a worktree of an earlier commit) for a before/after comparison in one invocation.
 """
 
@@ -117,17 +119,18 @@ def main(argv: list[str] | None = None) -> int:
         parser.error("give --photo or --small-dir")
     jobs = [photos[i % len(photos)] for i in range(args.requests)]
     levels = [int(x) for x in args.concurrency.split(",")]
-    serial: dict[Path, dict] = {}
+    first: dict[Path, dict] = {}
     rows = []
     for n in levels:
         with Service(args.map, n, args.requests, args.src, args.output) as svc:
             svc.localize(*photos[0])  # warm-up
-            if not serial:  # the serial answers: one photo at a time, alone
-                serial = {p: svc.localize(p, intr)[0] for p, intr in photos}
+            serial = {p: svc.localize(p, intr)[0] for p, intr in photos}  # one photo at a time, alone
+            first = first or serial
             records, lat, wall = run_level(svc, jobs, args.clients)
         same = all(rec == serial[photo] for rec, (photo, _) in zip(records, jobs))
+        as_first = all(rec == first[photo] for rec, (photo, _) in zip(records, jobs))
         p50, p95 = np.percentile(lat, [50, 95])
-        rows.append((n, len(jobs), wall, len(jobs) / wall, p50, p95, same))
+        rows.append((n, len(jobs), wall, len(jobs) / wall, p50, p95, same, as_first))
     load = os.getloadavg()
     print(
         f"## Service concurrency ({time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}, {platform.processor() or platform.machine()})"
@@ -138,11 +141,12 @@ def main(argv: list[str] | None = None) -> int:
         f"{os.cpu_count()} cores; load average at the end {load[0]:.1f} / {load[1]:.1f} / {load[2]:.1f}"
     )
     print()
-    print("| --max-concurrent | requests | wall (s) | photos/s | p50 (s) | p95 (s) | every answer = serial |")
-    print("|---:|---:|---:|---:|---:|---:|---|")
-    for n, k, wall, thr, p50, p95, same in rows:
-        print(f"| {n} | {k} | {wall:.1f} | {thr:.3f} | {p50:.2f} | {p95:.2f} | {'yes' if same else 'NO'} |")
-    return 0 if all(r[-1] for r in rows) else 1
+    print("| --max-concurrent | requests | wall (s) | photos/s | p50 (s) | p95 (s) | = serial | = N=1 service |")
+    print("|---:|---:|---:|---:|---:|---:|---|---|")
+    for n, k, wall, thr, p50, p95, same, as_first in rows:
+        yes = lambda b: "yes" if b else "NO"  # noqa: E731
+        print(f"| {n} | {k} | {wall:.1f} | {thr:.3f} | {p50:.2f} | {p95:.2f} | {yes(same)} | {yes(as_first)} |")
+    return 0 if all(r[6] for r in rows) else 1
 
 
 if __name__ == "__main__":
