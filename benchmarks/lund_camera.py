@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from semloc.testing import LUND_SIFT_MAP
+from semloc.testing import LUND_SIFT_MAP, strip_exif
 
 ROOT = Path(__file__).resolve().parents[1]
 LUND = ROOT / "tests" / "data" / "lund_door"
@@ -38,23 +38,6 @@ CASES = [
     ("no EXIF, default field of view refined", False, False, "refine"),
     ("no EXIF, default field of view", False, False, "fixed"),
 ]
-
-
-def strip_exif(src: Path, dst: Path) -> Path:
-    """Copy a JPEG without its APP1 (EXIF/XMP) segments."""
-    data = src.read_bytes()
-    out, i = bytearray(b"\xff\xd8"), 2
-    while i < len(data):
-        marker = data[i + 1]
-        if marker == 0xDA:
-            out += data[i:]
-            break
-        length = int.from_bytes(data[i + 2 : i + 4], "big")
-        if marker != 0xE1:
-            out += data[i : i + 2 + length]
-        i += 2 + length
-    dst.write_bytes(bytes(out))
-    return dst
 
 
 def fold_model(dst: Path, exclude: str) -> Path:

@@ -37,7 +37,7 @@ from semloc.io.exif import (
 )
 from semloc.io.images import image_size, read_image
 from semloc.io.poses import PoseFileError, write_submission
-from semloc.testing import LUND_SIFT_MAP
+from semloc.testing import LUND_SIFT_MAP, strip_exif
 
 LUND = Path(__file__).parent / "data" / "lund_door"
 LUND_IMAGES = LUND / "images"
@@ -92,25 +92,6 @@ def write_fold_model(dst: Path, exclude: str) -> Path:
         if lines[i].split()[-1] != exclude:
             out += [lines[i], ""]
     (dst / "images.txt").write_text("\n".join(out) + "\n")
-    return dst
-
-
-def strip_exif(src: Path, dst: Path) -> Path:
-    """Copy a JPEG without its APP1 (EXIF/XMP) segments; the compressed image data is untouched."""
-    data = src.read_bytes()
-    assert data[:2] == b"\xff\xd8"
-    out, i = bytearray(b"\xff\xd8"), 2
-    while i < len(data):
-        assert data[i] == 0xFF
-        marker = data[i + 1]
-        if marker == 0xDA:  # start of scan: the rest is image data
-            out += data[i:]
-            break
-        length = int.from_bytes(data[i + 2 : i + 4], "big")
-        if marker != 0xE1:
-            out += data[i : i + 2 + length]
-        i += 2 + length
-    dst.write_bytes(bytes(out))
     return dst
 
 

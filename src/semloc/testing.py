@@ -113,3 +113,25 @@ def with_overrides(base: list[str], *changes: str) -> list[str]:
     """``base`` (``key=value`` overrides) with the keys of ``changes`` replaced by theirs."""
     keys = {c.split("=", 1)[0] for c in changes}
     return [kv for kv in base if kv.split("=", 1)[0] not in keys] + list(changes)
+
+
+def strip_exif(src: str | Path, dst: str | Path) -> Path:
+    """Copy a JPEG without its APP1 (EXIF/XMP) segments, as a photo that passed through a messenger or
+    a web upload arrives; the compressed image data is untouched."""
+    data = Path(src).read_bytes()
+    if data[:2] != b"\xff\xd8":
+        raise ValueError(f"{src}: not a JPEG")
+    out, i = bytearray(b"\xff\xd8"), 2
+    while i < len(data):
+        if data[i] != 0xFF:
+            raise ValueError(f"{src}: broken JPEG segment at byte {i}")
+        marker = data[i + 1]
+        if marker == 0xDA:  # start of scan: the rest is image data
+            out += data[i:]
+            break
+        length = int.from_bytes(data[i + 2 : i + 4], "big")
+        if marker != 0xE1:
+            out += data[i : i + 2 + length]
+        i += 2 + length
+    Path(dst).write_bytes(bytes(out))
+    return Path(dst)
