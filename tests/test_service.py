@@ -26,6 +26,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from PIL import Image
 
 httpx = pytest.importorskip("httpx")
 pytest.importorskip("fastapi")
@@ -236,6 +237,28 @@ def test_service_record_is_the_cli_record(api_record, lund_map, hold_out_intrins
             assert cli[key] == api_record[key], key
 
 
+def test_localize_draws_the_result_with_semloc_viz_on_request(server, api_record, hold_out_intrinsics):
+    """picture=1 adds the semloc.viz drawing of the same result (photo + inliers beside the references)."""
+    import base64
+
+    res = server.post("/localize", **_upload(PHOTO, intrinsics=hold_out_intrinsics, picture="1"))
+    assert res.status_code == 200, res.text
+    rec = res.json()
+    assert np.allclose(rec["qvec"], api_record["qvec"], atol=1e-9) and rec["num_inliers"] == api_record["num_inliers"]
+    head, _, data = rec.pop("picture").partition(",")
+    assert head == "data:image/png;base64"
+    pixels = np.asarray(Image.open(io.BytesIO(base64.b64decode(data))).convert("RGB"), np.float64)
+    assert pixels.shape[1] > 2 * pixels.shape[0] > 300  # the photo beside its retrieved references
+    assert pixels.std() > 20, "a blank picture"
+    # the inlier keypoints are drawn in the viz inlier colour over the query panel (its left quarter)
+    from semloc.viz.common import INLIER
+
+    left = pixels[:, : pixels.shape[1] // 4]
+    green = (np.abs(left - np.array(INLIER, np.float64)).sum(axis=2) < 60).sum()
+    assert green > 50, green
+    assert set(rec) == set(api_record)
+
+
 # -- the other endpoints --------------------------------------------------------------------------
 
 
@@ -317,6 +340,7 @@ def _one_pixel_png() -> bytes:
         ("wrong-intrinsics", 422, ["intrinsics"]),
         ("empty-file", 422, ["empty"]),
         ("bad-camera-mode", 422, ["camera", "estimate"]),
+        ("bad-picture", 422, ["picture", "maybe"]),
     ],
 )
 def test_bad_upload_gets_a_one_line_4xx_and_the_service_keeps_answering(server, case, status, words):
@@ -347,6 +371,8 @@ def test_bad_upload_gets_a_one_line_4xx_and_the_service_keeps_answering(server, 
         res = server.post("/localize", content=photo, headers={"content-type": "image/jpeg"})
     elif case == "bad-camera-mode":
         res = server.post("/localize", **_upload(PHOTO, camera="guess"))
+    elif case == "bad-picture":
+        res = server.post("/localize", **_upload(PHOTO, picture="maybe"))
     elif case == "bad-intrinsics-json":
         res = server.post("/localize", **_upload(PHOTO, intrinsics="{model: PINHOLE"))
     elif case == "wrong-intrinsics":
@@ -494,6 +520,16 @@ def test_web_page_shows_the_pose_of_the_api(server, api_record, hold_out_intrins
                 for img in d.find_elements(By.CSS_SELECTOR, "#retrieved img")
             )
         )
+
+        # the service's semloc.viz pictures: the result (picture=1) and, once opened, the map from above
+        def loaded(d, css):
+            return d.execute_script(
+                "const i = document.querySelector(arguments[0]); return !!i && i.complete && i.naturalWidth > 0", css
+            )
+
+        WebDriverWait(driver, 60).until(lambda d: loaded(d, "#result-picture"))
+        driver.find_element(By.CSS_SELECTOR, "#topdown-box summary").click()
+        WebDriverWait(driver, 60).until(lambda d: loaded(d, "#map-topdown"))
         assert len(driver.find_elements(By.CSS_SELECTOR, "#plot-new-camera circle")) == 1
         assert len(driver.find_elements(By.CSS_SELECTOR, "#plot-references circle")) == 11
         # every resource the page loaded came from the service itself

@@ -48,7 +48,7 @@ from semloc.errors import SemlocError
 from semloc.localization.config import CAMERA_MODES
 from semloc.service.overview import map_overview
 from semloc.service.upload import IMAGE_FIELD, UploadError, check_image, discard, read_multipart
-from semloc.service.viz_routes import register_viz_routes
+from semloc.service.viz_routes import localization_picture, register_viz_routes
 
 logger = logging.getLogger(__name__)
 
@@ -111,6 +111,19 @@ def intrinsics_field(text: str | None) -> dict | None:
     if not isinstance(value, dict):
         raise UploadError(422, "form field 'intrinsics': expected a JSON object {model, width, height, params}")
     return value
+
+
+def picture_field(text: str | None) -> bool:
+    """The optional ``picture`` form field: 1/true/yes asks for the result drawn by
+    :func:`semloc.viz.plot_localization` (a PNG data URL in the record's ``picture``)."""
+    if text is None or not text.strip():
+        return False
+    value = text.strip().lower()
+    if value in ("1", "true", "yes", "on"):
+        return True
+    if value in ("0", "false", "no", "off"):
+        return False
+    raise UploadError(422, f"form field 'picture': {text.strip()[:40]!r} is not one of 1, true, yes, 0, false, no")
 
 
 def parse_camera_mode(text: str | None) -> str | None:
@@ -355,6 +368,12 @@ LOCALIZE_OPENAPI: dict[str, Any] = {
                             "refine (refine the focal length and a radial term), estimate (as refine; "
                             "without EXIF the focal length is estimated); default: the server's",
                         },
+                        "picture": {
+                            "type": "string",
+                            "enum": ["1", "true", "yes", "0", "false", "no"],
+                            "description": "1: add 'picture', the result drawn by semloc.viz.plot_localization "
+                            "(the photo with its inlier keypoints beside the retrieved references) as a PNG data URL",
+                        },
                     },
                 }
             }
@@ -406,11 +425,12 @@ def _add_localize_route(app: FastAPI) -> None:
                 name = (upload.fields.get("name") or "").strip()[:200] or upload.filename
                 intrinsics = intrinsics_field(upload.fields.get("intrinsics"))
                 mode = parse_camera_mode(upload.fields.get("camera")) or state.camera_mode
+                picture = picture_field(upload.fields.get("picture"))
                 await run_in_threadpool(check_image, upload.image_path, name)
                 loop = asyncio.get_running_loop()
                 t_queued = time.perf_counter()
                 record, t_started = await loop.run_in_executor(
-                    state.executor, _localize_job, state, upload.image_path, intrinsics, name, mode
+                    state.executor, _localize_job, state, upload.image_path, intrinsics, name, mode, picture
                 )
             finally:
                 discard(upload)
@@ -510,22 +530,32 @@ class SecurityHeaders:
 
 
 def _localize_job(
-    state: ServiceState, path: Path, intrinsics: dict | None, name: str, camera_mode: str | None = None
+    state: ServiceState,
+    path: Path,
+    intrinsics: dict | None,
+    name: str,
+    camera_mode: str | None = None,
+    picture: bool = False,
 ) -> tuple[dict, float]:
-    """Runs in a worker thread: one localization; SemlocError (bad input) becomes a 422."""
+    """Runs in a worker thread: one localization (and its picture, drawn while the upload still
+    exists); SemlocError (bad input) becomes a 422."""
     t_started = time.perf_counter()
     with state.lock:
         state.running += 1
     try:
-        result = state.map.localize(path, intrinsics=intrinsics, name=name, camera_mode=camera_mode)
-    except UploadError:
-        raise
-    except SemlocError as err:
-        raise UploadError(422, str(err)) from err
+        try:
+            result = state.map.localize(path, intrinsics=intrinsics, name=name, camera_mode=camera_mode)
+        except UploadError:
+            raise
+        except SemlocError as err:
+            raise UploadError(422, str(err)) from err
+        record = json_safe(result.to_dict())
+        if picture:
+            record["picture"] = localization_picture(result, path, state.map)
     finally:
         with state.lock:
             state.running -= 1
-    return json_safe(result.to_dict()), t_started
+    return record, t_started
 
 
 def _route_colmap_logs(temp_dir: Path) -> None:

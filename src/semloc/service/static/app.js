@@ -218,14 +218,32 @@ function showRecord(rec) {
     box.appendChild(fig);
   }
   if (!box.children.length) box.innerHTML = '<p class="hint">none</p>';
+  showPicture(rec.picture);
   drawPhoto();
   drawPlot();
+}
+
+// the service's semloc.viz drawing of the result (POST /localize with picture=1)
+function showPicture(url) {
+  const img = $("result-picture");
+  const hint = $("result-picture-hint");
+  if (url) {
+    img.src = url;
+    img.alt = "the photo with its inlier keypoints beside the retrieved references";
+    img.hidden = false;
+    hint.textContent = "";
+  } else {
+    img.removeAttribute("src");
+    img.hidden = true;
+    hint.textContent = "–";
+  }
 }
 
 function clearRecord() {
   for (const id of ["name", "qvec", "tvec", "center", "inliers", "matches", "camera", "focal", "uncertainty", "confidence", "reason", "timings"]) setField(id, "–");
   $("success").textContent = "–";
   $("success").className = "";
+  showPicture(null);
 }
 
 async function localize(file) {
@@ -247,6 +265,7 @@ async function localize(file) {
     if (intr) form.append("intrinsics", intr);
     const mode = $("camera-mode").value;
     if (mode) form.append("camera", mode);
+    form.append("picture", "1");
     const t0 = performance.now();
     const res = await fetch("/localize", { method: "POST", body: form });
     const body = await res.json().catch(() => ({ detail: res.statusText }));
@@ -285,5 +304,15 @@ function setupInput() {
   window.addEventListener("drop", (e) => e.preventDefault());
 }
 
+function setupTopdown() {
+  // drawn by the server on first opening (GET /map/topdown.png), not at page load
+  const box = $("topdown-box");
+  box.addEventListener("toggle", () => {
+    const img = $("map-topdown");
+    if (box.open && !img.getAttribute("src")) img.src = "/map/topdown.png";
+  });
+}
+
 setupInput();
+setupTopdown();
 loadMap();
