@@ -14,7 +14,8 @@ and a matcher can fall to a sixteenth of its speed instead of a half. This modul
   :func:`apply_thread_policy` should run before torch is imported (the CLI does it first thing);
 * sets the run-time counts of libraries already loaded: torch intra-op (and inter-op, once)
   threads and ``cv2.setNumThreads``; pycolmap takes its count per call, through
-  :func:`pycolmap_threads`.
+  :func:`pycolmap_threads`;
+* applies the allocation policy of :mod:`semloc.runtime.memory` (freed tensors stay in the process).
 
 Importing this module loads nothing heavy; only :func:`apply_thread_policy` touches torch/cv2, and
 only if they are importable.
@@ -174,6 +175,9 @@ def apply_thread_policy(threads: int | None = None, import_libraries: bool = Tru
     otherwise a user's ``OMP_NUM_THREADS`` is honoured. With ``import_libraries`` torch and cv2 are
     imported (when installed) so their counts are set now; else only those already loaded are.
     """
+    from semloc.runtime.memory import keep_freed_memory
+
+    keep_freed_memory()  # the process-wide allocation policy (semloc.runtime.memory), set with the threads
     explicit = bool(threads and threads > 0)
     n = requested_threads(threads)
     late = tuple(m for m in ("torch", "numpy") if m in sys.modules)
