@@ -167,6 +167,7 @@ XDIST_GROUPS = {
         "tests/test_speed.py",
         "tests/test_benchmark_scripts.py",
         "tests/test_retrieval_index.py",
+        "tests/test_diagnose.py",
     ),
     "killed_experiment": ("tests/test_experiments.py", "tests/test_report.py"),
 }

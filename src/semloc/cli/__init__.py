@@ -19,6 +19,7 @@ COMMAND_MODULES = [
     "semloc.cli.matching",
     "semloc.cli.semantics",
     "semloc.cli.evaluation",
+    "semloc.cli.diagnose",
     "semloc.cli.retrieval",
     "semloc.cli.pipeline",
     "semloc.cli.experiments",

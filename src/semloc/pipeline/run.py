@@ -167,6 +167,9 @@ def run_pipeline(
     model_stats = stages["mapping"].outputs.get("stats") if "mapping" in stages else None
     summary = {
         "dataset": dataset.name,
+        # where the dataset was read from (semloc diagnose and semloc report find the ground truth there)
+        "dataset_root": str(Path(dataset.root).resolve()),
+        "dataset_kind": str(dataset.meta.get("kind") or "auto"),
         "image_dir": str(Path(dataset.image_dir).resolve()),
         "seed": conf.seed,
         "config_hash": run_dir.name,

@@ -15,13 +15,17 @@ import json
 import logging
 from collections.abc import Mapping
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from semloc import viz
 from semloc.experiments.analysis import COMBINED_LABEL, COMBINED_NOTE, analyze, fmt_triplet, ranked_rows
 from semloc.experiments.records import RunRecord
 from semloc.io.atomic import atomic_write_text
 from semloc.report import figures, gallery
+from semloc.report.diagnosis import diagnosis_section
+
+if TYPE_CHECKING:
+    from semloc.evaluation.diagnose import Diagnosis
 
 logger = logging.getLogger(__name__)
 
@@ -279,8 +283,10 @@ def render(
     source: str,
     n_gallery: int = 6,
     top_k: int = 3,
+    diagnosis: Diagnosis | None = None,
 ) -> Path:
-    """Write ``out_dir/index.html`` and its figures; returns the page's path."""
+    """Write ``out_dir/index.html`` and its figures; returns the page's path (with ``diagnosis``:
+    also the "Failure diagnosis" section, :mod:`semloc.report.diagnosis`)."""
     out_dir.mkdir(parents=True, exist_ok=True)
     fig_dir = out_dir / "figures"
     by_config: dict[str, list[RunRecord]] = {}
@@ -331,6 +337,10 @@ def render(
     body += [
         "<h2>Why queries fail</h2>",
         _reasons_table(reasons),
+    ]
+    if diagnosis is not None:
+        body += ["<h2>Failure diagnosis</h2>", diagnosis_section(diagnosis, fig_dir / "diagnosis", out_dir)]
+    body += [
         "<h2>Failure gallery</h2>",
         f"<p>Worst queries of the winner ({_e(labels.get(order[0], ''))}, seed {winner.seed if winner else '-'}): "
         f"the query and its top {top_k} retrieved reference images.</p>",
@@ -358,12 +368,19 @@ def _keypoint_stats(records: list[RunRecord]) -> dict[str, dict[str, float]]:
 
 
 def write_report(
-    folder: str | Path, output: str | Path | None = None, n_gallery: int = 6, dataset: str | None = None
+    folder: str | Path,
+    output: str | Path | None = None,
+    n_gallery: int = 6,
+    dataset: str | None = None,
+    diagnosis: str | Path | None = None,
 ) -> Path:
     """Report for an experiment folder (``plan.json``) or a single pipeline run folder.
 
     ``dataset`` (single runs only) supplies the query cameras and label images the failure gallery
-    needs to mark inliers and dynamic keypoints; experiment runs record them themselves.
+    needs to mark inliers and dynamic keypoints; experiment runs record them themselves. A single
+    run's report has a "Failure diagnosis" section: from ``diagnosis`` (a ``diagnosis.json``), else
+    from ``FOLDER/diagnosis.json`` when it is of this run, else diagnosed here at the default
+    thresholds when the dataset is known (see :func:`run_diagnosis`).
     """
     folder = Path(folder)
     out_dir = Path(output) if output else folder / "report"
@@ -393,4 +410,29 @@ def write_report(
         records = [record]
         analysis = analyze(records, n_resamples=2000)
         title = f"Run {folder.name}"
+        diag = run_diagnosis(folder, dataset, diagnosis)
+        return render(analysis, records, out_dir, title, str(folder.resolve()), n_gallery, diagnosis=diag)
     return render(analysis, records, out_dir, title, str(folder.resolve()), n_gallery)
+
+
+def run_diagnosis(folder: Path, dataset: str | None, path: str | Path | None = None) -> Diagnosis | None:
+    """The failure diagnosis of a run folder for its report: the file ``path``, else the run's own
+    ``diagnosis.json`` when it belongs to the run's configuration, else one made now (None when
+    the run cannot be diagnosed: no dataset known, no ground truth, no retrieval)."""
+    from semloc.evaluation.diagnose import DIAGNOSIS_FILE, Diagnosis, DiagnosisError
+    from semloc.pipeline.diagnose import RunFolder, diagnose_run
+
+    if path is not None:
+        return Diagnosis.load(path)
+    try:
+        run = RunFolder(folder)
+        saved = folder / DIAGNOSIS_FILE
+        if saved.is_file():
+            diag = Diagnosis.load(saved)
+            if diag.meta.get("config_hash") == run.config_hash:
+                return diag
+            logger.info("%s is of another configuration than %s/result.json: diagnosing again", saved, folder)
+        return diagnose_run(folder, dataset)
+    except DiagnosisError as err:
+        logger.info("no failure diagnosis in the report: %s", err)
+        return None
