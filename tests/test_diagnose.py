@@ -19,7 +19,7 @@ from semloc.evaluation.evaluate import threshold_label
 def diagnosis(tiny_pipeline_run):
     from semloc.pipeline.diagnose import diagnose_run
 
-    return diagnose_run(tiny_pipeline_run["result"].output_dir)
+    return diagnose_run(tiny_pipeline_run["result"].run_dir)
 
 
 def _centre_and_axis(pose) -> tuple[np.ndarray, np.ndarray]:
@@ -59,7 +59,7 @@ def test_localized_counts_agree_with_the_evaluation_recall(tiny_pipeline_run, th
     from semloc.pipeline.diagnose import diagnose_run
 
     metrics = tiny_pipeline_run["result"].metrics
-    diag = diagnose_run(tiny_pipeline_run["result"].output_dir, conf=DiagnosisConfig(*threshold))
+    diag = diagnose_run(tiny_pipeline_run["result"].run_dir, conf=DiagnosisConfig(*threshold))
     label = threshold_label(list(threshold))
     for cond, counts in diag.counts().items():
         n = sum(counts.values())
@@ -92,7 +92,7 @@ def test_classes_follow_from_the_dataset_poses(diagnosis, tiny_pipeline_run):
 def test_good_thresholds_move_queries_between_the_failure_classes(tiny_pipeline_run, diagnosis):
     from semloc.pipeline.diagnose import diagnose_run
 
-    folder = tiny_pipeline_run["result"].output_dir
+    folder = tiny_pipeline_run["result"].run_dir
     everything = diagnose_run(folder, conf=DiagnosisConfig(good_distance_m=1e6, good_angle_deg=180.0))
     nothing = diagnose_run(folder, conf=DiagnosisConfig(good_distance_m=1e-3, good_angle_deg=1e-3))
     n_failed = len(diagnosis.failures())
@@ -121,6 +121,30 @@ def test_matches_and_inliers_per_retrieved_image_come_from_the_run(diagnosis, ti
             assert all(r.num_inliers is None for r in q.retrieved)
         else:
             assert sum(r.num_inliers for r in q.retrieved) == entry.num_inliers == len(inliers[q.name])
+
+
+def test_progressive_run_says_which_retrieved_images_were_not_matched(tiny_pipeline_run):
+    """Progressive localization stops matching once the early-stop rule passes: the images after
+    that are "not matched" (no match or inlier count), the matched ones counted from its own matches."""
+    from semloc.config import replace
+    from semloc.pipeline import run_pipeline
+    from semloc.pipeline.diagnose import diagnose_run
+    from semloc.pipeline.localize import read_log
+
+    base = tiny_pipeline_run["result"]
+    rule = ["localization.early_stop_inliers=30", "localization.early_stop_inlier_ratio=0.2"]
+    conf = replace(tiny_pipeline_run["conf"], ["localization.progressive=true", *rule])
+    result = run_pipeline(tiny_pipeline_run["dataset"], conf, base.output_dir)
+    diag = diagnose_run(result.run_dir)
+    assert diag.progressive
+    log = read_log(result.log)
+    stopped = 0
+    for q in diag.queries:
+        matched = log[q.name].matched
+        assert [r.name for r in q.retrieved if r.num_matches is not None] == matched
+        assert sum(r.num_matches or 0 for r in q.retrieved) == log[q.name].num_matches
+        stopped += len(matched) < len(q.retrieved)
+    assert stopped, "some queries stopped early: their later retrieved images were not matched"
 
 
 def test_cli_writes_the_json_and_the_report_section(tiny_pipeline_run, tmp_path, capsys):
