@@ -419,7 +419,8 @@ def run_diagnosis(folder: Path, dataset: str | None, path: str | Path | None = N
     """The failure diagnosis of a run folder for its report: the file ``path``, else the run's own
     ``diagnosis.json`` when it belongs to the run's configuration, else one made now (None when
     the run cannot be diagnosed: no dataset known, no ground truth, no retrieval)."""
-    from semloc.evaluation.diagnose import DIAGNOSIS_FILE, Diagnosis, DiagnosisError
+    from semloc.errors import SemlocError
+    from semloc.evaluation.diagnose import DIAGNOSIS_FILE, Diagnosis
     from semloc.pipeline.diagnose import RunFolder, diagnose_run
 
     if path is not None:
@@ -433,6 +434,6 @@ def run_diagnosis(folder: Path, dataset: str | None, path: str | Path | None = N
                 return diag
             logger.info("%s is of another configuration than %s/result.json: diagnosing again", saved, folder)
         return diagnose_run(folder, dataset)
-    except DiagnosisError as err:
+    except (SemlocError, OSError) as err:  # no dataset, GT or retrieval: the rest still reports
         logger.info("no failure diagnosis in the report: %s", err)
         return None
