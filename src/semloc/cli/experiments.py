@@ -38,6 +38,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     run.add_argument("--fail-fast", action="store_true", help="stop at the first failing configuration")
     run.add_argument("--report", action="store_true", help="also write the HTML report")
     run.set_defaults(func=_run)
+    register_cities(ps)
     an = ps.add_parser("analyze", help="re-rank and re-test the finished runs of an experiment folder")
     an.add_argument("folder", type=Path, help="experiment folder")
     an.set_defaults(func=_analyze)
@@ -93,3 +94,52 @@ def _analyze(args: argparse.Namespace) -> int:
         return 1
     _finish(exp, args.folder, records)
     return 0
+
+
+def register_cities(ps: argparse._SubParsersAction) -> None:
+    from semloc.experiments.cities_config import CitiesConfig
+
+    c = ps.add_parser(
+        "cities",
+        help="every semantic study on every city, then the thesis's claims tested across the cities",
+        description=(
+            "Render missing cities, run (or resume) the filtering comparison, the masking combinations, the "
+            "static-keypoint sweep and the noisy-mask filtering on each, then write pooled.json / claims.md "
+            "(paired per-query tests across the cities, Holm, bootstrap CIs, a verdict per thesis claim)."
+        ),
+        epilog=config_help(CitiesConfig, "cities file keys"),
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    c.add_argument("file", type=Path, help="cities YAML (e.g. benchmarks/cities/claims.yaml)")
+    c.add_argument("--output", type=Path, help="study folder (default: experiments/<name>)")
+    c.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a key of the file, e.g. --set sweep.runs=1 or --set studies=[filtering]",
+    )
+    c.add_argument("--cities", default="", help="run only these cities (comma-separated; the pooling uses all)")
+    c.add_argument("--pooled-only", action="store_true", help="run nothing: pool the finished records on disk")
+    c.add_argument("--fail-fast", action="store_true", help="stop at the first failing study")
+    c.add_argument("--report", action="store_true", help="also write the HTML report (FOLDER/report/index.html)")
+    c.set_defaults(func=_cities)
+
+
+def _cities(args: argparse.Namespace) -> int:
+    from semloc.experiments.cities import load_cities, run_cities
+    from semloc.experiments.pooled import claims_table
+
+    conf = load_cities(args.file, args.overrides)
+    folder = args.output or Path("experiments") / conf.name
+    only = [c.strip() for c in args.cities.split(",") if c.strip()]
+    pooled = run_cities(conf, args.file.parent, folder, only, fail_fast=args.fail_fast, run=not args.pooled_only)
+    print(claims_table(pooled))
+    logger.info("pooled statistics: %s, %s", folder / "claims.md", folder / "pooled.json")
+    if args.report:
+        from semloc.report.pooled import write_cities_report
+
+        logger.info("report: %s", write_cities_report(folder))
+    failed = [s for c in pooled.get("invocation", []) for s in c["studies"].values() if s["failed"]]
+    return 1 if failed else 0

@@ -15,7 +15,8 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="write an offline HTML report (tables, ranking, significance, curves, failure gallery)",
         description=(
             "Write FOLDER/report/index.html (or --output) for an experiment folder (from 'semloc experiment run') "
-            "or a single pipeline run folder. The page and its PNG figures work offline."
+            "or a single pipeline run folder, or a multi-city study folder (from 'semloc experiment cities'). The page and "
+            "its figures work offline."
         ),
     )
     p.add_argument("folder", type=Path, help="experiment or run folder")
@@ -30,6 +31,11 @@ def run(args: argparse.Namespace) -> int:
 
     if not args.folder.exists():
         raise FileNotFoundError(f"folder not found: {args.folder}")
+    if (args.folder / "pooled.json").exists():  # a multi-city study (semloc experiment cities)
+        from semloc.report.pooled import write_cities_report
+
+        print(write_cities_report(args.folder, args.output))
+        return 0
     page = write_report(args.folder, args.output, n_gallery=args.gallery, dataset=args.dataset)
     print(page)
     return 0

@@ -16,9 +16,11 @@ import logging
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
-from semloc.config import replace, to_dict
+from semloc.config import deep_merge, replace, to_dict
 from semloc.datasets.base import LocalizationDataset
+from semloc.experiments.config import ConfigurationSpec, ExperimentConfig
 from semloc.io.atomic import atomic_write_text
 
 logger = logging.getLogger(__name__)
@@ -44,6 +46,41 @@ def parse_variants(text: str) -> list[str]:
     for v in variants:
         parse_variant(v)
     return variants
+
+
+def variant_settings(variant: str) -> dict[str, Any]:
+    """The dotted pipeline keys of a variant (what :func:`run_variant` sets over the config)."""
+    side, mode = parse_variant(variant)
+    return {"semantics.filter.side": side, "semantics.filter.mode": mode, "localization.progressive": False}
+
+
+def filtering_experiment(
+    dataset: str | Path,
+    base: dict[str, Any] | None = None,
+    variants: Sequence[str] = DEFAULT_VARIANTS,
+    runs: int = 1,
+    conditions: Sequence[str] = (),
+    thresholds: Sequence[Sequence[float]] = (),
+    provider: str = "labels",
+    name: str = "filtering",
+    preset: str = "",
+) -> ExperimentConfig:
+    """The comparison as an experiment of the generic framework (:mod:`semloc.experiments.sweep`):
+    one configuration per variant, named by it, ``runs`` seeded runs each (per-query records,
+    resumable, ranked and tested by :func:`semloc.experiments.analysis.analyze`). Each variant's
+    pipeline config is the one :func:`run_variant` runs, so :func:`compare_filtering` on the same
+    stage cache afterwards computes nothing but its dynamic-inlier counts."""
+    seg = {"semantics": {"segmentation": {"provider": provider}}}
+    return ExperimentConfig(
+        name=name,
+        dataset=str(dataset),
+        preset=preset,
+        base=deep_merge(seg, base or {}),
+        configurations=[ConfigurationSpec(v, variant_settings(v)) for v in variants],
+        runs=runs,
+        conditions=list(conditions),
+        thresholds=[list(t) for t in thresholds],
+    )
 
 
 @dataclass

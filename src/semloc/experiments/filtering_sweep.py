@@ -30,6 +30,7 @@ import csv
 import io
 import json
 import logging
+import math
 import shutil
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -41,13 +42,17 @@ from tqdm import tqdm
 
 from semloc.config import config_hash, field, replace, to_dict
 from semloc.datasets.base import LocalizationDataset
+from semloc.evaluation.metrics import Metrics
+from semloc.experiments.records import QueryOutcome, RunRecord, normalize_thresholds
 from semloc.io.atomic import atomic_write_text
 from semloc.io.features import FeaturesFile
 from semloc.pipeline.config import PipelineConfig
 from semloc.pipeline.run import PipelineResult, run_pipeline
 from semloc.pipeline.stages import (
+    MARKER,
     STAGES,
     DatasetFingerprint,
+    Stage,
     StageRun,
     StageSpec,
     StageTableError,
@@ -201,8 +206,37 @@ def _context(dataset: LocalizationDataset, conf: PipelineConfig, pipeline_dir: P
     return SweepContext(Path(features), Path(result.output("segmentation", "masks")))
 
 
+def point_label(static: float, dynamic: float) -> str:
+    """``static030-dynamic000``: a point's name without its run (the label of its run records)."""
+    return f"static{round(100 * static):03d}-dynamic{round(100 * dynamic):03d}"
+
+
 def point_name(static: float, dynamic: float, run: int) -> str:
-    return f"static{round(100 * static):03d}-dynamic{round(100 * dynamic):03d}-run{run}"
+    return f"{point_label(static, dynamic)}-run{run}"
+
+
+def row_record(row: dict[str, Any]) -> RunRecord:
+    """A point's row as a run record (label :func:`point_label`, the row's seed, its per-query errors)."""
+    label = point_label(row["static"], row["dynamic"])
+    queries = [
+        QueryOutcome(
+            q["name"],
+            q.get("condition") or "",
+            math.inf if q.get("t_err") is None else float(q["t_err"]),
+            math.inf if q.get("r_err") is None else float(q["r_err"]),
+        )
+        for q in row.get("queries", [])
+    ]
+    return RunRecord(
+        config_id=label,
+        label=label,
+        seed=int(row["seed"]),
+        params={"static": row["static"], "dynamic": row["dynamic"]},
+        pipeline_config={},
+        thresholds=normalize_thresholds(row.get("thresholds", [])),
+        queries=queries,
+        timings=dict(row.get("timings", {})),
+    )
 
 
 def point_config(conf: PipelineConfig, seed: int) -> PipelineConfig:
@@ -221,6 +255,25 @@ def evaluation_key(dataset: LocalizationDataset, conf: PipelineConfig) -> str:
     truth = DatasetFingerprint(dataset).part("query_poses")
     conditions = sorted((q.name, q.condition) for q in dataset.queries)
     return config_hash({"evaluation": to_dict(conf.evaluation), "ground_truth": truth, "conditions": conditions})
+
+
+def _query_rows(metrics: Metrics) -> dict[str, Any]:
+    """A point's per-query errors (for the paired tests of :mod:`semloc.experiments.pooled`)."""
+    rows = [
+        {k: q.get(k) for k in ("name", "condition", "t_err", "r_err", "estimated") if k in q} for q in metrics.queries
+    ]
+    return {"thresholds": metrics.thresholds, "queries": rows}
+
+
+def _evaluate_stage(dataset: LocalizationDataset, conf: PipelineConfig, stage: Stage) -> Metrics:
+    """The evaluation of a finished localization stage's poses (read from its marker)."""
+    from semloc.evaluation.evaluate import evaluate
+    from semloc.io.poses import read_submission
+
+    outputs = json.loads((stage.dir / MARKER).read_text())["outputs"]
+    poses = read_submission(stage.dir / outputs["poses"])
+    gt = {q.name: q.pose for q in dataset.queries if q.pose is not None}
+    return evaluate(poses, gt, {q.name: q.condition for q in dataset.queries}, conf.evaluation)
 
 
 def run_point(
@@ -245,6 +298,9 @@ def run_point(
     if row_path.exists() and planned.finished():
         row = json.loads(row_path.read_text())
         if row.get("stages", {}).get("localization") == planned.hash and row.get("evaluation") == evaluation:
+            if "queries" not in row:  # a row of an older sweep: its per-query errors from the stage's poses
+                row.update(_query_rows(_evaluate_stage(dataset, pconf, planned)))
+                atomic_write_text(row_path, json.dumps(row, indent=1))
             return row, None
     result = run_pipeline(dataset, pconf, pipeline_dir, table)
     if result.metrics is None:
@@ -261,6 +317,11 @@ def run_point(
         "recall": result.metrics.recall,
         "stages": {name: result.stages[name].hash for name in POINT_STAGES if name in result.stages},
         "evaluation": evaluation,
+        **_query_rows(result.metrics),
+        "timings": {
+            "total": result.seconds,
+            **{f"stage.{n}": st.seconds for n, st in result.stages.items() if not st.skipped},
+        },
     }
     atomic_write_text(row_path, json.dumps(row, indent=1))
     if not sweep.keep_files:
@@ -303,16 +364,20 @@ def run_filtering_sweep(
     total = _keypoints(ctx.features, queries)
     points = [(s, d, r) for r in range(sweep.runs) for d in sweep.dynamic_levels for s in sweep.static_levels]
     records = []
+    computed = 0
     for static, dynamic, run in tqdm(points, desc="filtering sweep", unit="point", disable=None):
         row_path = output_dir / "points" / point_name(static, dynamic, run) / "result.json"
-        row, _ = run_point(dataset, conf, sweep, static, dynamic, run, pipeline_dir, row_path, total)
+        row, result = run_point(dataset, conf, sweep, static, dynamic, run, pipeline_dir, row_path, total)
+        computed += result is not None
         records.append(row)
+    logger.info("filtering sweep: %d points computed, %d read back", computed, len(points) - computed)
     files["csv"] = atomic_write_text(output_dir / "sweep.csv", sweep_csv(records))
     files.update(plot_sweep(records, output_dir))
     summary = {
         "sweep": to_dict(sweep),
         "seeds": [sweep.seed + r for r in range(sweep.runs)],
         "points_dir": str(output_dir / "points"),
+        "points": {"computed": computed, "read_back": len(points) - computed},  # by this invocation
         "pipeline_dir": str(pipeline_dir),
         "files": {k: str(v) for k, v in files.items()},
         "keypoints": {

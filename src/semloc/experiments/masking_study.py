@@ -134,11 +134,19 @@ def write_masking_table(exp_dir: str | Path, records: list[RunRecord], condition
     return atomic_write_text(exp_dir / "masking_table.md", "\n".join(parts))
 
 
-def run_masking(exp: ExperimentConfig, exp_dir: str | Path, runner=None, analyze_runs: bool = True) -> Path:
-    """Run (or resume) the masking experiment and write its tables; returns ``masking_table.md``."""
+def run_masking(
+    exp: ExperimentConfig,
+    exp_dir: str | Path,
+    runner=None,
+    analyze_runs: bool = True,
+    work_dir: str | Path | None = None,
+    progress: bool = True,
+) -> Path:
+    """Run (or resume) the masking experiment and write its tables; returns ``masking_table.md``.
+    ``work_dir``: the pipeline's stage cache (default ``exp_dir/work``)."""
     from semloc.experiments.sweep import run_experiment
 
-    result = run_experiment(exp, exp_dir, runner=runner)
+    result = run_experiment(exp, exp_dir, runner=runner, work_dir=work_dir, progress=progress)
     for cid, seed, err in result.failed:
         logger.error("masking: %s seed %d failed: %s", cid, seed, err)
     if not result.records:

@@ -206,8 +206,10 @@ def run_experiment(
     runner: Runner | None = None,
     progress: bool = True,
     fail_fast: bool = False,
+    work_dir: str | Path | None = None,
 ) -> ExperimentRun:
-    """Run (or resume) every configuration × seed of ``exp`` under ``exp_dir``."""
+    """Run (or resume) every configuration × seed of ``exp`` under ``exp_dir``; the pipeline's stage
+    cache is ``work_dir`` (default ``exp_dir/work``: several experiments on one dataset can share one)."""
     exp_dir = Path(exp_dir)
     runner = runner or load_runner(exp.runner)
     base = base_config(exp, runner)
@@ -217,7 +219,7 @@ def run_experiment(
     exp_dir.mkdir(parents=True, exist_ok=True)
     save_yaml(exp, exp_dir / "experiment.yaml")
     atomic_write_text(exp_dir / "plan.json", json.dumps([c.as_dict() for c in configs], indent=1))
-    work_dir = exp_dir / "work"
+    work_dir = Path(work_dir) if work_dir is not None else exp_dir / "work"
     seeds = exp.run_seeds()
     records: list[RunRecord] = []
     ran: list[tuple[str, int]] = []
