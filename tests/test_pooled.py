@@ -19,6 +19,7 @@ from semloc.experiments.pooled import (
     claims_markdown,
     pair,
     pooled_claims,
+    resolution,
     verdict,
 )
 from semloc.experiments.records import DEFAULT_THRESHOLDS, QueryOutcome, RunRecord
@@ -132,20 +133,30 @@ def test_pairing_keeps_common_queries_and_cities_with_both_labels():
     assert pair(recs, ClaimRow("both-drop", "none", "+"), DEFAULT_THRESHOLDS) is None
 
 
-def _stats(effect, ci, p_holm):
-    return {"n_queries": 50, "effect": effect, "ci": ci, "mcnemar": [{"p": p, "p_holm": p} for p in p_holm]}
+def _stats(effect, ci, p_holm, n=500):
+    return {"n_queries": n, "effect": effect, "ci": ci, "mcnemar": [{"p": p, "p_holm": p} for p in p_holm]}
 
 
 def test_verdict_rule():
+    """n = 500 paired queries: the resolution 300 / n = 0.6 points widens every CI to at least ±0.6."""
+    assert resolution(500) == pytest.approx(0.6)
     plus = ClaimRow("c", "b", "+", [2.0, 1.0, 0.0])
     # significant in the thesis's direction
     assert verdict(_stats([3, 1, 0], [[1, 5], [-1, 3], [0, 0]], [0.01, 0.5, 1]), plus, 0.05, 2.0) == HOLDS
     # significant the other way at one threshold, even with a gain at another
     assert verdict(_stats([3, -2, 0], [[1, 5], [-4, -1], [0, 0]], [0.01, 0.02, 1]), plus, 0.05, 2.0) == FAILS
-    # nothing significant, but the CIs rule out the thesis's +2 and +1 (upper bounds 1.5 and 0.5)
+    # nothing significant, but the CIs rule out the thesis's +2 and +1 (upper bounds 1.5 and 0.5 → 0.6)
     assert verdict(_stats([0, 0, 0], [[-1, 1.5], [-1, 0.5], [-2, 2]], [1, 1, 1]), plus, 0.05, 2.0) == FAILS
-    # ... one of them does not: inconclusive
+    # ... not with 250 queries: the resolution 1.2 reaches the thesis's +1
+    assert (
+        verdict(_stats([0, 0, 0], [[-1, 1.5], [-1, 0.5], [-2, 2]], [1, 1, 1], n=250), plus, 0.05, 2.0) == INCONCLUSIVE
+    )
+    # ... nor when one CI reaches the thesis's effect
     assert verdict(_stats([0, 0, 0], [[-1, 2.5], [-1, 0.5], [-2, 2]], [1, 1, 1]), plus, 0.05, 2.0) == INCONCLUSIVE
+    # queries that never disagree ([0, 0] CIs) cannot rule out +0.2 with 500 queries, can with 2000
+    aachen = ClaimRow("c", "b", "+", [0.2, 0.2, 0.0])
+    assert verdict(_stats([0, 0, 0], [[0, 0]] * 3, [1, 1, 1]), aachen, 0.05, 2.0) == INCONCLUSIVE
+    assert verdict(_stats([0, 0, 0], [[0, 0]] * 3, [1, 1, 1], n=2000), aachen, 0.05, 2.0) == FAILS
     # without a thesis effect only significance decides
     assert verdict(_stats([0, 0, 0], [[-1, 0.1]] * 3, [1, 1, 1]), ClaimRow("c", "b", "+"), 0.05, 2.0) == INCONCLUSIVE
     minus = ClaimRow("n", "none", "-", [-1.1, -0.5, -0.3])
@@ -155,6 +166,8 @@ def test_verdict_rule():
     geq = ClaimRow("h", "none", ">=", [0.0, 0.1, 0.0])
     assert verdict(_stats([0, 0, 0], [[-1.9, 1], [-1, 1], [0, 0]], [1, 1, 1]), geq, 0.05, 2.0) == HOLDS
     assert verdict(_stats([0, 0, 0], [[-2.5, 1], [-1, 1], [0, 0]], [1, 1, 1]), geq, 0.05, 2.0) == INCONCLUSIVE
+    # 20 queries, none lost: the bootstrap says [0, +15], the resolution (15 points) says not shown
+    assert verdict(_stats([5, 5, 5], [[0, 15]] * 3, [1, 1, 1], n=20), geq, 0.05, 2.0) == INCONCLUSIVE
     assert verdict(_stats([-3, 0, 0], [[-5, -1], [-1, 1], [0, 0]], [0.01, 1, 1]), geq, 0.05, 2.0) == FAILS
     assert verdict({"n_queries": 0}, plus, 0.05, 2.0) == NO_DATA
 

@@ -23,6 +23,9 @@ Holm-adjusted McNemar p-values:
 * direction ``>=`` (at least as good): **holds** if no threshold is significant the other way and
   every CI's lower bound is at least ``-margin``; **does not hold** if some threshold is significantly
   worse; else **inconclusive**;
+* every CI is first widened to at least ±300/n points (n paired queries; :func:`resolution`): the
+  bootstrap interval of queries that never disagree is [0, 0], and a rate below 3/n is never ruled
+  out by n queries (the "rule of three");
 * **no data** when the cities have no paired queries for the row.
 """
 
@@ -58,7 +61,9 @@ VERDICT_RULE = (
     "difference lies entirely short of the thesis's own difference at every threshold where the thesis "
     "reports one in its direction; otherwise it is **inconclusive**. An 'at least as good' claim holds if "
     "no threshold is significantly worse and every CI's lower bound is above −{margin} points, and does "
-    "not hold if a threshold is significantly worse. The Wilcoxon test on position errors is reported "
+    "not hold if a threshold is significantly worse. Each CI is first widened to at least ±300/n points "
+    "(n paired queries: the 'rule of three' — n queries never rule out a rate of disagreement below 3/n, "
+    "while the bootstrap interval of queries that never disagree is [0, 0]). The Wilcoxon test on position errors is reported "
     "beside it, not used for the verdict."
 )
 
@@ -205,6 +210,13 @@ def adjust(family: Sequence[dict[str, Any]]) -> None:
         s["wilcoxon"]["p_holm"] = padj
 
 
+def resolution(n_queries: int) -> float:
+    """The smallest difference [pp] ``n_queries`` paired queries can rule out: 300 / n, the 95 % "rule of
+    three" bound on the rate of an event never observed in n trials (a bootstrap interval over
+    queries that never disagree is [0, 0] and would claim more)."""
+    return 300.0 / max(1, n_queries)
+
+
 def verdict(stats: Mapping[str, Any], row: ClaimRow, alpha: float, margin: float) -> str:
     """The row's verdict (module docstring) from its Holm-adjusted statistics."""
     if not stats.get("n_queries"):
@@ -212,18 +224,20 @@ def verdict(stats: Mapping[str, Any], row: ClaimRow, alpha: float, margin: float
     sign = -1.0 if row.direction == "-" else 1.0
     effects = [sign * e for e in stats["effect"]]
     sig = [m["p_holm"] < alpha for m in stats["mcnemar"]]
+    res = resolution(stats["n_queries"])
+    # each CI in the thesis's direction (low, high), widened to at least the resolution on both sides
+    cis = [sorted((sign * lo, sign * hi)) for lo, hi in stats["ci"]]
+    cis = [(min(lo, -res), max(hi, res)) for lo, hi in cis]
     if any(s and e < 0 for s, e in zip(sig, effects)):
         return FAILS
     if row.direction == ">=":
-        return HOLDS if all(lo >= -margin for lo, _ in stats["ci"]) else INCONCLUSIVE
+        return HOLDS if all(lo >= -margin for lo, _ in cis) else INCONCLUSIVE
     if any(s and e > 0 for s, e in zip(sig, effects)):
         return HOLDS
     thesis = row.thesis_effect if row.thesis_effect and len(row.thesis_effect) == len(effects) else None
     if thesis is not None:
         claimed = [k for k, t in enumerate(thesis) if sign * t > 0]
-        # the CI's bound towards the thesis's effect, in the thesis's direction
-        toward = [stats["ci"][k][1] if sign > 0 else -stats["ci"][k][0] for k in claimed]
-        if claimed and all(b < sign * thesis[k] for b, k in zip(toward, claimed)):
+        if claimed and all(cis[k][1] < sign * thesis[k] for k in claimed):
             return FAILS
     return INCONCLUSIVE
 
