@@ -225,3 +225,49 @@ def test_bootstrap_is_seeded():
 def test_cities_file_errors_name_the_key(data, message):
     with pytest.raises((ConfigError, ValueError), match=message):
         load_config(CitiesConfig, data)
+
+
+def test_gallery_shows_the_query_with_its_dynamic_pixels_tinted(tmp_path):
+    """A query the condition wins: its picture (person pixels, labelId 24, tinted magenta) and the
+    position error with and without filtering."""
+    import cv2
+    import numpy as np
+
+    from semloc.report.pooled import THUMB_WIDTH, gallery_html
+
+    (tmp_path / "images" / "seq").mkdir(parents=True)
+    (tmp_path / "labels" / "seq").mkdir(parents=True)
+    cv2.imwrite(str(tmp_path / "images" / "seq" / "q.png"), np.full((60, 80, 3), 100, np.uint8))
+    labels = np.zeros((60, 80), np.uint8)
+    labels[10:30, 20:40] = 24  # person
+    cv2.imwrite(str(tmp_path / "labels" / "seq" / "q.png"), labels)
+    win = {"city": "A", "query": "seq/q.png", "condition": "night", "seed": 0, "error": 0.1, "baseline_error": 100.0}
+    pooled = {
+        "thresholds": [[0.25, 2.0], [5.0, 10.0]],
+        "threshold_labels": ["0.25m,2deg", "5m,10deg"],
+        "error_cap": 100.0,
+        "city_info": {
+            "A": {"artifacts": {"image_dir": str(tmp_path / "images"), "label_dir": str(tmp_path / "labels")}}
+        },
+        "claims": [
+            {
+                "rows": [
+                    {
+                        "name": "query-drop vs none",
+                        "condition": "query-drop",
+                        "baseline": "none",
+                        "discordant": {"wins": [win], "losses": []},
+                    }
+                ]
+            }
+        ],
+    }
+    page = gallery_html(pooled, tmp_path / "report")
+    assert "gallery/A_seq_q.png.jpg" in page and "query-drop: 0.1 m; none: not localized" in page
+    assert "at 0.25m,2deg" in page
+    thumb = cv2.imread(str(tmp_path / "report" / "gallery" / "A_seq_q.png.jpg"))
+    assert thumb.shape == (60 * THUMB_WIDTH // 80, THUMB_WIDTH, 3)
+    s = THUMB_WIDTH / 80
+    inside = thumb[int(20 * s), int(30 * s)].astype(int)  # BGR, half magenta (230, 0, 230)
+    outside = thumb[int(50 * s), int(70 * s)].astype(int)
+    assert np.abs(inside - [165, 50, 165]).max() <= 6 and np.abs(outside - 100).max() <= 3

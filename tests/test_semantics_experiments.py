@@ -224,6 +224,20 @@ def test_filtering_sweep_end_to_end(e2e, comparison):
     again = run_filtering_sweep(e2e["dataset"], e2e["conf"], sweep, out, pipeline)
     assert Path(again["csv"]).read_text() == before  # resumed: the finished points are read back
     assert {path: path.stat().st_mtime_ns for path in rows_json} == written  # and not recomputed
+    assert json.loads(Path(again["summary"]).read_text())["points"] == {"computed": 0, "read_back": 4}
+    # each row holds its per-query errors (the pooled tests pair them); a row of an older sweep without
+    # them gets them from its localization stage's poses when read back, nothing recomputed
+    point = json.loads(rows_json[0].read_text())
+    assert len(point["queries"]) == len(e2e["dataset"].queries) and point["thresholds"]
+    assert "stage.localization" in point["timings"]
+    found = sum(q["t_err"] is not None and q["t_err"] <= 5.0 and q["r_err"] <= 10.0 for q in point["queries"])
+    assert found / len(point["queries"]) == pytest.approx(point["recall"]["all"]["5m,10deg"])
+    old = {k: v for k, v in point.items() if k not in ("queries", "thresholds", "timings")}
+    rows_json[0].write_text(json.dumps(old))
+    run_filtering_sweep(e2e["dataset"], e2e["conf"], sweep, out, pipeline)
+    upgraded = json.loads(rows_json[0].read_text())
+    assert upgraded["queries"] == point["queries"] and upgraded["thresholds"] == point["thresholds"]
+    assert {p: p.stat().st_mtime_ns for p in rows_json[1:]} == {p: written[p] for p in rows_json[1:]}
 
 
 def test_sweep_table_wiring_and_keys(e2e, tmp_path):

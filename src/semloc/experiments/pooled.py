@@ -106,10 +106,10 @@ def _by_seed(records: Sequence[RunRecord]) -> dict[int, RunRecord]:
     return {r.seed: r for r in sorted(records, key=lambda r: r.seed)}
 
 
-def _city_arrays(
-    a: Sequence[RunRecord], b: Sequence[RunRecord], thresholds: Sequence[Threshold], cap: float
-) -> tuple[list[str], list[str], np.ndarray, np.ndarray, np.ndarray, np.ndarray, list[int]] | None:
-    """One city's paired arrays over the seeds both have (None: no common seed or query)."""
+def _city_pairs(
+    city: str, a: Sequence[RunRecord], b: Sequence[RunRecord], thresholds: Sequence[Threshold], cap: float
+) -> Paired | None:
+    """One city's paired outcomes over the seeds both have (None: no common seed or query)."""
     ra, rb = _by_seed(a), _by_seed(b)
     seeds = sorted(set(ra) & set(rb))
     if not seeds:
@@ -128,7 +128,7 @@ def _city_arrays(
             sa[i, j], sb[i, j] = qa[n].succeeds(thresholds), qb[n].succeeds(thresholds)
             ea[i, j], eb[i, j] = _capped(qa[n].t_err, cap), _capped(qb[n].t_err, cap)
     conds = [maps[0][0][n].condition or "all" for n in names]
-    return names, conds, sa, sb, ea, eb, seeds
+    return Paired([city] * len(names), names, conds, sa, sb, ea, eb, [seeds] * len(names))
 
 
 def _capped(err: float, cap: float) -> float:
@@ -139,23 +139,24 @@ def pair(records: StudyRecords, row: ClaimRow, thresholds: Sequence[Threshold], 
     """The row's paired outcomes over every city that ran both labels (runs: as many as every such
     city has; a city with more seeds contributes its lowest ones)."""
     parts = []
-    for city in records:
-        got = records[city]
+    for city, got in records.items():
         if row.condition in got and row.baseline in got:
-            arrays = _city_arrays(got[row.condition], got[row.baseline], thresholds, cap)
-            if arrays is not None:
-                parts.append((city, arrays))
+            p = _city_pairs(city, got[row.condition], got[row.baseline], thresholds, cap)
+            if p is not None:
+                parts.append(p)
     if not parts:
         return None
-    runs = min(p[1][2].shape[1] for p in parts)
-    cities, names, conds, seeds = [], [], [], []
-    for city, (n, c, _, _, _, _, s) in parts:
-        cities += [city] * len(n)
-        names += n
-        conds += c
-        seeds += [s[:runs]] * len(n)
-    cat = lambda i: np.concatenate([p[1][i][:, :runs] for p in parts])  # noqa: E731
-    return Paired(cities, names, conds, cat(2), cat(3), cat(4), cat(5), seeds)
+    runs = min(p.success_a.shape[1] for p in parts)
+    return Paired(
+        [c for p in parts for c in p.cities],
+        [n for p in parts for n in p.names],
+        [c for p in parts for c in p.conditions],
+        np.concatenate([p.success_a[:, :runs] for p in parts]),
+        np.concatenate([p.success_b[:, :runs] for p in parts]),
+        np.concatenate([p.error_a[:, :runs] for p in parts]),
+        np.concatenate([p.error_b[:, :runs] for p in parts]),
+        [s[:runs] for p in parts for s in p.seeds],
+    )
 
 
 def _wilcoxon(error_a: np.ndarray, error_b: np.ndarray) -> dict[str, Any]:
@@ -226,8 +227,8 @@ def verdict(stats: Mapping[str, Any], row: ClaimRow, alpha: float, margin: float
     sig = [m["p_holm"] < alpha for m in stats["mcnemar"]]
     res = resolution(stats["n_queries"])
     # each CI in the thesis's direction (low, high), widened to at least the resolution on both sides
-    cis = [sorted((sign * lo, sign * hi)) for lo, hi in stats["ci"]]
-    cis = [(min(lo, -res), max(hi, res)) for lo, hi in cis]
+    directed = [(min(sign * lo, sign * hi), max(sign * lo, sign * hi)) for lo, hi in stats["ci"]]
+    cis = [(min(lo, -res), max(hi, res)) for lo, hi in directed]
     if any(s and e < 0 for s, e in zip(sig, effects)):
         return FAILS
     if row.direction == ">=":
