@@ -67,9 +67,10 @@ def test_first_invocation_renders_the_missing_city_and_runs_every_study(cities_s
         studies = c["studies"]
         assert set(studies) == {"filtering", "masking", "sweep", "noise"}
         assert all(not s["failed"] for s in studies.values()), studies
-    if not os.environ.get("SEMLOC_TEST_TINY"):  # with a kept benchmark the first run may be a resume
+        assert studies["filtering"]["computed"] == 2 and studies["masking"]["computed"] == 2
+        assert studies["sweep"]["computed"] == 4 and studies["noise"]["computed"] == 2
+    if not os.environ.get("SEMLOC_TEST_TINY"):  # a kept second city is rendered once, in an earlier session
         assert first[1]["city"]["rendered_now"] is True
-        assert first[0]["studies"]["filtering"]["computed"] == 2 and first[0]["studies"]["sweep"]["computed"] == 4
 
 
 def test_second_invocation_computes_nothing(cities_study):
