@@ -125,7 +125,8 @@ def run_variant(
     side, mode = parse_variant(variant)
     # the dynamic-inlier counts read the matches to every retrieved image: no progressive early stop
     vconf = replace(
-        conf, {"semantics": {"filter": {"side": side, "mode": mode}}, "localization": {"progressive": False}}
+        conf,
+        {"semantics": {"filter": {"side": side, "mode": mode}}, "localization": {"progressive": False, "cascade": ""}},
     )
     result = run_pipeline(dataset, vconf, pipeline_dir)
     feats, model, matches, pairs = _localized_features(result)

@@ -3,11 +3,24 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 from semloc.config import FieldValueError, check_number, field
 
 #: ``camera_mode`` values: what is estimated of a query camera that was not given
 CAMERA_MODES = ("fixed", "refine", "estimate")
+
+
+#: the fields of ``localization.cascade``: left out of cache keys while it is off, so the keys of
+#: folders made before it existed stay valid (:func:`key_fields`)
+CASCADE_FIELDS = ("cascade", "cascade_options", "cascade_min_inliers")
+
+
+def key_fields(loc: dict[str, Any]) -> dict[str, Any]:
+    """A localization config dict as it enters cache keys: without :data:`CASCADE_FIELDS` when the cascade is off."""
+    if loc.get("cascade"):
+        return dict(loc)
+    return {k: v for k, v in loc.items() if k not in CASCADE_FIELDS}
 
 
 @dataclass
@@ -68,6 +81,18 @@ class LocalizationConfig:
     early_stop_inlier_ratio: float = field(
         0.5, help="progressive: ... and this share of the correspondences are inliers"
     )
+    cascade: str = field(
+        "",
+        help="progressive: a cheap matcher (nn | sinkhorn; '' = off) first, on the same descriptors; its pose is "
+        "accepted only if it passes the early-stop rule, otherwise the configured matcher runs as without it",
+    )
+    cascade_options: dict[str, Any] = field(
+        {},
+        help="cascade: matching keys of the cheap matcher, e.g. {ratio_threshold: 0.9} (device: matching's unless set)",
+    )
+    cascade_min_inliers: int = field(
+        0, help="cascade: the cheap matcher's pose also needs this many inliers (0 = the early-stop rule alone)"
+    )
 
     def __post_init__(self) -> None:
         check_number(self.ransac_max_error, "ransac_max_error", minimum=0, exclusive_minimum=True)
@@ -101,5 +126,8 @@ class LocalizationConfig:
         check_number(
             self.max_position_uncertainty_ratio, "max_position_uncertainty_ratio", minimum=0, exclusive_minimum=True
         )
+        check_number(self.cascade_min_inliers, "cascade_min_inliers", minimum=0)
+        if self.cascade and not self.progressive:
+            raise FieldValueError("cascade", f"{self.cascade!r} needs progressive: true (it matches on demand)")
         if self.progressive_min_correspondences < 4:
             raise FieldValueError("progressive_min_correspondences", "must be >= 4 (a PnP sample)")

@@ -11,6 +11,13 @@ correspondences exist, and matching stops when a pose passes the early-stop rule
 (:func:`passes_early_stop`); otherwise every retrieved image is used, optionally per covisibility
 cluster. A query without a pose falls back to the top retrieved reference's pose (``fallback``).
 
+With ``conf.cascade`` a second, cheap match function (``cascade=``, e.g. mutual nearest neighbours
+on the same descriptors) runs that progressive pass first; its pose is accepted only when it passes
+the same early-stop rule (and ``cascade_min_inliers``) and the pose checks of :func:`_finish`, so it
+never rests on weaker evidence than the configured matcher's would. Otherwise the configured
+matcher's progressive pass runs from scratch, exactly as without the cascade (``cascade`` in the
+result: ``accepted`` or ``escalated``).
+
 Every RANSAC is seeded with :func:`query_seed` (from the seed and the query's name, so a query's
 pose does not depend on which other queries are localized). Nothing here reads or writes a file,
 logs progress or knows about executors: that is the orchestrator's (:mod:`semloc.pipeline.localize`).
@@ -76,6 +83,13 @@ class QueryResult:
     stop: str = ""  # progressive: early (the early-stop rule passed) | fallback (full top-n); "" = not progressive
     stop_reason: str = ""
     num_pnp: int = 0  # PnP-RANSAC runs
+    #: localization.cascade: accepted (the cheap matcher's pose) | escalated (it failed the rule: the
+    #: configured matcher's, as without the cascade); "" = no cascade
+    cascade: str = ""
+    cascade_matched: list[str] = field(default_factory=list)  # references the cheap matcher matched
+    cascade_stop_reason: str = ""  # the early-stop rule on the cheap matcher's matches
+    #: the matcher whose matches gave the pose (e.g. nn | lightglue; set by the orchestrator)
+    matcher: str = ""
     #: where the camera came from (given | exif | default-fov), or refined | estimated when its focal
     #: length (and radial term) were estimated with the pose; "" = given (a dataset's intrinsics)
     camera_source: str = ""
@@ -188,12 +202,15 @@ def covisibility_clusters(references: Sequence[str], model: ReferenceModel) -> l
     return [[references[i] for i in g] for g in ordered]
 
 
-def passes_early_stop(est: PoseEstimate | None, num_correspondences: int, conf: LocalizationConfig) -> bool:
-    """The progressive confidence rule: enough inliers and a high enough inlier ratio."""
+def passes_early_stop(
+    est: PoseEstimate | None, num_correspondences: int, conf: LocalizationConfig, min_inliers: int = 0
+) -> bool:
+    """The progressive confidence rule: enough inliers (``early_stop_inliers`` and ``min_inliers`` of
+    the config, and the caller's ``min_inliers``) and a high enough inlier ratio."""
     if est is None or num_correspondences == 0:
         return False
     return (
-        est.num_inliers >= max(conf.early_stop_inliers, conf.min_inliers)
+        est.num_inliers >= max(conf.early_stop_inliers, conf.min_inliers, min_inliers)
         and est.num_inliers / num_correspondences >= conf.early_stop_inlier_ratio
     )
 
@@ -374,22 +391,36 @@ def _pending(
     )
 
 
-def _progressive(
-    q: _Query, retrieved: Sequence[str], model: ReferenceModel, match_fn: MatchFn, conf: LocalizationConfig
-) -> LocalizedQuery:
-    """Match the retrieved references one at a time, in rank order; after each, once at least
+@dataclass
+class _Pass:
+    """One progressive pass over the retrieved references with one match function."""
+
+    est: PoseEstimate | None
+    corr: Correspondences
+    matched: list[str]
+    num_pnp: int
+    stop: str  # early | fallback
+    stop_reason: str
+
+
+def _progressive_pass(
+    q: _Query,
+    refs: Sequence[str],
+    model: ReferenceModel,
+    match_fn: MatchFn,
+    conf: LocalizationConfig,
+    min_inliers: int = 0,
+) -> _Pass:
+    """Match ``refs`` one at a time, in rank order; after each, once at least
     ``progressive_min_correspondences`` correspondences exist, PnP-RANSAC runs on all of them and
     matching stops as soon as the estimate passes :func:`passes_early_stop` (``stop`` = ``early``).
     Otherwise every reference is matched (``stop`` = ``fallback``) and the last estimate — on all
     correspondences — is the answer."""
-    t0 = time.perf_counter()
-    refs = [r for r in retrieved if r in model]
     matched: list[tuple[str, np.ndarray]] = []
     est: PoseEstimate | None = None
     corr = correspondences_from_matches(q.name, [], model)
     solved_at = -1  # number of references the current estimate was computed with
     num_pnp = 0
-    stop, stop_reason = "fallback", ""
     for ref in refs:
         matched.append((ref, np.asarray(match_fn(q.name, ref)).reshape(-1, 2)))
         corr = correspondences_from_matches(q.name, matched, model)
@@ -397,26 +428,69 @@ def _progressive(
             continue
         est = _solve(q, corr, model, conf)
         num_pnp, solved_at = num_pnp + 1, len(matched)
-        if est is not None and passes_early_stop(est, len(corr), conf):
-            stop = "early"
+        if est is not None and passes_early_stop(est, len(corr), conf, min_inliers):
             ratio = est.num_inliers / len(corr)
-            stop_reason = (
+            reason = (
                 f"{est.num_inliers} inliers ({ratio:.2f} of {len(corr)}) after {len(matched)} of {len(refs)} references"
             )
-            break
-    if stop == "fallback":
-        if 0 < len(corr) and solved_at != len(matched):  # the last references added too few to solve before
-            est = _solve(q, corr, model, conf)
-            num_pnp += 1
-        got = f"{est.num_inliers} inliers of {len(corr)}" if est is not None else f"no pose from {len(corr)}"
-        stop_reason = (
-            f"all {len(refs)} references matched; {got} (rule: >= {conf.early_stop_inliers} inliers, "
-            f"ratio >= {conf.early_stop_inlier_ratio})"
-        )
-    names = [r for r, _ in matched]
-    result = _pending(q, retrieved, (corr.num_matches, len(corr), 1), names, num_pnp)
-    result.stop, result.stop_reason = stop, stop_reason
-    best = (est, 0, corr, names) if est is not None else None
+            return _Pass(est, corr, [r for r, _ in matched], num_pnp, "early", reason)
+    if 0 < len(corr) and solved_at != len(matched):  # the last references added too few to solve before
+        est = _solve(q, corr, model, conf)
+        num_pnp += 1
+    got = f"{est.num_inliers} inliers of {len(corr)}" if est is not None else f"no pose from {len(corr)}"
+    need = max(conf.early_stop_inliers, min_inliers)
+    reason = (
+        f"all {len(refs)} references matched; {got} (rule: >= {need} inliers, ratio >= {conf.early_stop_inlier_ratio})"
+    )
+    return _Pass(est, corr, [r for r, _ in matched], num_pnp, "fallback", reason)
+
+
+def _progressive(
+    q: _Query,
+    retrieved: Sequence[str],
+    model: ReferenceModel,
+    match_fn: MatchFn,
+    conf: LocalizationConfig,
+    cascade: MatchFn | None = None,
+) -> LocalizedQuery:
+    """Progressive localization (:func:`_progressive_pass`), after the cheap ``cascade`` pass when
+    one is given: its pose is kept when it stopped early and :func:`_finish` accepts it; otherwise
+    the configured matcher's pass runs from scratch (the same seed: the result is that of a run
+    without the cascade, but for the ``cascade*`` fields and the time)."""
+    t0 = time.perf_counter()
+    refs = [r for r in retrieved if r in model]
+    cheap: _Pass | None = None
+    if cascade is not None:
+        cheap = _progressive_pass(q, refs, model, cascade, conf, conf.cascade_min_inliers)
+        if cheap.stop == "early":
+            located = _finish_pass(q, cheap, refs, retrieved, model, conf, t0)
+            if not located.result.fallback:
+                located.result.cascade = "accepted"
+                located.result.cascade_matched = list(cheap.matched)
+                located.result.cascade_stop_reason = cheap.stop_reason
+                return located
+            cheap.stop_reason += f"; rejected: {located.result.reason}"
+    located = _finish_pass(q, _progressive_pass(q, refs, model, match_fn, conf), refs, retrieved, model, conf, t0)
+    if cheap is not None:
+        located.result.cascade = "escalated"
+        located.result.cascade_matched = list(cheap.matched)
+        located.result.cascade_stop_reason = cheap.stop_reason
+    return located
+
+
+def _finish_pass(
+    q: _Query,
+    done: _Pass,
+    refs: list[str],
+    retrieved: Sequence[str],
+    model: ReferenceModel,
+    conf: LocalizationConfig,
+    t0: float,
+) -> LocalizedQuery:
+    """The log entry and inliers of a progressive pass (:func:`_finish` on its last estimate)."""
+    result = _pending(q, retrieved, (done.corr.num_matches, len(done.corr), 1), done.matched, done.num_pnp)
+    result.stop, result.stop_reason = done.stop, done.stop_reason
+    best = (done.est, 0, done.corr, list(done.matched)) if done.est is not None else None
     return _finish(q, result, best, refs, retrieved, model, conf, t0)
 
 
@@ -455,6 +529,7 @@ def localize_query(
     weights: np.ndarray | None = None,
     point_weights: Mapping[int, float] | None = None,
     camera_source: str = "given",
+    cascade: PairMatches | MatchFn | None = None,
 ) -> LocalizedQuery:
     """Localize one query against its retrieved reference images, in memory.
 
@@ -464,7 +539,9 @@ def localize_query(
     RANSAC (``conf.weighted``; uniform when not given), ``point_weights``: 3D point id → weight.
     ``name`` keys the RANSAC seed (:func:`query_seed`). ``camera_source``: where ``camera`` came from
     (given | exif | default-fov); with ``conf.camera_mode`` it says what of the camera is estimated
-    with the pose (:func:`camera_fit`), and the result's ``camera_params`` are the camera used. Returns the log entry and the inliers of the
+    with the pose (:func:`camera_fit`), and the result's ``camera_params`` are the camera used.
+    ``cascade``: the cheap matcher's matches (or match function), tried first when
+    ``conf.cascade`` is set (see the module docstring). Returns the log entry and the inliers of the
     accepted pose; never raises for a hard query (no matches, a degenerate configuration): that is
     a fallback."""
     kp = keypoints.keypoints if isinstance(keypoints, Features) else keypoints
@@ -489,5 +566,9 @@ def localize_query(
         fit,
         source,
     )
-    solve = _progressive if conf.progressive else _all_at_once
-    return solve(q, retrieved, model, as_match_fn(matches), conf)
+    if conf.cascade and cascade is None:
+        raise ValueError(f"localize_query: cascade={conf.cascade!r} needs the cheap matcher's matches (cascade=...)")
+    if conf.progressive:
+        cheap = as_match_fn(cascade) if cascade is not None and conf.cascade else None
+        return _progressive(q, retrieved, model, as_match_fn(matches), conf, cheap)
+    return _all_at_once(q, retrieved, model, as_match_fn(matches), conf)

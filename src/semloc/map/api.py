@@ -52,7 +52,7 @@ from semloc.map.store import (
     thumbnail_name,
 )
 from semloc.matching.base import build_matcher
-from semloc.pipeline.config import PipelineConfig
+from semloc.pipeline.config import PipelineConfig, cascade_matcher_config
 from semloc.pipeline.stages import effective_localization
 from semloc.retrieval.index import load_index, pairs_from_index
 from semloc.retrieval.retrieve import QueryDescriber, read_global_descriptors, top_k
@@ -126,6 +126,12 @@ class LocalizationResult:
     #: the retrieved images that were matched (all of them, or with localization.progressive the
     #: first ones in rank order until the early-stop rule passed)
     matched: list[str] = field(default_factory=list)
+    #: the matcher whose matches gave the pose (the map's, or the cheap one of localization.cascade)
+    matcher: str = ""
+    #: localization.cascade: accepted (the cheap matcher's pose passed the early-stop rule) | escalated
+    #: (it did not: the map's matcher ran); "" = no cascade. cascade_matched: what the cheap one matched
+    cascade: str = ""
+    cascade_matched: list[str] = field(default_factory=list)
     timings: dict[str, float] = field(default_factory=dict)
     reason: str = ""
     inliers: list[list[float]] = field(default_factory=list)
@@ -264,6 +270,7 @@ def _fill(result: LocalizationResult, located: LocalizedQuery, feats: Features) 
     result.rotation_uncertainty_deg = res.rotation_uncertainty_deg
     result.position_uncertainty_ratio = res.position_uncertainty_ratio
     result.matched = list(res.matched)
+    result.matcher, result.cascade, result.cascade_matched = res.matcher, res.cascade, list(res.cascade_matched)
     result.seed = res.seed
     result.num_matches = res.num_matches
     result.num_correspondences = res.num_correspondences
@@ -336,6 +343,8 @@ class Map:
         try:
             self.extractor = build_extractor(conf.features)
             self.matcher = build_matcher(conf.matching)
+            cheap_conf = cascade_matcher_config(conf)  # localization.cascade: the cheap matcher first
+            self.cascade_matcher = build_matcher(cheap_conf) if cheap_conf is not None else None
             self.describer = QueryDescriber(conf.retrieval, self.retrieval_meta, self.global_dir)
         except (OSError, KeyError, ValueError, RuntimeError) as err:
             raise MapError(f"{path}: cannot load the map's feature model {conf.features.model}: {err}") from None
@@ -348,8 +357,10 @@ class Map:
                 f"{path}: features.h5 was made with another feature model ({stored.get('extractor')} "
                 f"{stored.get('variant', '')}) than the map's config ({info['extractor']} {info['variant']}); rebuild the map"
             )
-        self.matcher.check(stored)
-        self.matcher.load()  # now, once: not by the first of several concurrent localizations
+        for matcher in (self.matcher, self.cascade_matcher):
+            if matcher is not None:
+                matcher.check(stored)
+                matcher.load()  # now, once: not by the first of several concurrent localizations
         self.reference_features = ReferenceFeatures(self.features_path)
 
     @classmethod
@@ -493,9 +504,13 @@ class Map:
             ranked = top_k(query, self.reference_descriptors, k, [""], self.reference_names)
         return [r for _, r in ranked]
 
-    def match(self, feats: Features, reference: str) -> np.ndarray:
-        """(K, 2) matches (photo keypoint, reference keypoint) of a photo's features to a map image."""
-        m0, _ = self.matcher(feats, self.reference_features(reference))
+    def match(self, feats: Features, reference: str, cheap: bool = False) -> np.ndarray:
+        """(K, 2) matches (photo keypoint, reference keypoint) of a photo's features to a map image,
+        with the map's matcher or (``cheap``) the cheap one of ``localization.cascade``."""
+        matcher = self.cascade_matcher if cheap else self.matcher
+        if matcher is None:
+            raise MapError(f"{self.path}: the map has no localization.cascade matcher")
+        m0, _ = matcher(feats, self.reference_features(reference))
         return matches_as_pairs(m0)
 
     def _match_and_localize(
@@ -508,24 +523,33 @@ class Map:
         loc_conf: LocalizationConfig,
     ) -> LocalizedQuery:
         """Match the retrieved images (all, or with ``localization.progressive`` in rank order until
-        the early-stop rule passes) and localize; the matching time is lapped on its own."""
+        the early-stop rule passes; with ``localization.cascade`` the cheap matcher first) and
+        localize; the matching time (both matchers) is lapped on its own."""
         spent = [0.0]
         camera, source = camera_and_source
 
-        def match_fn(query: str, reference: str) -> np.ndarray:
-            t0 = time.perf_counter()
-            try:
-                return self.match(feats, reference)
-            finally:
-                spent[0] += time.perf_counter() - t0
+        def timed(cheap: bool) -> Any:
+            def match_fn(query: str, reference: str) -> np.ndarray:
+                t0 = time.perf_counter()
+                try:
+                    return self.match(feats, reference, cheap=cheap)
+                finally:
+                    spent[0] += time.perf_counter() - t0
+
+            return match_fn
 
         common: dict[str, Any] = {"name": key, "seed": self.conf.seed, "camera_source": source}
         if loc_conf.progressive:
-            located = localize_query(feats, camera, match_fn, self.model, loc_conf, retrieved=retrieved, **common)
+            cheap = timed(True) if self.cascade_matcher is not None else None  # built iff localization.cascade
+            located = localize_query(
+                feats, camera, timed(False), self.model, loc_conf, retrieved=retrieved, cascade=cheap, **common
+            )
         else:
-            matches = {r: match_fn(key, r) for r in retrieved}
+            matches = {r: timed(False)(key, r) for r in retrieved}
             located = localize_query(feats, camera, matches, self.model, loc_conf, **common)
         clock.lap("pose", excluding=("matching", spent[0]))
+        names = (self.matcher.name, self.cascade_matcher.name if self.cascade_matcher is not None else "")
+        located.result.matcher = names[1] if located.result.cascade == "accepted" else names[0]
         return located
 
     def info(self) -> dict[str, Any]:

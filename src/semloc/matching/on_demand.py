@@ -16,6 +16,7 @@ from __future__ import annotations
 from collections import OrderedDict
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -56,6 +57,10 @@ class OnDemandMatcher:
     @property
     def precision(self) -> str:
         return self.matcher.precision
+
+    def info(self) -> dict[str, Any]:
+        """The matcher's info (``semloc_matches`` of a matches file it writes)."""
+        return self.matcher.info()
 
     def __enter__(self) -> OnDemandMatcher:
         if self.store is not None:

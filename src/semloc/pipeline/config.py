@@ -4,11 +4,11 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from semloc.config import FieldValueError, field
+from semloc.config import ConfigError, FieldValueError, field, from_dict
 from semloc.evaluation.evaluate import EvaluationConfig
 from semloc.features.base import EXTRACTORS, ExtractorConfig
 from semloc.localization.config import LocalizationConfig
-from semloc.matching.base import MatcherConfig
+from semloc.matching.base import MATCHERS, MatcherConfig
 from semloc.pairs.config import PairsConfig
 from semloc.reconstruction.config import MappingConfig
 from semloc.retrieval.config import RetrievalConfig
@@ -59,3 +59,21 @@ class PipelineConfig:
                 "features.model",
                 f"unknown extractor {self.features.model!r}; available: {', '.join(EXTRACTORS.names())}",
             )
+        cascade_matcher_config(self)  # a bad cascade matcher or option: found now too
+
+
+def cascade_matcher_config(conf: PipelineConfig) -> MatcherConfig | None:
+    """The cheap matcher of ``localization.cascade`` (None when it is off): that model with
+    ``localization.cascade_options`` over the matcher defaults, on ``matching.device`` unless they say. The one
+    place both the pipeline's localization stage and ``Map.localize`` build it from."""
+    loc = conf.localization
+    if not loc.cascade:
+        return None
+    if not MATCHERS.known(loc.cascade):
+        raise FieldValueError(
+            "localization.cascade", f"unknown matcher {loc.cascade!r}; available: {', '.join(MATCHERS.names())}"
+        )
+    if "model" in loc.cascade_options:
+        raise ConfigError("localization.cascade_options.model: the cheap matcher is localization.cascade")
+    data = {"device": conf.matching.device, **loc.cascade_options, "model": loc.cascade}
+    return from_dict(MatcherConfig, data, "localization.cascade_options.")

@@ -9,7 +9,8 @@ Output folder layout::
     <output>/summary.json   counts, fallbacks, seed, timing
 
 Matches come from a matches file or from a *match function* ``match_fn(query, reference) -> (K, 2)``
-that matches on demand (``localization.progressive``). The algorithm itself — correspondences,
+that matches on demand (``localization.progressive``); with ``localization.cascade`` the cheap
+matcher's matches come the same way (``cascade=``, a second file or function). The algorithm itself — correspondences,
 clusters, PnP, the early-stop rule — is :mod:`semloc.localization.core`; this module reads its
 inputs, hands queries to workers and writes what comes back.
 """
@@ -25,7 +26,7 @@ from collections import defaultdict
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any, Protocol, TypeGuard, runtime_checkable
+from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 from tqdm import tqdm
@@ -38,7 +39,7 @@ from semloc.io.identity import claim_folder, make_identity
 from semloc.io.inliers import INLIERS_FILE, QueryInliers, write_inliers
 from semloc.io.pairs import read_pairs
 from semloc.io.poses import write_submission
-from semloc.localization.config import LocalizationConfig
+from semloc.localization.config import LocalizationConfig, key_fields
 from semloc.localization.core import LocalizedQuery, MatchFn, PairMatches, QueryResult, localize_query
 from semloc.localization.model import ReferenceModel
 from semloc.runtime.executor import (
@@ -115,8 +116,10 @@ def localize_record(
     conf: LocalizationConfig,
     seed: int,
     point_weights: Mapping[int, float] | None = None,
+    cascade: PairMatches | MatchFn | None = None,
 ) -> LocalizedQuery:
-    """:func:`~semloc.localization.localize_query` for a dataset's query record and its read inputs."""
+    """:func:`~semloc.localization.localize_query` for a dataset's query record and its read inputs
+    (``cascade``: the cheap matcher's matches, with ``conf.cascade``)."""
     keypoints, weights = features
     return localize_query(
         keypoints,
@@ -130,7 +133,19 @@ def localize_record(
         weights=weights,
         point_weights=point_weights,
         camera_source=query.camera_source or "given",
+        cascade=cascade,
     )
+
+
+def read_pair_matches(query: str, retrieved: Sequence[str], matches: Path) -> PairMatches:
+    """``query``'s matches to each retrieved reference that has any in the matches file."""
+    pair_matches: dict[str, np.ndarray] = {}
+    for ref in dict.fromkeys(retrieved):
+        try:
+            pair_matches[ref] = read_matches(matches, query, ref)[0]
+        except KeyError:
+            continue
+    return pair_matches
 
 
 def read_query_inputs(
@@ -138,13 +153,7 @@ def read_query_inputs(
 ) -> tuple[QueryFeatures, PairMatches]:
     """What a worker needs from the files to localize ``query``: its keypoints (and weights) and its
     matches to each retrieved reference that has any."""
-    pair_matches: dict[str, np.ndarray] = {}
-    for ref in dict.fromkeys(retrieved):
-        try:
-            pair_matches[ref] = read_matches(matches, query, ref)[0]
-        except KeyError:
-            continue
-    return _query_inputs(features, query, want_weights), pair_matches
+    return _query_inputs(features, query, want_weights), read_pair_matches(query, retrieved, matches)
 
 
 #: the reference model for a worker: its folder (same filesystem) or its files' bytes (shipped)
@@ -158,19 +167,20 @@ def model_source(model: Path, shared_filesystem: bool) -> ModelSource:
     return {p.name: p.read_bytes() for p in sorted(model.iterdir()) if p.is_file()}
 
 
+#: one query's inputs from the matches files: record, retrieved, features, matches, cheap matches (cascade)
+FileInputs = tuple[ImageRecord, list[str], QueryFeatures, PairMatches, PairMatches | None]
+
+
 class LocalizeWorker:
-    """Runs on a worker: ``[(query, retrieved, QueryFeatures, PairMatches)]`` in, ``[(QueryResult,
-    QueryInliers)]`` out."""
+    """Runs on a worker: ``[FileInputs]`` in, ``[(QueryResult, QueryInliers)]`` out."""
 
     def __init__(self, model: ReferenceModel, conf: LocalizationConfig, seed: int, point_weights: dict[int, float]):
         self.model, self.conf, self.seed, self.point_weights = model, conf, seed, point_weights
 
-    def __call__(
-        self, payload: list[tuple[ImageRecord, list[str], QueryFeatures, PairMatches]]
-    ) -> list[tuple[QueryResult, QueryInliers]]:
+    def __call__(self, payload: list[FileInputs]) -> list[tuple[QueryResult, QueryInliers]]:
         return [
-            localize_record(q, retrieved, self.model, feats, matches, self.conf, self.seed, self.point_weights)
-            for q, retrieved, feats, matches in payload
+            localize_record(q, retrieved, self.model, feats, matches, self.conf, self.seed, self.point_weights, cheap)
+            for q, retrieved, feats, matches, cheap in payload
         ]
 
 
@@ -191,10 +201,15 @@ def make_localize_worker(
     return LocalizeWorker(ReferenceModel(source), conf, seed, point_weights)
 
 
+#: what a worker of distributed progressive localization returns per query: the result, its inliers,
+#: the pairs matched by the configured matcher and by the cheap one (cascade)
+ProgressiveOutput = tuple[QueryResult, QueryInliers, list[MatchRecord], list[MatchRecord]]
+
+
 class ProgressiveLocalizeWorker:
-    """Runs on a worker: ``[(query, retrieved, QueryFeatures, matcher inputs)]`` in,
-    ``[(QueryResult, QueryInliers, [MatchRecord])]`` out — progressive localization with the
-    worker's own matcher, on the inputs the driver read."""
+    """Runs on a worker: ``[(query, retrieved, QueryFeatures, matcher inputs, cheap matcher inputs)]``
+    in, ``[ProgressiveOutput]`` out — progressive localization with the worker's own matcher (and
+    cheap matcher, with ``localization.cascade``), on the inputs the driver read."""
 
     def __init__(
         self,
@@ -203,21 +218,28 @@ class ProgressiveLocalizeWorker:
         seed: int,
         point_weights: dict[int, float],
         matcher: WorkerMatcher,
+        cheap: WorkerMatcher | None = None,
     ):
         self.model, self.conf, self.seed, self.point_weights = model, conf, seed, point_weights
-        self.matcher = matcher
+        self.matcher, self.cheap = matcher, cheap
 
     def __call__(
-        self, payload: list[tuple[ImageRecord, list[str], QueryFeatures, Any]]
-    ) -> list[tuple[QueryResult, QueryInliers, list[MatchRecord]]]:
+        self, payload: list[tuple[ImageRecord, list[str], QueryFeatures, Any, Any]]
+    ) -> list[ProgressiveOutput]:
         out = []
-        for query, retrieved, feats, inputs in payload:
+        for query, retrieved, feats, inputs, cheap_inputs in payload:
             fn = self.matcher.bind(inputs)
+            cheap_fn = self.cheap.bind(cheap_inputs) if self.cheap is not None else None
             res, inl = localize_record(
-                query, retrieved, self.model, feats, fn, self.conf, self.seed, self.point_weights
+                query, retrieved, self.model, feats, fn, self.conf, self.seed, self.point_weights, cheap_fn
             )
-            out.append((res, inl, self.matcher.take_records()))
+            cheap_records = self.cheap.take_records() if self.cheap is not None else []
+            out.append((res, inl, self.matcher.take_records(), cheap_records))
         return out
+
+
+#: a worker matcher's setup: a picklable function and its arguments (``DistributableMatchFn.worker_setup``)
+MatcherSetup = tuple[Callable[..., WorkerMatcher], tuple[Any, ...]]
 
 
 def make_progressive_localize_worker(
@@ -225,13 +247,14 @@ def make_progressive_localize_worker(
     conf: LocalizationConfig,
     seed: int,
     point_weights: dict[int, float],
-    matcher_setup: Callable[..., WorkerMatcher],
-    matcher_args: tuple[Any, ...],
+    matcher_setup: MatcherSetup,
+    cheap_setup: MatcherSetup | None = None,
 ) -> ProgressiveLocalizeWorker:
     """Worker setup of distributed progressive localization: the model (as for
-    :func:`make_localize_worker`) and the worker's own matcher, both built once per worker."""
+    :func:`make_localize_worker`) and the worker's own matcher (and cheap matcher), built once per worker."""
     base = make_localize_worker(source, conf, seed, point_weights)
-    return ProgressiveLocalizeWorker(base.model, conf, seed, point_weights, matcher_setup(*matcher_args))
+    cheap = cheap_setup[0](*cheap_setup[1]) if cheap_setup is not None else None
+    return ProgressiveLocalizeWorker(base.model, conf, seed, point_weights, matcher_setup[0](*matcher_setup[1]), cheap)
 
 
 def _localize_all(
@@ -241,24 +264,27 @@ def _localize_all(
     whose inputs the driver reads (from the matches file, or a :class:`DistributableMatchFn`'s
     inputs), or here with any other on-demand ``source``."""
     source, conf = run.source, run.conf
-    if _on_workers(source, conf) and executor.kind != "local":
-        yield from _localize_progressive_on(run, source, todo, executor)
+    if _on_workers(run) and executor.kind != "local":
+        yield from _localize_progressive_on(run, todo, executor)
         return
     if callable(source):
         for query in tqdm(todo, desc="localize", unit="query", disable=None):
             feats = _query_inputs(run.features, query.name, conf.weighted)
+            cheap = run.cascade if callable(run.cascade) else None
             yield localize_record(
-                query, run.retrieved(query), run.ref_model, feats, source, conf, run.seed, run.point_weights
+                query, run.retrieved(query), run.ref_model, feats, source, conf, run.seed, run.point_weights, cheap
             )
         return
     matches_path = Path(source)
+    cascade_path = None if run.cascade is None or callable(run.cascade) else Path(run.cascade)
 
-    def load_unit(unit: WorkUnit) -> list[tuple[ImageRecord, list[str], QueryFeatures, PairMatches]]:
+    def load_unit(unit: WorkUnit) -> list[FileInputs]:
         out = []
         for query in unit.items:
             retrieved = run.retrieved(query)
             feats, pair_matches = read_query_inputs(query.name, retrieved, run.features, matches_path, conf.weighted)
-            out.append((query, retrieved, feats, pair_matches))
+            cheap = read_pair_matches(query.name, retrieved, cascade_path) if cascade_path is not None else None
+            out.append((query, retrieved, feats, pair_matches, cheap))
         return out
 
     task = Task(
@@ -273,39 +299,48 @@ def _localize_all(
         yield from results
 
 
-def _on_workers(source: object, conf: LocalizationConfig) -> TypeGuard[DistributableMatchFn]:
-    """Whether an on-demand match function can localize on an executor's workers."""
-    return conf.progressive and isinstance(source, DistributableMatchFn)
+def _on_workers(run: _Run) -> bool:
+    """Whether an on-demand match function (and the cascade's, if any) can localize on an executor's workers."""
+    distributable = isinstance(run.source, DistributableMatchFn)
+    cheap_ok = run.cascade is None or isinstance(run.cascade, DistributableMatchFn)
+    return run.conf.progressive and distributable and cheap_ok
 
 
 def _localize_progressive_on(
-    run: _Run, source: DistributableMatchFn, todo: Sequence[ImageRecord], executor: Executor
+    run: _Run, todo: Sequence[ImageRecord], executor: Executor
 ) -> Iterator[tuple[QueryResult, QueryInliers]]:
     """Progressive localization on ``executor``'s workers: the driver reads each query's keypoints
     and the features of its retrieved references in the model, a worker matches in rank order and
     stops early as it would here, and the driver stores the pairs the worker matched."""
+    source = run.source
+    cheap = run.cascade
+    assert isinstance(source, DistributableMatchFn)
+    assert cheap is None or isinstance(cheap, DistributableMatchFn)
 
-    def load_unit(unit: WorkUnit) -> list[tuple[ImageRecord, list[str], QueryFeatures, Any]]:
+    def load_unit(unit: WorkUnit) -> list[tuple[ImageRecord, list[str], QueryFeatures, Any, Any]]:
         out = []
         for query in unit.items:
             retrieved = run.retrieved(query)
             feats = _query_inputs(run.features, query.name, run.conf.weighted)
             in_model = [r for r in retrieved if r in run.ref_model]
-            out.append((query, retrieved, feats, source.load_inputs(query.name, in_model)))
+            cheap_inputs = cheap.load_inputs(query.name, in_model) if cheap is not None else None
+            out.append((query, retrieved, feats, source.load_inputs(query.name, in_model), cheap_inputs))
         return out
 
-    matcher_setup, matcher_args = source.worker_setup()
     model = model_source(run.model, executor.shared_filesystem)
+    setups = (source.worker_setup(), cheap.worker_setup() if cheap is not None else None)
     task = Task(
         "localize",
         setup=make_progressive_localize_worker,
-        setup_args=(model, run.conf, run.seed, run.point_weights, matcher_setup, matcher_args),
+        setup_args=(model, run.conf, run.seed, run.point_weights, *setups),
         load=load_unit,
     )
     units = make_units(list(todo), chunk_size(executor.conf, LOCALIZE_CHUNK), name=lambda q: q.name)
     for _, results in executor.map_units(task, units, desc="localize", unit="query"):
-        for res, inl, records in results:
+        for res, inl, records, cheap_records in results:
             source.record(records)
+            if cheap is not None:
+                cheap.record(cheap_records)
             yield res, inl
 
 
@@ -338,17 +373,19 @@ def _identity(
     conf: LocalizationConfig,
     seed: int,
     precision: str,
-    on_demand: bool,
+    matchers: tuple[str, str],
     point_weights: dict[int, float],
     files: dict[str, str | Path | None],
 ) -> dict[str, Any]:
-    """What a localization folder is made from (config, seed, weights, a stamp of each input file)."""
+    """What a localization folder is made from (config, seed, weights, how the matches and the
+    cascade's come: "on demand" | "matches file" | "", a stamp of each input file)."""
     return make_identity(
         {
-            "localization": to_dict(conf),
+            "localization": key_fields(to_dict(conf)),
             "seed": int(seed),
             "precision": precision,
-            "matching": "on demand" if on_demand else "matches file",
+            "matching": matchers[0],
+            **({"cascade_matching": matchers[1]} if matchers[1] else {}),
             "point_weights": sorted(point_weights.items()),
         },
         files,
@@ -381,17 +418,48 @@ def _summary(
         "progressive": conf.progressive,
         "num_early_stops": sum(1 for r in results if r.stop == "early"),
         "mean_matched": float(np.mean([len(r.matched) for r in results])) if results else 0.0,
+        **_cascade_summary(results, conf),
         "precision": precision,
         "time_s": round(seconds, 3),
     }
 
 
+def _cascade_summary(results: list[QueryResult], conf: LocalizationConfig) -> dict[str, Any]:
+    """The cascade's counts: queries whose cheap pose was accepted, pairs matched by each matcher."""
+    if not conf.cascade:
+        return {}
+    accepted = [r for r in results if r.cascade == "accepted"]
+    return {
+        "cascade": conf.cascade,
+        "num_cascade_accepted": len(accepted),
+        "num_cascade_pairs": sum(len(r.cascade_matched) for r in results),
+        # pairs the configured matcher matched (an accepted query needed none)
+        "num_matcher_pairs": sum(len(r.matched) for r in results if r.cascade != "accepted"),
+    }
+
+
+def _matcher_info(matches: str | Path | MatchFn | None, key: str) -> str:
+    """``key`` of the matcher info (``semloc_matches``) of a matches file or an on-demand matcher
+    (its ``info()``), or ''."""
+    if matches is None:
+        return ""
+    if callable(matches):
+        info_fn = getattr(matches, "info", None)
+        info = info_fn() if callable(info_fn) else None
+    elif Path(matches).exists():
+        info = read_attrs(matches).get("semloc_matches")
+    else:
+        info = None
+    return str(info.get(key, "")) if isinstance(info, dict) else ""
+
+
 def _matches_precision(matches: str | Path | None) -> str:
     """The matcher's precision recorded in a matches file (``semloc_matches``), or ''."""
-    if matches is None or not Path(matches).exists():
-        return ""
-    info = read_attrs(matches).get("semloc_matches")
-    return str(info.get("precision", "")) if isinstance(info, dict) else ""
+    return _matcher_info(matches, "precision")
+
+
+def _how(source: str | Path | MatchFn | None) -> str:
+    return "" if source is None else "on demand" if callable(source) else "matches file"
 
 
 def localize(
@@ -407,9 +475,14 @@ def localize(
     precision: str = "",
     executor: Executor | ExecutorConfig | None = None,
     point_weights: Mapping[int, float] | None = None,
+    cascade: str | Path | MatchFn | None = None,
 ) -> Path:
     """Localize every query; returns the poses file (``<output>/poses.txt``). Queries already in
     ``<output>/log.jsonl`` are not redone.
+
+    ``cascade``: with ``conf.cascade``, the cheap matcher's matches of the query pairs — a matches
+    file when the configured matcher's are one, an on-demand match function (e.g. an
+    :class:`~semloc.matching.on_demand.OnDemandMatcher`) when ``match_fn`` is one.
 
     ``point_weights``: 3D point id → weight in (0, 1] for weighted RANSAC (``conf.weighted``), e.g.
     from :func:`semloc.semantics.filtering.reference_point_weights`; points not in it weigh 1.
@@ -424,10 +497,20 @@ def localize(
     output = Path(output)
     if match_fn is None and matches is None:
         raise ValueError("localize: give a matches file or a match function")
+    if bool(conf.cascade) != (cascade is not None) or (
+        cascade is not None and callable(cascade) != (match_fn is not None)
+    ):
+        raise ValueError(
+            f"localize: localization.cascade={conf.cascade!r} needs the cheap matcher's matches given the way "
+            "the configured matcher's are (cascade=: a matches file, or a match function with match_fn), and only then"
+        )
     precision = precision or _matches_precision(matches)
     point_weights = dict(point_weights or {}) if conf.weighted else {}
     files = {"model": model, "features": features, "matches": matches if match_fn is None else None, "pairs": pairs}
-    identity = _identity(conf, seed, precision, match_fn is not None, point_weights, files)
+    if cascade is not None and not callable(cascade):
+        files["cascade_matches"] = cascade
+    source: str | Path | MatchFn = match_fn if match_fn is not None else matches  # type: ignore[assignment]
+    identity = _identity(conf, seed, precision, (_how(source), _how(cascade)), point_weights, files)
     if claim_folder(output, identity, (LOG_FILE, INLIERS_FILE, POSES_FILE, SUMMARY_FILE), "localization"):
         if is_finished(output):
             logger.info("localization %s exists, skipping", output)
@@ -442,8 +525,9 @@ def localize(
     if done:
         logger.info("%d of %d queries already localized", len(names & set(done)), len(names))
     t0 = time.perf_counter()
-    source: str | Path | MatchFn = match_fn if match_fn is not None else matches  # type: ignore[assignment]
-    run = _Run(retrieved_by_query(pairs), ref_model, Path(model), Path(features), source, conf, seed, point_weights)
+    run = _Run(
+        retrieved_by_query(pairs), ref_model, Path(model), Path(features), source, conf, seed, point_weights, cascade
+    )
     for res in _run_and_log(run, todo, precision, executor, output):
         done[res.name] = res
     results = [done[n] for n in sorted(names)]
@@ -468,6 +552,7 @@ class _Run:
     conf: LocalizationConfig
     seed: int
     point_weights: dict[int, float]
+    cascade: str | Path | MatchFn | None = None  # the cheap matcher's matches file or match function
 
     def retrieved(self, query: ImageRecord) -> list[str]:
         return self.retrieval.get(query.name, [])
@@ -482,14 +567,18 @@ def _run_and_log(
     _end_partial_lines(log_path, inliers_path)
     executor_, owned = as_executor(executor, output / "ray")
     # a matches file, or an on-demand matcher whose workers build their own: both run on the executor
-    distributed = not callable(run.source) or _on_workers(run.source, run.conf)
+    distributed = not callable(run.source) or _on_workers(run)
+    names = (_matcher_info(run.source, "matcher"), _matcher_info(run.cascade, "matcher"))
+    cheap_precision = _matcher_info(run.cascade, "precision") or precision
     if not distributed and executor_.kind != "local":
         logger.info("on-demand matching runs in this process: localization is not distributed")
     try:
         with open(log_path, "a") as log, open(inliers_path, "a") as inl:
             results = _localize_all(run, todo, executor_ if distributed else LocalExecutor())
             for res, inliers in results:
-                res.precision = precision
+                accepted = res.cascade == "accepted"  # the cheap matcher's matches gave the pose
+                res.precision = cheap_precision if accepted else precision
+                res.matcher = names[1] if accepted else names[0]
                 write_inliers(inl, inliers)  # before the log line: a logged query always has its inliers
                 log.write(json.dumps(asdict(res)) + "\n")
                 log.flush()

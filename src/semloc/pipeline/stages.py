@@ -23,6 +23,7 @@ made by the same producer (see :class:`semloc.io.h5.H5Store`).
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import hashlib
 import json
@@ -47,14 +48,14 @@ from semloc.io.h5 import H5Store, StoreError, check_store, read_attrs, read_entr
 from semloc.io.identity import file_stamp as stamp_of
 from semloc.io.inliers import INLIERS_FILE
 from semloc.io.locks import folder_lock
-from semloc.localization.config import LocalizationConfig
+from semloc.localization.config import LocalizationConfig, key_fields
 from semloc.localization.model import ReferenceModel
 from semloc.matching.base import MATCHERS, matcher_key
 from semloc.matching.guided import pose_geometry
 from semloc.matching.match import match
 from semloc.matching.on_demand import OnDemandMatcher
 from semloc.pairs import make_pairs, pairs_exhaustive, query_pairs_from_poses
-from semloc.pipeline.config import PipelineConfig
+from semloc.pipeline.config import PipelineConfig, cascade_matcher_config
 from semloc.pipeline.localize import localize
 from semloc.reconstruction import build_model
 from semloc.retrieval import RetrievalConfig, retrieve
@@ -67,6 +68,8 @@ from semloc.semantics.providers import build_segmenter
 logger = logging.getLogger(__name__)
 
 MARKER = "stage.json"
+#: the pairs the cheap matcher of ``localization.cascade`` matched, in the localization folder
+CASCADE_MATCHES = "cascade-matches.h5"
 #: beside a finished features stage's file: the image file (path, size, mtime) each entry was made from
 SOURCES = "sources.json"
 #: SfM (no poses) matches every reference pair up to this many photos, beyond it retrieved neighbours
@@ -600,9 +603,12 @@ def _localization(run: StageRun) -> dict[str, Path]:
     weights = point_weights_for(loc_conf, run.input("model"), run.input("features"))
     outputs = {"log": run.dir / "log.jsonl", "summary": run.dir / "summary.json", "inliers": run.dir / INLIERS_FILE}
     if loc_conf.progressive:  # matches the retrieved references itself, in rank order, and stops early
-        with OnDemandMatcher(
-            run.conf.matching, run.input("query_features"), run.input("reference_features"), run.dir / "matches.h5"
-        ) as match_fn:
+        cheap_conf = cascade_matcher_config(run.conf)
+        feats = (run.input("query_features"), run.input("reference_features"))
+        with contextlib.ExitStack() as stack:
+            match_fn = stack.enter_context(OnDemandMatcher(run.conf.matching, *feats, run.dir / "matches.h5"))
+            # localization.cascade: the cheap matcher's pairs are kept apart (another producer)
+            cheap = OnDemandMatcher(cheap_conf, *feats, run.dir / CASCADE_MATCHES) if cheap_conf else None
             poses = localize(
                 run.dataset.queries,
                 run.input("model"),
@@ -616,8 +622,10 @@ def _localization(run: StageRun) -> dict[str, Path]:
                 precision=match_fn.precision,
                 executor=run.executor,
                 point_weights=weights,
+                cascade=stack.enter_context(cheap) if cheap is not None else None,
             )
-        return {"poses": poses, **outputs, "matches": run.dir / "matches.h5"}
+        extra = {"cascade_matches": run.dir / CASCADE_MATCHES} if cheap_conf else {}
+        return {"poses": poses, **outputs, "matches": run.dir / "matches.h5", **extra}
     poses = localize(
         run.dataset.queries,
         run.input("model"),
@@ -645,9 +653,12 @@ def _localization_inputs(conf: PipelineConfig) -> dict[str, str]:
 
 
 def _localization_config(conf: PipelineConfig) -> dict[str, Any]:
-    key: dict[str, Any] = {"localization": effective_localization(conf), "seed": conf.seed}
+    key: dict[str, Any] = {"localization": key_fields(effective_localization(conf)), "seed": conf.seed}
     if _progressive(conf):  # it matches, so the matcher is part of what it computes
         key.update(_matching_config(conf))
+    cheap = cascade_matcher_config(conf)
+    if cheap is not None:  # and the cascade's cheap matcher, as it resolves (defaults filled in)
+        key["cascade_matching"] = matcher_key(cheap)
     return key
 
 

@@ -9,3 +9,4 @@ matching:
   options: {}
 localization:
   progressive: false
+  cascade: ""

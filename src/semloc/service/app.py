@@ -177,6 +177,13 @@ RECORD_SCHEMA: dict[str, Any] = {
         "num_inliers": {"type": "integer"},
         "retrieved": {"type": "array", "items": {"type": "string"}},
         "matched": {"type": "array", "items": {"type": "string"}},
+        "matcher": {"type": "string", "description": "the matcher whose matches gave the pose"},
+        "cascade": {
+            "type": "string",
+            "enum": ["", "accepted", "escalated"],
+            "description": "localization.cascade: the cheap matcher's pose accepted, or escalated to the map's matcher",
+        },
+        "cascade_matched": {"type": "array", "items": {"type": "string"}},
         "timings": {"type": "object", "additionalProperties": _NUM},
         "reason": {"type": "string"},
         "inliers": {"type": "array", "items": {"type": "array", "items": _NUM}},

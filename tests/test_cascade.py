@@ -1,0 +1,171 @@
+"""The matching cascade of progressive localization (``localization.cascade``): a cheap matcher first,
+its pose accepted only under the early-stop rule, the configured matcher otherwise (issue 22)."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+
+from semloc.config import ConfigError, config_hash, replace
+from semloc.localization import LocalizationConfig
+from semloc.pipeline.localize import localize, read_log, read_pair_matches, retrieved_by_query
+from semloc.pipeline.presets import build_pipeline_config, pipeline_preset
+from semloc.pipeline.stages import STAGES
+
+#: the fields a cascade may change: everything else of a log entry is the configured matcher's
+CASCADE_ONLY = ("cascade", "cascade_matched", "cascade_stop_reason", "time_s")
+
+
+class Counting:
+    """A match function that counts its calls per query (and answers from a dict or another function)."""
+
+    def __init__(self, answer, name: str = ""):
+        self.answer, self.name, self.calls = answer, name, {}
+
+    def __call__(self, query: str, reference: str) -> np.ndarray:
+        self.calls[query] = self.calls.get(query, 0) + 1
+        return self.answer(query, reference)
+
+    def info(self) -> dict:
+        return {"matcher": self.name, "precision": "float32"}
+
+
+def _same_but_cascade(a, b) -> bool:
+    da, db = dataclasses.asdict(a), dataclasses.asdict(b)
+    return all(da[k] == db[k] for k in da if k not in CASCADE_ONLY)
+
+
+# -- the rule, on a generated scene (fast) ---------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def scene_queries(tmp_path_factory):
+    """A triangulated synthetic scene and two queries, each matched twice to its 4 references: a
+    clean set (10 % outliers) and a noisy one (75 %). Same keypoints, different matches."""
+    from semloc.reconstruction import MappingConfig, triangulate
+    from test_localization import write_query
+    from test_reconstruction import look_at, synthetic_scene
+
+    root = tmp_path_factory.mktemp("cascade-scene")
+    scene = synthetic_scene(root, num_images=6, num_points=500, outlier_ratio=0.1, seed=2)
+    model = triangulate(
+        scene["records"], root, scene["features"], scene["matches"], scene["pairs"], MappingConfig(), root / "m"
+    )
+    truth = {
+        "easy": look_at(np.array([0.5, 1.0, 1.5]), np.array([0.2, 9.5, 2.0])),
+        "hard": look_at(np.array([0.7, 1.0, 1.5]), np.array([0.2, 9.5, 2.0])),
+    }
+    out = {"model": model, "truth": truth}
+    for kind, outliers in (("clean", 0.1), ("noisy", 0.75)):
+        folder = root / kind
+        folder.mkdir()
+        queries = {name: (pose, None, None) for name, pose in truth.items()}
+        recs, feats, matches, pairs = write_query(scene, folder, queries, outlier_ratio=outliers)
+        out.update(records=recs, features=feats, pairs=pairs)
+        out[kind] = matches
+    return out
+
+
+def _pair_fn(matches_file, pairs_file):
+    """A match function answering from a matches file (what an on-demand matcher would compute)."""
+    retrieved = retrieved_by_query(pairs_file)
+    cache = {q: read_pair_matches(q, refs, matches_file) for q, refs in retrieved.items()}
+    return lambda q, r: cache[q].get(r, np.zeros((0, 2), np.int64))
+
+
+def _conf(**kw) -> LocalizationConfig:
+    base = dict(progressive=True, early_stop_inliers=40, early_stop_inlier_ratio=0.5, ransac_max_error=4.0)
+    return LocalizationConfig(**{**base, **kw})
+
+
+def _run(s, tmp_path, name: str, conf: LocalizationConfig, cheap_kind: dict[str, str]):
+    """Localize both queries: the configured matcher answers with the clean matches, the cheap one
+    with ``cheap_kind[query]`` (clean | noisy); returns (log, configured matcher calls per query)."""
+    clean, noisy = _pair_fn(s["clean"], s["pairs"]), _pair_fn(s["noisy"], s["pairs"])
+    full = Counting(clean, "full")
+    cheap = Counting(lambda q, r: (clean if cheap_kind[q] == "clean" else noisy)(q, r), "cheap")
+    out = tmp_path / name
+    kwargs = {"cascade": cheap} if conf.cascade else {}
+    localize(s["records"], s["model"], s["features"], None, s["pairs"], conf, out, seed=0, match_fn=full, **kwargs)
+    return read_log(out / "log.jsonl"), full.calls, json.loads((out / "summary.json").read_text())
+
+
+def test_cascade_accepts_only_what_passes_the_rule_and_is_the_plain_path_otherwise(scene_queries, tmp_path):
+    """The cheap matcher's clean matches pass the rule: its pose is taken and the configured matcher
+    is never called for that query; its noisy matches do not: the configured matcher runs and the
+    entry equals the plain progressive one (but for the cascade fields and the time)."""
+    s = scene_queries
+    kinds = {"easy": "clean", "hard": "noisy"}
+    plain, plain_calls, _ = _run(s, tmp_path, "plain", _conf(), kinds)
+    casc, calls, summary = _run(s, tmp_path, "cascade", _conf(cascade="nn"), kinds)
+    e, h = casc["easy"], casc["hard"]
+    assert e.cascade == "accepted" and e.matcher == "cheap" and not e.fallback, e
+    assert calls.get("easy", 0) == 0 < plain_calls["easy"]
+    assert e.num_inliers >= 40 and e.num_inliers / e.num_correspondences >= 0.5 and e.stop == "early"
+    assert e.matched == e.cascade_matched == e.retrieved[: len(e.matched)]
+    assert h.cascade == "escalated" and h.matcher == "full" and h.cascade_matched == h.retrieved
+    assert "all 4 references matched" in h.cascade_stop_reason
+    assert calls["hard"] == plain_calls["hard"] and _same_but_cascade(h, plain["hard"])
+    assert summary["num_cascade_accepted"] == 1 and summary["cascade"] == "nn"
+    assert summary["num_matcher_pairs"] == calls["hard"] and summary["num_cascade_pairs"] == len(e.matched) + 4
+    # the same pose the configured matcher gives on the same (clean) matches
+    assert np.allclose(e.qvec, plain["easy"].qvec, atol=1e-6) and np.allclose(e.tvec, plain["easy"].tvec, atol=1e-6)
+
+
+def test_a_threshold_nobody_meets_gives_the_plain_path(scene_queries, tmp_path):
+    """With ``cascade_min_inliers`` above any query's correspondences every query escalates, and
+    the log is the plain progressive log: same poses, inliers, references matched, matcher calls."""
+    s = scene_queries
+    kinds = {"easy": "clean", "hard": "clean"}
+    plain, plain_calls, _ = _run(s, tmp_path, "plain", _conf(), kinds)
+    never, calls, summary = _run(s, tmp_path, "never", _conf(cascade="nn", cascade_min_inliers=10**6), kinds)
+    assert calls == plain_calls and summary["num_cascade_accepted"] == 0
+    for name, r in never.items():
+        assert r.cascade == "escalated" and ">= 1000000 inliers" in r.cascade_stop_reason, r
+        assert _same_but_cascade(r, plain[name]), name
+    assert (tmp_path / "never" / "poses.txt").read_bytes() == (tmp_path / "plain" / "poses.txt").read_bytes()
+
+
+def test_cascade_needs_its_matches_and_progressive(scene_queries, tmp_path):
+    s = scene_queries
+    with pytest.raises(ConfigError, match="localization.cascade: 'nn' needs progressive: true"):
+        build_pipeline_config("default", ["localization.progressive=false", "localization.cascade=nn"])
+    with pytest.raises(ValueError, match="cascade"):  # on, but no cheap matches given
+        localize(s["records"], s["model"], s["features"], s["clean"], s["pairs"], _conf(cascade="nn"), tmp_path / "x")
+
+
+# -- the config key -----------------------------------------------------------------------------------
+
+
+def _localization_key(conf) -> dict:
+    spec = next(s for s in STAGES if s.name == "localization")
+    return spec.config(conf)
+
+
+def test_cascade_is_in_the_stage_key_and_off_keeps_the_old_key():
+    base = pipeline_preset("default")
+    on = replace(base, ["localization.cascade=nn"])
+    ratio = replace(on, ["localization.cascade_options.ratio_threshold=0.9"])
+    stricter = replace(on, ["localization.cascade_min_inliers=300"])
+    keys = [config_hash(_localization_key(c)) for c in (base, on, ratio, stricter)]
+    assert len(set(keys)) == 4
+    # the cheap matcher's resolved key (its defaults filled in) is part of it
+    assert _localization_key(ratio)["cascade_matching"]["ratio_threshold"] == 0.9
+    assert _localization_key(on)["cascade_matching"]["model"] == "nn"
+    # off: no cascade field in the key, so localization folders made before the cascade stay valid
+    assert not {"cascade", "cascade_options", "cascade_min_inliers"} & set(_localization_key(base)["localization"])
+    assert "cascade_matching" not in _localization_key(base)
+
+
+def test_cascade_config_errors_name_the_key():
+    with pytest.raises(ConfigError, match="localization.cascade: unknown matcher 'nope'"):
+        build_pipeline_config("default", ["localization.cascade=nope"])
+    with pytest.raises(ConfigError, match="localization.cascade_options.ratio"):
+        build_pipeline_config("default", ["localization.cascade=nn", "localization.cascade_options.ratio=0.9"])
+    with pytest.raises(ConfigError, match="localization.cascade_options.ratio_threshold"):
+        build_pipeline_config("default", ["localization.cascade=nn", "localization.cascade_options.ratio_threshold=2"])
+    with pytest.raises(ConfigError, match="localization.cascade_min_inliers"):
+        build_pipeline_config("default", ["localization.cascade=nn", "localization.cascade_min_inliers=-1"])
