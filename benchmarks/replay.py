@@ -3,6 +3,8 @@
     python benchmarks/replay.py --result RUN/runs/<hash>/result.json --benchmark BENCH
     python benchmarks/replay.py --result ... --benchmark ... --rules 64:0.4,100:0.5,150:0.6 \\
         --map num_pairs=5 --map method=frustum,num_pairs=6,min_overlap=0.3
+    python benchmarks/replay.py --result ... --benchmark ... --rules 200:0.5 \\
+        --cascade nn --cascade nn:ratio_threshold=0.9 --cascade nn:min_inliers=300
 
 Matching a pair is deterministic, so what a cheaper configuration would compute is a subset of what
 an `exhaustive` run (every reference pair and every retrieved image matched with LightGlue) already
@@ -20,7 +22,16 @@ stored in its stage folders:
   which is what a run with that map would compute, since the query pairs never use the map's matcher
   when it is the epipolar-guided one (it hands pairs without known poses to its inner matcher).
 
-So this script replays them with PnP and triangulation only, no matcher: for each map (the run's own,
+* **the matching cascade** (`--cascade MODEL[:KEY=VALUE,...]`: `localization.cascade` with the cheap
+  matcher's `matching` keys as `cascade_options`, `min_inliers=N` as `cascade_min_inliers`) needs the
+  cheap matcher's matches of every query pair: they are computed here, timed, and each rule is replayed
+  with the cascade on the run's own map; the run's matcher is then "called" only for the queries whose
+  cheap pose failed the rule (its stored matches). The cascade table gives the configured matcher's
+  pairs per query with and without the cascade (the calls saved), the cheap matcher's, the measured
+  PnP seconds per query and the s/query estimate: PnP as measured + each matcher's pairs at its s/pair
+  (the run's own for its matcher, as measured here for the cheap one).
+
+So this script replays them with PnP and triangulation only, no matcher (but the cheap one): for each map (the run's own,
 then each `--map`) it triangulates the model and localizes every query with the full top-n and with
 each rule, and prints the matching each would need (reference pairs, retrieved images per query),
 the recall per condition at the first evaluation threshold and the queries lost or gained against
@@ -80,6 +91,107 @@ def _parse_map(text: str) -> dict[str, dict[str, str]]:
     return out
 
 
+def _parse_cascade(text: str) -> tuple[str, dict[str, str], int]:
+    """``MODEL[:KEY=VALUE,...]`` → (model, cheap matcher keys, cascade_min_inliers)."""
+    model, _, rest = text.partition(":")
+    options: dict[str, str] = {}
+    min_inliers = 0
+    for item in filter(None, rest.split(",")):
+        key, sep, value = item.partition("=")
+        if not sep:
+            raise SystemExit(f"--cascade: {item!r} is not KEY=VALUE (a matching key, or min_inliers)")
+        if key.strip() == "min_inliers":
+            min_inliers = int(value)
+        else:
+            options[key.strip()] = value.strip()
+    if not model:
+        raise SystemExit(f"--cascade: {text!r} names no matcher (e.g. nn or nn:ratio_threshold=0.9)")
+    return model, options, min_inliers
+
+
+def _cheap_matches(spec: str, ctx: dict, out: Path) -> tuple[Path, float, dict, int]:
+    """The cheap matcher's matches of every query pair of the run (timed): (file, s/pair, its
+    cascade_options as typed, cascade_min_inliers)."""
+    from semloc.config import replace
+    from semloc.matching.base import MatcherConfig
+    from semloc.matching.match import match
+
+    model, options, min_inliers = _parse_cascade(spec)
+    mconf = replace(MatcherConfig(model=model), [f"{k}={v}" for k, v in options.items()])
+    typed = {k: getattr(mconf, k) for k in options}
+    t0 = time.perf_counter()
+    match(ctx["qpairs"], ctx["features"], mconf, out, features_ref=ctx["features"])
+    return out, (time.perf_counter() - t0) / max(ctx["n_q_pairs"], 1), typed, min_inliers
+
+
+def _replay_cascades(ctx: dict, tmp: Path) -> list[dict]:
+    """Each ``--cascade`` with each rule, on the run's map: the configured matcher's pairs with and
+    without it, the cheap matcher's, recall, s/query (see the module docstring)."""
+    rows = []
+    lg_s = ctx["q_seconds"] / max(ctx["n_q_pairs"], 1)
+    cheap_files = {spec: _cheap_matches(spec, ctx, tmp / f"cheap-{i}.h5") for i, spec in enumerate(ctx["cascades"])}
+    for rule in ctx["rules"]:
+        base_metrics, base_log = ctx["replay_log"](rule, None)
+        for spec in [None, *ctx["cascades"]]:
+            cheap_s, accepted, saved = 0.0, 0, 0
+            metrics, log = base_metrics, base_log
+            if spec is not None:
+                path, cheap_s, options, min_inl = cheap_files[spec]
+                metrics, log = ctx["replay_log"](rule, (spec.partition(":")[0], options, min_inl, path))
+                accepted = sum(1 for r in log.values() if r.cascade == "accepted")
+                # an escalated query matches what it matched without the cascade
+                saved = sum(len(base_log[q].matched) for q, r in log.items() if r.cascade == "accepted")
+            full = sum(len(r.matched) for r in log.values() if r.cascade != "accepted")
+            cheap = sum(len(r.cascade_matched) for r in log.values())
+            pnp = sum(r.time_s for r in log.values())
+            n = max(len(log), 1)
+            rows.append(
+                {
+                    "rule": list(rule),
+                    "cascade": spec or "",
+                    "accepted": accepted,
+                    "matcher_pairs_per_query": round(full / n, 3),
+                    "matcher_pairs_saved": saved,
+                    "cheap_pairs_per_query": round(cheap / n, 3),
+                    "pnp_s_per_query": round(pnp / n, 4),
+                    "cheap_s_per_pair": round(cheap_s, 5),
+                    "matcher_s_per_pair": round(lg_s, 4),
+                    "s_per_query": round((pnp + full * lg_s + cheap * cheap_s) / n, 3),
+                    "recall": {c: metrics["recall"][c] for c in ctx["conditions"]},
+                    "lost": sorted(q for q in ctx["gt"] if ctx["worse"](ctx["run_metrics"], metrics, q)),
+                    "gained": sorted(q for q in ctx["gt"] if ctx["worse"](metrics, ctx["run_metrics"], q)),
+                    "accepted_queries": sorted(q for q, r in log.items() if r.cascade == "accepted"),
+                }
+            )
+    return rows
+
+
+def _print_cascades(rows: list[dict], label: str, conditions: list[str]) -> None:
+    print()
+    print(
+        f"### The matching cascade on the run's map (recall at {label}; s/query = PnP as measured + "
+        "the run's matcher pairs at its s/pair + the cheap pairs at theirs)"
+    )
+    print()
+    head = ["rule", "cascade", "accepted", "matcher pairs/query", "saved", "cheap pairs/query", "PnP s/query"]
+    head += ["s/query", *conditions, "lost", "gained"]
+    print("| " + " | ".join(head) + " |")
+    print("|" + "|".join(["---"] * 2 + ["---:"] * (len(head) - 2)) + "|")
+    for r in rows:
+        cells = [f"{100 * r['recall'][c][label]:.1f}" for c in conditions]
+        print(
+            f"| {r['rule'][0]}:{r['rule'][1]:g} | {r['cascade'] or '—'} | {r['accepted']} | "
+            f"{r['matcher_pairs_per_query']:.2f} | {r['matcher_pairs_saved']} | {r['cheap_pairs_per_query']:.2f} | "
+            f"{r['pnp_s_per_query']:.3f} | {r['s_per_query']:.3f} | " + " | ".join(cells) + f" | {len(r['lost'])} | "
+            f"{len(r['gained'])} |"
+        )
+    if rows:
+        r = rows[0]
+        print()
+        print(f"(the run's matcher: {r['matcher_s_per_pair']:.3f} s/pair; cheap matchers as measured here: ", end="")
+        print(", ".join(f"{x['cascade']} {x['cheap_s_per_pair']:.4f} s/pair" for x in rows if x["cascade"]) + ")")
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--result", type=Path, required=True, help="runs/<hash>/result.json of an exhaustive run")
@@ -96,6 +208,15 @@ def main(argv: list[str] | None = None) -> int:
         help="a map variant (repeatable): reference_pairs keys (triangulated from the run's stored matches, "
         "pairs it did not match are matched with its matcher); keys starting with matching. re-match the variant's reference pairs with that "
         "matcher (e.g. matching.model=guided); keys starting with mapping. change the triangulation",
+    )
+    parser.add_argument(
+        "--cascade",
+        dest="cascades",
+        action="append",
+        default=[],
+        metavar="MODEL[:KEY=VALUE,...]",
+        help="a cheap matcher for localization.cascade (repeatable), e.g. nn or nn:ratio_threshold=0.9; "
+        "min_inliers=N sets cascade_min_inliers; replayed with each rule on the run's map",
     )
     parser.add_argument("--min-correspondences", type=int, default=24, help="progressive_min_correspondences")
     parser.add_argument("--json", type=Path, help="also write the numbers here")
@@ -149,7 +270,7 @@ def main(argv: list[str] | None = None) -> int:
     def worse(a, b, name: str) -> bool:  # b misses a threshold that a meets
         return any(x and not y for x, y in zip(correct(a, name), correct(b, name), strict=True))
 
-    def replay(model: Path, tmp: Path, rule: tuple[int, float] | None):
+    def replay(model: Path, tmp: Path, rule: tuple[int, float] | None, cascade=None):
         lconf = conf.localization
         if rule is not None:
             lconf = dataclasses.replace(
@@ -159,12 +280,18 @@ def main(argv: list[str] | None = None) -> int:
                 early_stop_inlier_ratio=rule[1],
                 progressive_min_correspondences=args.min_correspondences,
             )
+        cheap_file = None
+        if cascade is not None:  # (model, options, min_inliers, the cheap matches file)
+            lconf = dataclasses.replace(
+                lconf, cascade=cascade[0], cascade_options=cascade[1], cascade_min_inliers=cascade[2]
+            )
+            cheap_file = cascade[3]
         out = tmp / ("full" if rule is None else f"{rule[0]}-{rule[1]}")
-        localize(dataset.queries, model, features, qmatches, qpairs, lconf, out, seed=conf.seed)
+        if cheap_file is not None:
+            out = out.with_name(out.name + "-" + cheap_file.stem)
+        localize(dataset.queries, model, features, qmatches, qpairs, lconf, out, seed=conf.seed, cascade=cheap_file)
         log = read_log(out / "log.jsonl")
-        metrics = evaluate({k: v.pose for k, v in log.items()}, gt, conds, conf.evaluation)
-        matched = sum(len(r.matched) if rule is not None else len(r.retrieved) for r in log.values())
-        return metrics, matched / max(len(log), 1), sum(1 for r in log.values() if r.stop == "early")
+        return evaluate({k: v.pose for k, v in log.items()}, gt, conds, conf.evaluation), log
 
     run_log = read_log(_stage_output(result, "localization", "log"))
     run_metrics = evaluate({k: v.pose for k, v in run_log.items()}, gt, conds, conf.evaluation)
@@ -229,7 +356,10 @@ def main(argv: list[str] | None = None) -> int:
             variants.append((text, model, len(pairs), int(stats["num_points3D"]), seconds))
         for v_idx, (name, model, n_pairs, n_points, map_seconds) in enumerate(variants):
             for rule in [None, *rules]:
-                metrics, matched, early = replay(model, Path(tmp_root) / f"loc{v_idx}", rule)
+                metrics, log = replay(model, Path(tmp_root) / f"loc{v_idx}", rule)
+                pairs_used = sum(len(r.matched) if rule is not None else len(r.retrieved) for r in log.values())
+                matched = pairs_used / max(len(log), 1)
+                early = sum(1 for r in log.values() if r.stop == "early")
                 lost = sorted(q for q in gt if worse(run_metrics, metrics, q))
                 gained = sorted(q for q in gt if worse(metrics, run_metrics, q))
                 rows.append(
@@ -250,6 +380,24 @@ def main(argv: list[str] | None = None) -> int:
                         "matching_s": round(map_seconds + q_seconds * matched * len(gt) / max(n_q_pairs, 1), 1),
                     }
                 )
+        cascade_rows: list[dict] = []
+        if args.cascades:
+            tmp_c = Path(tmp_root) / "cascade"
+            tmp_c.mkdir()
+            ctx = {
+                "qpairs": qpairs,
+                "features": features,
+                "n_q_pairs": n_q_pairs,
+                "q_seconds": q_seconds,
+                "rules": rules,
+                "cascades": args.cascades,
+                "conditions": conditions,
+                "gt": gt,
+                "run_metrics": run_metrics,
+                "worse": worse,
+                "replay_log": lambda rule, cascade: replay(run_model, tmp_c, rule, cascade),
+            }
+            cascade_rows = _replay_cascades(ctx, tmp_c)
     print(
         f"## Replay of {args.result.parent.name} on {dataset.name}: {len(gt)} queries, recall at {label} "
         f"(lost / gained: at any of {', '.join(t.label for t in thresholds)}); "
@@ -283,8 +431,10 @@ def main(argv: list[str] | None = None) -> int:
         if r["lost"] or r["gained"]:
             rule = "full top-n" if r["rule"] is None else f"{r['rule'][0]}:{r['rule'][1]:g}"
             print(f"- {r['map']} / {rule}: lost {', '.join(r['lost']) or '—'}; gained {', '.join(r['gained']) or '—'}")
+    if cascade_rows:
+        _print_cascades(cascade_rows, label, conditions)
     if args.json:
-        args.json.write_text(json.dumps({"label": label, "rows": rows}, indent=2) + "\n")
+        args.json.write_text(json.dumps({"label": label, "rows": rows, "cascade": cascade_rows}, indent=2) + "\n")
     return 0
 
 

@@ -168,6 +168,7 @@ XDIST_GROUPS = {
         "tests/test_benchmark_scripts.py",
         "tests/test_retrieval_index.py",
         "tests/test_diagnose.py",
+        "tests/test_cascade.py",
     ),
     "killed_experiment": ("tests/test_experiments.py", "tests/test_report.py"),
 }

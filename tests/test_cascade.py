@@ -169,3 +169,64 @@ def test_cascade_config_errors_name_the_key():
         build_pipeline_config("default", ["localization.cascade=nn", "localization.cascade_options.ratio_threshold=2"])
     with pytest.raises(ConfigError, match="localization.cascade_min_inliers"):
         build_pipeline_config("default", ["localization.cascade=nn", "localization.cascade_min_inliers=-1"])
+
+
+# -- real descriptors: the rendered tiny benchmark, LightGlue behind mutual nearest neighbours --------
+
+
+class CachedMatcher(Counting):
+    """An on-demand matcher whose answers are kept across runs (LightGlue is deterministic on the CPU;
+    each run's calls are counted all the same)."""
+
+    def __init__(self, matcher):
+        self.matcher, self.cache = matcher, {}
+        super().__init__(self._answer, matcher.info()["matcher"])
+
+    def _answer(self, query: str, reference: str) -> np.ndarray:
+        if (query, reference) not in self.cache:
+            self.cache[query, reference] = self.matcher(query, reference)
+        return self.cache[query, reference]
+
+    def info(self) -> dict:
+        return self.matcher.info()
+
+
+@pytest.mark.slow  # LightGlue on about 40 tiny pairs
+def test_cascade_on_tiny_saves_lightglue_calls_and_never_meets_gives_lightglue(tiny_pipeline_run, tmp_path):
+    """ALIKED features of the rendered benchmark, LightGlue as the configured matcher and mutual
+    nearest neighbours as the cheap one: queries whose NN pose passes the rule are taken from NN
+    (recorded, no LightGlue call), LightGlue is called fewer times in all; a threshold nobody meets
+    gives the LightGlue log."""
+    from semloc.matching.base import MatcherConfig
+    from semloc.matching.on_demand import OnDemandMatcher
+
+    run, conf, dataset = tiny_pipeline_run["result"], tiny_pipeline_run["conf"], tiny_pipeline_run["dataset"]
+    feats = run.stages["features"].outputs["features"]
+    model = run.stages["mapping"].outputs["model"]
+    pairs = run.stages["query_pairs"].outputs["pairs"]
+    rule = dict(early_stop_inliers=60, early_stop_inlier_ratio=0.4)
+    loc = dataclasses.replace(conf.localization, progressive=True, **rule)
+    lightglue = CachedMatcher(OnDemandMatcher(MatcherConfig(model="lightglue", features="aliked"), feats, feats))
+    logs, calls = {}, {}
+    for name, extra in (("plain", {}), ("cascade", {"cascade": "nn"}), ("never", {"cascade": "nn"})):
+        lconf = dataclasses.replace(loc, **extra, cascade_min_inliers=10**6 if name == "never" else 0)
+        lightglue.calls = {}
+        with OnDemandMatcher(MatcherConfig(model="nn"), feats, feats, tmp_path / f"{name}-nn.h5") as nn:
+            cheap = {"cascade": nn} if lconf.cascade else {}
+            out = tmp_path / name
+            localize(dataset.queries, model, feats, None, pairs, lconf, out, seed=0, match_fn=lightglue, **cheap)
+        logs[name], calls[name] = read_log(out / "log.jsonl"), dict(lightglue.calls)
+    plain, casc, never = logs["plain"], logs["cascade"], logs["never"]
+    accepted = [r for r in casc.values() if r.cascade == "accepted"]
+    assert accepted, {r.name: r.cascade_stop_reason for r in casc.values()}
+    assert len(accepted) < len(casc)  # and some queries needed LightGlue
+    for r in accepted:
+        assert r.matcher == "nn" and r.precision == "float32" and calls["cascade"].get(r.name, 0) == 0
+        assert r.num_inliers >= 60 and r.num_inliers >= 0.4 * r.num_correspondences and not r.fallback
+    for r in casc.values():
+        if r.cascade == "escalated":
+            assert r.matcher == "lightglue" and _same_but_cascade(r, plain[r.name]), r.name
+    assert sum(calls["cascade"].values()) < sum(calls["plain"].values())
+    assert calls["never"] == calls["plain"]
+    assert all(r.cascade == "escalated" for r in never.values())
+    assert all(_same_but_cascade(never[q], plain[q]) for q in plain)

@@ -436,6 +436,71 @@ def test_progressive_map_matches_only_the_images_it_needs(lund_cache, tmp_path):
     assert {"matching", "pose", "total"} <= set(early.timings)
 
 
+class _CountingMatcher:
+    """A map's matcher that counts its calls."""
+
+    def __init__(self, matcher):
+        self.matcher, self.name, self.calls = matcher, matcher.name, 0
+
+    def __call__(self, f0, f1):
+        self.calls += 1
+        return self.matcher(f0, f1)
+
+
+@pytest.mark.slow  # the shared SIFT map takes ~15 s to build (~60 s on a loaded machine)
+def test_map_cascade_takes_the_cheap_pose_only_under_the_rule(fast_map):
+    """``Map.localize`` runs the same cascade as the pipeline (``localization.cascade``): with the map's
+    photos matched by Sinkhorn and mutual nearest neighbours as the cheap matcher, a photo whose NN pose
+    passes the early-stop rule is localized without a Sinkhorn call and says so; with a threshold nobody
+    meets it is localized exactly as without the cascade."""
+    from semloc.config import replace
+    from semloc.map import Map
+
+    base = Map.load(fast_map)
+    rule = {"early_stop_inliers": 30, "early_stop_inlier_ratio": 0.4}
+    sinkhorn = {"model": "sinkhorn", "sinkhorn_iterations": 50, "temperature": 0.01, "match_threshold": 0.3}
+
+    def variant(**loc) -> Map:
+        conf = replace(base.conf, {"matching": sinkhorn, "localization": {**rule, **loc}})
+        m = Map(base.path, base.manifest, conf)
+        m.matcher = _CountingMatcher(m.matcher)  # type: ignore[assignment]
+        return m
+
+    plain, cascade = variant(), variant(cascade="nn", cascade_options={"ratio_threshold": 0.9})
+    never = variant(cascade="nn", cascade_options={"ratio_threshold": 0.9}, cascade_min_inliers=10**6)
+    photo = LUND_IMAGES / "DSC_0005.JPG"
+    p, c, n = (m.localize(photo) for m in (plain, cascade, never))
+    assert p.success and p.matcher == "sinkhorn" and p.cascade == "" and plain.matcher.calls == len(p.matched) >= 1
+    assert c.success and c.cascade == "accepted" and c.matcher == "nn" and cascade.matcher.calls == 0
+    assert c.matched == c.cascade_matched == c.retrieved[: len(c.matched)] and c.num_inliers >= 30
+    dt, dr = pose_error(Pose.from_qt(c.qvec, c.tvec), Pose.from_qt(p.qvec, p.tvec))
+    assert dt < 0.05 * median_spacing(gt_poses()) and dr < 0.5, (dt, dr)
+    assert n.cascade == "escalated" and n.matcher == "sinkhorn" and never.matcher.calls == plain.matcher.calls
+    keep = ("qvec", "tvec", "num_inliers", "num_matches", "matched", "success", "inliers", "confidence")
+    assert {k: getattr(n, k) for k in keep} == {k: getattr(p, k) for k in keep}
+    assert n.cascade_matched == n.retrieved and "cascade" in n.to_dict()
+
+
+@pytest.mark.slow  # XFeat + LighterGlue on the Lund photos: about a minute on a loaded 2-core machine
+def test_realtime_map_localizes_a_held_out_lund_photo(lund_cache, tmp_path):
+    """``semloc map build --preset realtime`` (XFeat + LighterGlue) builds a map of eleven photos that
+    localizes the twelfth within a few percent of the camera spacing, and ``Map.load`` (what
+    ``semloc serve`` and ``semloc localize`` open) takes it."""
+    from semloc.map import Map
+
+    held = "DSC_0005.JPG"
+    model = write_fold_model(tmp_path / "model", exclude=held)
+    sets = ["retrieval.num_loc=4", "retrieval.num_clusters=32", "mapping.num_threads=1"]
+    args = ["--images", LUND_IMAGES, "--colmap", model, "--output", tmp_path / "map", "--cache", lund_cache]
+    assert cli("map", "build", *args, "--preset", "realtime", *[a for kv in sets for a in ("--set", kv)]) == 0
+    m = Map.load(tmp_path / "map")
+    assert (m.conf.features.model, m.conf.matching.model) == ("xfeat", "lighterglue")
+    res = m.localize(LUND_IMAGES / held)
+    assert res.success and res.matcher == "lighterglue" and res.num_inliers >= 50, res.reason
+    dt, dr = pose_error(Pose.from_qt(res.qvec, res.tvec), gt_poses()[held])
+    assert dt < 0.05 * median_spacing(gt_poses()) and dr < 1.0, (dt, dr)
+
+
 def _tree_state(root: Path) -> dict[str, tuple[int, int]]:
     return {p.relative_to(root).as_posix(): (p.stat().st_size, p.stat().st_mtime_ns) for p in root.rglob("*")}
 

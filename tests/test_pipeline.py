@@ -140,6 +140,32 @@ def test_presets_load(name):
         assert conf.retrieval.num_loc == 50 and conf.features.resize_max == 1024
 
 
+def test_realtime_preset_is_xfeat_and_lighterglue_for_run_map_and_benchmarks():
+    """``realtime`` as ``semloc run --config`` / ``semloc map build --preset`` take it (on ``default``)
+    and as benchmarks/speed.py does (on a benchmark preset): XFeat features, LighterGlue (which
+    accepts them) for map and queries, progressive localization; every key valid."""
+    from semloc.config import to_dict
+    from semloc.features.base import EXTRACTORS
+    from semloc.map.build import map_config
+    from semloc.matching.base import MATCHERS
+    from semloc.pipeline.presets import build_pipeline_config, preset_dict
+
+    run, mapped, bench = (
+        build_pipeline_config("realtime", []),
+        map_config("realtime"),
+        build_pipeline_config("realtime", [], base="synth-tiny"),
+    )
+    for conf in (run, mapped, bench):
+        assert conf.features.model == "xfeat" and conf.features.max_keypoints == 2048
+        assert conf.matching.model == "lighterglue" and conf.matching.features == ""
+        assert EXTRACTORS.get("xfeat").family in MATCHERS.get("lighterglue").accepts
+        assert conf.localization.progressive
+    assert to_dict(run) == to_dict(mapped)
+    # the overlay sets only features, matching and localization: pairs, mapping, retrieval are the base's
+    assert set(preset_dict("realtime")) == {"features", "matching", "localization"}
+    assert bench.retrieval.num_loc == pipeline_preset("synth-tiny").retrieval.num_loc
+
+
 def test_unknown_config_key_is_a_clear_error():
     from semloc.config import ConfigError
     from semloc.pipeline.presets import build_pipeline_config
