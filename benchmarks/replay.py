@@ -160,6 +160,9 @@ def _replay_cascades(ctx: dict, tmp: Path) -> list[dict]:
                     "recall": {c: metrics["recall"][c] for c in ctx["conditions"]},
                     "lost": sorted(q for q in ctx["gt"] if ctx["worse"](ctx["run_metrics"], metrics, q)),
                     "gained": sorted(q for q in ctx["gt"] if ctx["worse"](metrics, ctx["run_metrics"], q)),
+                    # against the same rule without the cascade (what turning it on changes)
+                    "lost_vs_rule": sorted(q for q in ctx["gt"] if ctx["worse"](base_metrics, metrics, q)),
+                    "gained_vs_rule": sorted(q for q in ctx["gt"] if ctx["worse"](metrics, base_metrics, q)),
                     "accepted_queries": sorted(q for q, r in log.items() if r.cascade == "accepted"),
                 }
             )
@@ -174,7 +177,7 @@ def _print_cascades(rows: list[dict], label: str, conditions: list[str]) -> None
     )
     print()
     head = ["rule", "cascade", "accepted", "matcher pairs/query", "saved", "cheap pairs/query", "PnP s/query"]
-    head += ["s/query", *conditions, "lost", "gained"]
+    head += ["s/query", *conditions, "lost", "gained", "lost vs rule", "gained vs rule"]
     print("| " + " | ".join(head) + " |")
     print("|" + "|".join(["---"] * 2 + ["---:"] * (len(head) - 2)) + "|")
     for r in rows:
@@ -183,13 +186,20 @@ def _print_cascades(rows: list[dict], label: str, conditions: list[str]) -> None
             f"| {r['rule'][0]}:{r['rule'][1]:g} | {r['cascade'] or '—'} | {r['accepted']} | "
             f"{r['matcher_pairs_per_query']:.2f} | {r['matcher_pairs_saved']} | {r['cheap_pairs_per_query']:.2f} | "
             f"{r['pnp_s_per_query']:.3f} | {r['s_per_query']:.3f} | " + " | ".join(cells) + f" | {len(r['lost'])} | "
-            f"{len(r['gained'])} |"
+            f"{len(r['gained'])} | {len(r['lost_vs_rule'])} | {len(r['gained_vs_rule'])} |"
         )
     if rows:
-        r = rows[0]
+        speeds = {x["cascade"]: x["cheap_s_per_pair"] for x in rows if x["cascade"]}
         print()
-        print(f"(the run's matcher: {r['matcher_s_per_pair']:.3f} s/pair; cheap matchers as measured here: ", end="")
-        print(", ".join(f"{x['cascade']} {x['cheap_s_per_pair']:.4f} s/pair" for x in rows if x["cascade"]) + ")")
+        print(
+            f"(the run's matcher: {rows[0]['matcher_s_per_pair']:.3f} s/pair; cheap matchers as measured here: ", end=""
+        )
+        print(", ".join(f"{name} {sec:.4f} s/pair" for name, sec in speeds.items()) + ")")
+        for r in rows:
+            if r["lost_vs_rule"] or r["gained_vs_rule"]:
+                rule = f"{r['rule'][0]}:{r['rule'][1]:g}"
+                lost, gained = ", ".join(r["lost_vs_rule"]) or "—", ", ".join(r["gained_vs_rule"]) or "—"
+                print(f"- {rule} + {r['cascade']} against {rule} alone: lost {lost}; gained {gained}")
 
 
 def main(argv: list[str] | None = None) -> int:

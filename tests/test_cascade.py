@@ -230,3 +230,48 @@ def test_cascade_on_tiny_saves_lightglue_calls_and_never_meets_gives_lightglue(t
     assert calls["never"] == calls["plain"]
     assert all(r.cascade == "escalated" for r in never.values())
     assert all(_same_but_cascade(never[q], plain[q]) for q in plain)
+
+
+@pytest.mark.slow  # two spawned workers import torch
+def test_cascade_on_worker_processes_is_the_local_one(tiny_pipeline_run, tmp_path):
+    """With ``executor.kind=processes`` each worker builds both matchers, the driver stores what each
+    matched: the same log (accepted / escalated, poses) and the same two matches files as locally."""
+    from semloc.io.h5 import iter_entries
+    from semloc.matching.base import MatcherConfig
+    from semloc.matching.on_demand import OnDemandMatcher
+    from semloc.runtime.executor import ExecutorConfig
+
+    run, conf, dataset = tiny_pipeline_run["result"], tiny_pipeline_run["conf"], tiny_pipeline_run["dataset"]
+    feats = run.stages["features"].outputs["features"]
+    model = run.stages["mapping"].outputs["model"]
+    pairs = run.stages["query_pairs"].outputs["pairs"]
+    loc = dataclasses.replace(
+        conf.localization, progressive=True, early_stop_inliers=60, early_stop_inlier_ratio=0.4, cascade="nn"
+    )
+    cheap_conf = MatcherConfig(model="nn", ratio_threshold=0.9)
+    logs, stored = {}, {}
+    for kind in ("local", "processes"):
+        out = tmp_path / kind
+        executor = ExecutorConfig(kind=kind, num_workers=2, num_cpus=1, chunk_size=2)
+        with (
+            OnDemandMatcher(conf.matching, feats, feats, out / "matches.h5") as full,
+            OnDemandMatcher(cheap_conf, feats, feats, out / "cascade.h5") as cheap,
+        ):
+            localize(
+                dataset.queries, model, feats, None, pairs, loc, out, seed=0, match_fn=full, cascade=cheap,
+                executor=executor,
+            )  # fmt: skip
+        logs[kind] = read_log(out / "log.jsonl")
+        stored[kind] = {f: dict(iter_entries(out / f)) for f in ("matches.h5", "cascade.h5")}
+    local, pooled = logs["local"], logs["processes"]
+    assert {r.cascade for r in local.values()} == {"accepted", "escalated"}  # both paths exercised
+    for name, a in local.items():
+        b = pooled[name]
+        assert (a.cascade, a.matched, a.cascade_matched, a.num_inliers, a.matcher) == (
+            b.cascade, b.matched, b.cascade_matched, b.num_inliers, b.matcher
+        ), name  # fmt: skip
+        assert np.allclose(a.qvec, b.qvec) and np.allclose(a.tvec, b.tvec), name
+    for f in ("matches.h5", "cascade.h5"):
+        assert stored["local"][f].keys() == stored["processes"][f].keys() and stored["local"][f], f
+    # every pair the cheap matcher matched is stored, in its own file
+    assert len(stored["local"]["cascade.h5"]) == sum(len(r.cascade_matched) for r in local.values())

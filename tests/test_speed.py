@@ -540,6 +540,7 @@ def test_replay_reproduces_the_run_and_replays_other_maps_and_rules(tiny_pipelin
     out = tmp_path / "replay.json"
     argv = ["--result", str(run.run_dir / "result.json"), "--benchmark", str(tiny_pipeline_run["root"])]
     argv += ["--rules", "30:0.3", "--map", "num_pairs=3", "--map", "num_pairs=7", "--map", "matching.mutual=false"]
+    argv += ["--cascade", "nn:ratio_threshold=0.9"]
     assert replay.main([*argv, "--json", str(out)]) == 0
     rows = json.loads(out.read_text())["rows"]
     label = json.loads(out.read_text())["label"]
@@ -554,3 +555,11 @@ def test_replay_reproduces_the_run_and_replays_other_maps_and_rules(tiny_pipelin
     rematched = by[("matching.mutual=false", None)]
     assert rematched["reference_pairs"] == stored and rematched["reference_matching_s"] > 0
     assert rematched["model_points"] != own["model_points"]  # one-way NN matches triangulate another model
+    # the cascade (the run's NN behind NN with a ratio test): its accepted queries need no call of the
+    # run's matcher, which saves what they matched without the cascade
+    plain, casc = json.loads(out.read_text())["cascade"]
+    assert plain["cascade"] == "" and casc["cascade"] == "nn:ratio_threshold=0.9" and casc["accepted"] >= 1
+    n = len(tiny_pipeline_run["dataset"].queries)
+    saved = (plain["matcher_pairs_per_query"] - casc["matcher_pairs_per_query"]) * n
+    assert casc["matcher_pairs_saved"] == round(saved) > 0 and casc["cheap_pairs_per_query"] > 0
+    assert plain["recall"]["all"][label] == by[("the run's", (30, 0.3))]["recall"]["all"][label]
