@@ -9,7 +9,8 @@ fixed``); EXIF refined (``refine``); EXIF removed and the focal length estimated
 EXIF removed and the default field of view kept (``fixed``). Prints a markdown table (median / max
 position error in % of the median camera spacing, rotation error, focal-length error against the
 calibrated 1217.69 px, success count) and writes every record to ``WORK/records.json``.
-``--features aliked`` uses ALIKED + LightGlue (the map preset's default; slow on a CPU).
+``--features aliked`` uses ALIKED + LightGlue (the map preset's default; slow on a CPU), ``--features
+realtime`` the ``realtime`` preset (XFeat + LighterGlue).
 """
 
 from __future__ import annotations
@@ -29,6 +30,8 @@ LUND = ROOT / "tests" / "data" / "lund_door"
 NAMES = [f"DSC_{i:04d}.JPG" for i in range(1, 13)]
 SIFT = LUND_SIFT_MAP
 ALIKED = ["retrieval.num_loc=4", "retrieval.num_clusters=32", "mapping.num_threads=1"]
+#: --features → (map preset, --set overrides)
+SETTINGS = {"sift": ("default", SIFT), "aliked": ("default", ALIKED), "realtime": ("realtime", ALIKED)}
 #: (label, EXIF kept, intrinsics given, camera_mode)
 CASES = [
     ("intrinsics given", True, True, "fixed"),
@@ -53,7 +56,7 @@ def fold_model(dst: Path, exclude: str) -> Path:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--work", type=Path, required=True)
-    ap.add_argument("--features", choices=["sift", "aliked"], default="sift")
+    ap.add_argument("--features", choices=sorted(SETTINGS), default="sift")
     args = ap.parse_args()
     logging.basicConfig(level=logging.WARNING)
 
@@ -73,8 +76,8 @@ def main() -> None:
     bare.mkdir(parents=True, exist_ok=True)
     for n in NAMES:
         strip_exif(LUND / "images" / n, bare / n)
-    settings = SIFT if args.features == "sift" else ALIKED
-    sets = [a for kv in settings for a in ("--set", kv)]
+    preset, settings = SETTINGS[args.features]
+    sets = ["--preset", preset, *[a for kv in settings for a in ("--set", kv)]]
     records: dict[str, dict[str, dict]] = {label: {} for label, *_ in CASES}
     for name in NAMES:
         fold = args.work / name.split(".")[0]

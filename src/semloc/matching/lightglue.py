@@ -29,9 +29,12 @@ logger = logging.getLogger(__name__)
 
 
 def features_payload(f: Features, device: str) -> dict[str, torch.Tensor]:
-    """One image's features as the batched dict LightGlue-style models take (B = 1)."""
+    """One image's features as the batched dict LightGlue-style models take (B = 1). Keypoints are
+    clipped into [0, width] × [0, height]: kornia refuses any outside, and semloc's pixel-centre keypoints
+    reach -0.5 (XFeat on upsampled images puts some there)."""
+    kp = np.clip(f.keypoints, 0.0, np.asarray(f.image_size, dtype=f.keypoints.dtype))
     return {
-        "keypoints": torch.from_numpy(f.keypoints).to(device)[None],
+        "keypoints": torch.from_numpy(np.ascontiguousarray(kp)).to(device)[None],
         "descriptors": torch.from_numpy(np.ascontiguousarray(f.descriptors)).to(device)[None],
         "image_size": torch.tensor([f.image_size], dtype=torch.float32, device=device),
     }
