@@ -498,7 +498,7 @@ def test_realtime_map_localizes_a_held_out_lund_photo(lund_cache, tmp_path):
     res = m.localize(LUND_IMAGES / held)
     assert res.success and res.matcher == "lighterglue" and res.num_inliers >= 50, res.reason
     dt, dr = pose_error(Pose.from_qt(res.qvec, res.tvec), gt_poses()[held])
-    assert dt < 0.05 * median_spacing(gt_poses()) and dr < 1.0, (dt, dr)
+    assert dt < 0.05 * median_spacing(gt_poses()) and dr < 0.2, (dt, dr)  # measured: 2.6 %, 0.04°
 
 
 def _tree_state(root: Path) -> dict[str, tuple[int, int]]:
