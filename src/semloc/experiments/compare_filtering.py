@@ -51,7 +51,12 @@ def parse_variants(text: str) -> list[str]:
 def variant_settings(variant: str) -> dict[str, Any]:
     """The dotted pipeline keys of a variant (what :func:`run_variant` sets over the config)."""
     side, mode = parse_variant(variant)
-    return {"semantics.filter.side": side, "semantics.filter.mode": mode, "localization.progressive": False}
+    return {
+        "semantics.filter.side": side,
+        "semantics.filter.mode": mode,
+        "localization.progressive": False,
+        "localization.cascade": "",  # every retrieved image matched: no cascade either
+    }
 
 
 def filtering_experiment(
