@@ -5,8 +5,9 @@
 
 Maps are built once under OUTPUT (the Lund door photos without DSC_0006.JPG; the `small` references
 with the synth-small preset) and reused, so both runs localize against the same map files and only
-the localization path differs. Every Lund door photo and the first ``--small-queries`` small queries
-(intrinsics given) are localized in this process. ``--compare`` prints the largest position (map
+the localization path differs. Every Lund door photo (with its COLMAP calibration, or its EXIF focal
+length with ``--lund-exif``) and the first ``--small-queries`` small queries (intrinsics given) are
+localized in this process. ``--compare`` prints the largest position (map
 units) and rotation (degrees) differences per map and exits non-zero when one exceeds the tolerance
 (1e-9 / 1e-6 by default) or a query's success flag differs.
 """
@@ -31,16 +32,19 @@ LUND_HELD_OUT = "DSC_0006.JPG"
 logger = logging.getLogger("map_poses")
 
 
-def lund_map(out: Path) -> tuple[Path, list[tuple[str, Path, dict | None]]]:
+def lund_map(out: Path, calibrated: bool) -> tuple[Path, list[tuple[str, Path, dict | None]]]:
     from semloc.datasets.colmap import load_colmap
     from semloc.map import build_map
+    from semloc.map.api import camera_dict
 
     map_dir = out / "map-lund-door"
     ds = load_colmap(LUND / "images", LUND / "colmap")
     if not (map_dir / "manifest.json").exists():
         refs = [r for r in ds.references if r.name != LUND_HELD_OUT]
         build_map(LUND / "images", replace(ds, references=refs), map_dir, overwrite=True)
-    return map_dir, [(r.name, LUND / "images" / r.name, None) for r in ds.references]
+    return map_dir, [
+        (r.name, LUND / "images" / r.name, camera_dict(r.camera) if calibrated else None) for r in ds.references
+    ]
 
 
 def small_map(out: Path, small_dir: Path | None, num_queries: int) -> tuple[Path, list[tuple[str, Path, dict | None]]]:
@@ -76,8 +80,13 @@ def localize_all(map_dir: Path, photos: list[tuple[str, Path, dict | None]]) -> 
 
 
 def _rotation_deg(q0: list[float], q1: list[float]) -> float:
-    d = abs(float(np.dot(np.asarray(q0) / np.linalg.norm(q0), np.asarray(q1) / np.linalg.norm(q1))))
-    return math.degrees(2 * math.acos(min(1.0, d)))
+    """The angle between two rotations from the chord between their unit quaternions (0 for equal ones,
+    where ``acos`` of a rounded dot product gives ~1e-6°)."""
+    a = np.asarray(q0, dtype=float) / np.linalg.norm(q0)
+    b = np.asarray(q1, dtype=float) / np.linalg.norm(q1)
+    if float(np.dot(a, b)) < 0:
+        b = -b
+    return math.degrees(4 * math.asin(min(1.0, float(np.linalg.norm(a - b)) / 2)))
 
 
 def _center(q: list[float], t: list[float]) -> np.ndarray:
@@ -114,6 +123,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--small-dir", type=Path, help="an already generated small benchmark")
     parser.add_argument("--small-queries", type=int, default=20)
     parser.add_argument("--skip-small", action="store_true")
+    parser.add_argument(
+        "--lund-exif",
+        action="store_true",
+        help="localize the Lund photos from their EXIF focal length (the camera estimation then moves the "
+        "poses between versions that estimate differently) instead of the COLMAP calibration",
+    )
     parser.add_argument("--save", type=Path, help="write the poses to this JSON file")
     parser.add_argument("--compare", type=Path, help="compare with poses saved earlier")
     parser.add_argument("--tol-m", type=float, default=1e-9)
@@ -121,7 +136,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
     args.output.mkdir(parents=True, exist_ok=True)
-    cases = [("lund_door", *lund_map(args.output))]
+    cases = [("lund_door", *lund_map(args.output, calibrated=not args.lund_exif))]
     if not args.skip_small:
         cases.append(("small", *small_map(args.output, args.small_dir, args.small_queries)))
     poses = {label: localize_all(map_dir, photos) for label, map_dir, photos in cases}
