@@ -25,7 +25,6 @@ logs progress or knows about executors: that is the orchestrator's (:mod:`semloc
 
 from __future__ import annotations
 
-import logging
 import time
 import zlib
 from collections import defaultdict
@@ -44,8 +43,6 @@ from semloc.localization.config import LocalizationConfig
 from semloc.localization.model import NO_POINT, ReferenceModel
 from semloc.localization.ransac import CameraFit, PoseEstimate, estimate_pose, weighted_ransac
 from semloc.localization.uncertainty import PoseUncertainty, pose_uncertainty
-
-logger = logging.getLogger(__name__)
 
 #: ``match_fn(query, reference) -> (K, 2)`` int matches (query keypoint index, reference keypoint index)
 MatchFn = Callable[[str, str], np.ndarray]
