@@ -79,6 +79,28 @@ def test_dense_map_is_bit_identical_to_the_packaged_forward(dense_maps):
             assert torch.equal(ours_f, fmap) and torch.equal(ours_s, smap)
 
 
+@pytest.mark.parametrize("channels", [1, 2, 3, 64, 128])
+@pytest.mark.parametrize("threads", [1, 2])
+def test_channel_normalisation_is_torchs_normalize_to_the_bit(channels, threads):
+    """The per-plane norm equals F.normalize(p=2, dim=1) exactly, a zero pixel included (clamped)."""
+    from semloc.features.aliked import normalize_channels_
+
+    g = torch.Generator().manual_seed(channels)
+    feats = torch.randn(1, channels, 37, 53, generator=g) * torch.rand(1, channels, 1, 1, generator=g) * 4
+    feats[..., 5, 7] = 0.0
+    before = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        expected = F.normalize(feats, p=2.0, dim=1)
+        ours = normalize_channels_(feats.clone())
+    finally:
+        torch.set_num_threads(before)
+    assert torch.equal(ours, expected)
+    assert torch.all(ours[..., 5, 7] == 0)
+    half = feats.to(torch.bfloat16)  # other dtypes take torch's own norm
+    assert torch.equal(normalize_channels_(half.clone()), half.div(half.norm(2, 1, keepdim=True).clamp_min(1e-12)))
+
+
 _RSS_PROBE = """
 import json, os, sys
 import numpy as np
