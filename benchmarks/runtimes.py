@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import argparse
 import logging
-import platform
 import statistics
 import time
 from pathlib import Path
@@ -68,32 +67,13 @@ def main(argv: list[str] | None = None) -> int:
     from semloc.features.compiled import runtime_available
     from semloc.io.images import read_image
     from semloc.matching.base import MatcherConfig, build_matcher
-    from semloc.runtime.precision import cpu_flags, cpu_supports_bf16
+    from semloc.runtime.precision import cpu_peak, cpu_supports_bf16
     from semloc.testing import skimage_photo
 
-    flags = cpu_flags()
-    lanes = 16 if "avx512f" in flags else 8
-    clock = args.clock_ghz
-    if clock <= 0:
-        bogomips = [
-            float(line.split(":")[1])
-            for line in Path("/proc/cpuinfo").read_text().splitlines()
-            if line.startswith("bogomips")
-        ]
-        clock = bogomips[0] / 2000 if bogomips else 2.0
-    peak = torch.get_num_threads() * 2 * lanes * 2 * clock  # GFLOP/s
-    model = next(
-        (
-            line.split(":", 1)[1].strip()
-            for line in Path("/proc/cpuinfo").read_text().splitlines()
-            if line.startswith("model name")
-        ),
-        platform.processor(),
-    )
+    cpu = cpu_peak(torch.get_num_threads(), args.clock_ghz)
+    peak = cpu.gflops
     lines = [
-        f"CPU: {model}; {'AVX-512' if lanes == 16 else 'AVX2'}, native bf16: {cpu_supports_bf16()}; "
-        f"{torch.get_num_threads()} threads; peak {peak:.0f} GFLOP/s float32 "
-        f"({torch.get_num_threads()} × 2 FMA × {lanes} lanes × 2 × {clock:.2f} GHz); torch {torch.__version__}",
+        f"CPU: {cpu.describe()}; torch {torch.__version__}",
         "",
         "| model | path | GFLOP | compute-bound | measured | measured ÷ bound | agreement |",
         "|---|---|---:|---:|---:|---:|---|",

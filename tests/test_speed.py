@@ -109,6 +109,19 @@ def test_cgroup_quota_v1_and_v2(tmp_path):
 # -- precision -------------------------------------------------------------------------------------
 
 
+def test_cpu_peak_counts_lanes_fma_units_and_clock():
+    """The benchmarks' float32 peak: threads × 2 FMA × lanes × 2 flop × clock, lanes from the flags."""
+    from semloc.runtime.precision import cpu_flags, cpu_peak
+
+    lanes = 16 if "avx512f" in cpu_flags() else 8
+    peak = cpu_peak(2, clock_ghz=2.5)
+    assert (peak.lanes, peak.threads, peak.clock_ghz) == (lanes, 2, 2.5)
+    assert peak.gflops == pytest.approx(2 * 2 * lanes * 2 * 2.5)
+    assert peak.bound_seconds(peak.gflops * 1e9) == pytest.approx(1.0)
+    assert f"{peak.gflops:.0f} GFLOP/s" in peak.describe()
+    assert cpu_peak(1).clock_ghz > 0  # from BogoMIPS (or 2 GHz where /proc/cpuinfo has none)
+
+
 def test_precision_resolution_and_stage_key(tmp_path):
     from semloc.config import ConfigError, replace
     from semloc.datasets.base import ImageRecord, LocalizationDataset

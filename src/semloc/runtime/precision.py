@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import functools
 import sys
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -48,6 +49,43 @@ def cpu_flags() -> frozenset[str]:
         if line.startswith(("flags", "Features")):
             return frozenset(line.split(":", 1)[1].split())
     return frozenset()
+
+
+@dataclass(frozen=True)
+class CpuPeak:
+    """What ``threads`` cores of this CPU can compute in float32 at most: ``threads`` × 2 FMA units ×
+    (8 lanes with AVX2, 16 with AVX-512) × 2 flop × ``clock_ghz``, the clock from BogoMIPS / 2 unless
+    given. The compute-bound time of a model is its FLOPs ÷ this (the benchmarks' bound column)."""
+
+    gflops: float
+    threads: int
+    lanes: int
+    clock_ghz: float
+    model: str
+
+    def bound_seconds(self, flops: float) -> float:
+        return flops / 1e9 / self.gflops
+
+    def describe(self) -> str:
+        isa = "AVX-512" if self.lanes == 16 else "AVX2"
+        return (
+            f"{self.model}; {isa}, native bf16: {cpu_supports_bf16()}; {self.threads} threads; peak "
+            f"{self.gflops:.0f} GFLOP/s float32 ({self.threads} × 2 FMA × {self.lanes} lanes × 2 × {self.clock_ghz:.2f} GHz)"
+        )
+
+
+def cpu_peak(threads: int, clock_ghz: float = 0.0) -> CpuPeak:
+    """This CPU's float32 peak for ``threads`` threads (see :class:`CpuPeak`)."""
+    try:
+        info = Path("/proc/cpuinfo").read_text().splitlines()
+    except OSError:
+        info = []
+    if clock_ghz <= 0:
+        bogomips = [float(line.split(":")[1]) for line in info if line.startswith("bogomips")]
+        clock_ghz = bogomips[0] / 2000 if bogomips else 2.0
+    model = next((line.split(":", 1)[1].strip() for line in info if line.startswith("model name")), "unknown CPU")
+    lanes = 16 if "avx512f" in cpu_flags() else 8
+    return CpuPeak(threads * 2 * lanes * 2 * clock_ghz, threads, lanes, clock_ghz, model)
 
 
 def cpu_supports_bf16() -> bool:
