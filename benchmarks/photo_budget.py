@@ -6,7 +6,8 @@ time the CPU needs at its float32 peak for the arithmetic of the learned steps (
 
 Every photo is localized with `Map.localize` in this process, after one warm-up localization of the
 first photo; the record's `timings` give decode, features, retrieval, matching and pose. The FLOPs
-are then counted with torch's `FlopCounterMode` on the same inputs: the map's extractor on the photo
+are then counted (`semloc.runtime.flops.count_flops`: torch's `FlopCounterMode` and the CPU's fused
+attention, which it does not count) on the same inputs: the map's extractor on the photo
 and the map's matcher on every map image the localization matched (all retrieved ones, or with
 progressive localization those it needed). Compute-bound time = FLOPs ÷ peak
 (`semloc.runtime.precision.cpu_peak`: threads × 2 FMA × SIMD lanes × 2 × clock). Retrieval and the
@@ -43,11 +44,9 @@ def _photos(args: argparse.Namespace) -> list[tuple[str, Path, dict | None]]:
 
 
 def _flops(fn) -> int:
-    from torch.utils.flop_counter import FlopCounterMode
+    from semloc.runtime.flops import count_flops
 
-    with FlopCounterMode(display=False) as counter:
-        fn()
-    return int(counter.get_total_flops())
+    return count_flops(fn)
 
 
 def measure(map_dir: Path, photos: list[tuple[str, Path, dict | None]]) -> list[dict]:

@@ -11,7 +11,8 @@ the packaged einsum cross-attention against semloc's fused one (``options.attent
 share of identical matches. Times are medians of ``--repeats`` after one warm-up run.
 
 Compute-bound time = FLOPs ÷ peak; peak = threads × 2 FMA units × (8 float32 lanes with AVX2, 16 with
-AVX-512) × 2 flop × clock. FLOPs are those torch's counter sees on the torch path: torchvision's
+AVX-512) × 2 flop × clock. FLOPs are those torch's counter sees on the torch path (with the CPU's fused attention, which it
+lacks: semloc.runtime.flops): torchvision's
 deform_conv2d is not counted (the bound is a lower bound).
 """
 
@@ -41,11 +42,9 @@ def _median_time(fn, repeats: int) -> float:
 
 
 def _flops(fn) -> int:
-    from torch.utils.flop_counter import FlopCounterMode
+    from semloc.runtime.flops import count_flops
 
-    with FlopCounterMode(display=False) as counter:
-        fn()
-    return int(counter.get_total_flops())
+    return count_flops(fn)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -122,6 +122,19 @@ def test_cpu_peak_counts_lanes_fma_units_and_clock():
     assert cpu_peak(1).clock_ghz > 0  # from BogoMIPS (or 2 GHz where /proc/cpuinfo has none)
 
 
+def test_flop_count_includes_the_cpus_fused_attention():
+    """count_flops sees scaled_dot_product_attention on the CPU as torch sees the same maths unfused."""
+    import torch
+
+    from semloc.runtime.flops import attention_flops, count_flops
+
+    g = torch.Generator().manual_seed(0)
+    q, k, v = (torch.randn(1, 4, n, d, generator=g) for n, d in ((64, 32), (80, 32), (80, 16)))
+    fused = count_flops(lambda: torch.nn.functional.scaled_dot_product_attention(q, k, v))
+    unfused = count_flops(lambda: torch.softmax(q @ k.transpose(-1, -2) / 32**0.5, -1) @ v)
+    assert fused == unfused == attention_flops(q.shape, k.shape, v.shape) == 2 * 4 * 64 * 80 * (32 + 16)
+
+
 def test_precision_resolution_and_stage_key(tmp_path):
     from semloc.config import ConfigError, replace
     from semloc.datasets.base import ImageRecord, LocalizationDataset
