@@ -91,7 +91,6 @@ def main(argv: list[str] | None = None) -> int:
     from semloc.runtime.precision import cpu_peak
 
     cpu = cpu_peak(args.threads)
-    peak = cpu.gflops
     print(f"ALIKED-n16 {w}×{h}, {args.keypoints} keypoints, float32, torch; CPU: {cpu.describe()}")
     print("\n| variant | wall / image | CPU / image | GFLOP | compute-bound | wall ÷ bound | features |")
     print("|---|---:|---:|---:|---:|---:|---|")
@@ -112,7 +111,7 @@ def main(argv: list[str] | None = None) -> int:
             feats = np.load(out)
             first = first if first is not None else {k: feats[k] for k in feats.files}
             same = all(np.array_equal(first[k], feats[k]) for k in feats.files)
-            bound = res["flops"] / 1e9 / peak
+            bound = cpu.bound_seconds(res["flops"])
             print(
                 f"| {name} | {1000 * res['wall']:.0f} ms | {1000 * res['cpu']:.0f} ms | {res['flops'] / 1e9:.1f} | "
                 f"{1000 * bound:.0f} ms | {res['wall'] / bound:.1f}× | {'bit-identical' if same else 'DIFFERENT'} |",

@@ -43,17 +43,12 @@ def _photos(args: argparse.Namespace) -> list[tuple[str, Path, dict | None]]:
     return photos
 
 
-def _flops(fn) -> int:
-    from semloc.runtime.flops import count_flops
-
-    return count_flops(fn)
-
-
 def measure(map_dir: Path, photos: list[tuple[str, Path, dict | None]]) -> list[dict]:
     """Per photo: the record's step timings, the FLOPs of its features and of its matched pairs."""
     from semloc.io.features import as_stored
     from semloc.io.images import read_image
     from semloc.map import Map
+    from semloc.runtime.flops import count_flops
 
     the_map = Map.load(map_dir)
     name, path, intrinsics = photos[0]
@@ -62,10 +57,11 @@ def measure(map_dir: Path, photos: list[tuple[str, Path, dict | None]]) -> list[
     for name, path, intrinsics in photos:
         res = the_map.localize(path, intrinsics=intrinsics, name=name)
         image = read_image(path)
-        feats = as_stored(the_map.extractor(image), the_map.conf.features.as_half)
-        extract_flops = _flops(lambda: the_map.extractor(image))
+        extracted = []  # the features, extracted once while their FLOPs are counted
+        extract_flops = count_flops(lambda: extracted.append(the_map.extractor(image)))
+        feats = as_stored(extracted[0], the_map.conf.features.as_half)
         match_flops = sum(
-            _flops(lambda ref=ref: the_map.matcher(feats, the_map.reference_features(ref))) for ref in res.matched
+            count_flops(lambda ref=ref: the_map.matcher(feats, the_map.reference_features(ref))) for ref in res.matched
         )
         rows.append(
             {

@@ -11,9 +11,9 @@ the packaged einsum cross-attention against semloc's fused one (``options.attent
 share of identical matches. Times are medians of ``--repeats`` after one warm-up run.
 
 Compute-bound time = FLOPs ÷ peak; peak = threads × 2 FMA units × (8 float32 lanes with AVX2, 16 with
-AVX-512) × 2 flop × clock. FLOPs are those torch's counter sees on the torch path (with the CPU's fused attention, which it
-lacks: semloc.runtime.flops): torchvision's
-deform_conv2d is not counted (the bound is a lower bound).
+AVX-512) × 2 flop × clock (semloc.runtime.precision.cpu_peak). FLOPs are those torch's counter sees
+on the torch path, with the CPU's fused attention that it lacks added (semloc.runtime.flops):
+torchvision's deform_conv2d is not counted (the bound is a lower bound).
 """
 
 from __future__ import annotations
@@ -41,12 +41,6 @@ def _median_time(fn, repeats: int) -> float:
     return statistics.median(times)
 
 
-def _flops(fn) -> int:
-    from semloc.runtime.flops import count_flops
-
-    return count_flops(fn)
-
-
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--threads", type=int, default=2)
@@ -66,11 +60,11 @@ def main(argv: list[str] | None = None) -> int:
     from semloc.features.compiled import runtime_available
     from semloc.io.images import read_image
     from semloc.matching.base import MatcherConfig, build_matcher
+    from semloc.runtime.flops import count_flops
     from semloc.runtime.precision import cpu_peak, cpu_supports_bf16
     from semloc.testing import skimage_photo
 
     cpu = cpu_peak(torch.get_num_threads(), args.clock_ghz)
-    peak = cpu.gflops
     lines = [
         f"CPU: {cpu.describe()}; torch {torch.__version__}",
         "",
@@ -79,7 +73,7 @@ def main(argv: list[str] | None = None) -> int:
     ]
 
     def row(name: str, path: str, flops: int, seconds: float, agreement: str) -> None:
-        bound = flops / 1e9 / peak
+        bound = cpu.bound_seconds(flops)
         lines.append(
             f"| {name} | {path} | {flops / 1e9:.1f} | {1000 * bound:.0f} ms | {1000 * seconds:.0f} ms | "
             f"{seconds / bound:.1f}× | {agreement} |"
@@ -91,7 +85,7 @@ def main(argv: list[str] | None = None) -> int:
     base = dict(model="aliked", variant="aliked-n16", max_keypoints=1024, resize_max=640, nms_radius=4)
     reference = build_extractor(ExtractorConfig(**base, precision="float32"))
     ref_feats = reference(photo)
-    flops = _flops(lambda: reference(photo))
+    flops = count_flops(lambda: reference(photo))
     paths = [("torch", "float32")] + [(r, "float32") for r in ("onnxruntime", "openvino") if runtime_available(r)]
     if cpu_supports_bf16():
         paths += (
@@ -128,7 +122,7 @@ def main(argv: list[str] | None = None) -> int:
         matcher = build_matcher(conf)
         matcher.check({"family": "aliked", "descriptor_dim": 128})
         matches[attention] = matcher._match(f0, f1)[0]
-        flops = _flops(lambda: matcher._match(f0, f1))
+        flops = count_flops(lambda: matcher._match(f0, f1))
         m0 = matches[attention]
         a = matches["einsum"]
         either = ((a >= 0) | (m0 >= 0)).sum()
