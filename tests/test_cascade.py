@@ -129,6 +129,57 @@ def test_a_threshold_nobody_meets_gives_the_plain_path(scene_queries, tmp_path):
     assert (tmp_path / "never" / "poses.txt").read_bytes() == (tmp_path / "plain" / "poses.txt").read_bytes()
 
 
+def test_rerank_orders_by_the_cheap_matchers_pnp_and_keeps_the_best(scene_queries, tmp_path):
+    """``localization.rerank``: the cheap matcher's matches to each retrieved image alone are checked by
+    PnP; the image whose cheap matches are clean (retrieved last) goes first, the configured matcher
+    then matches only the ``rerank_keep`` best, and with ``cascade_accept: false`` the pose is always the
+    configured matcher's. Each cheap pair is matched once."""
+    s = scene_queries
+    retrieved = retrieved_by_query(s["pairs"])
+    clean, noisy = _pair_fn(s["clean"], s["pairs"]), _pair_fn(s["noisy"], s["pairs"])
+    best = {q: refs[-1] for q, refs in retrieved.items()}  # the last-ranked image holds the clean matches
+    cheap = Counting(lambda q, r: clean(q, r) if r == best[q] else noisy(q, r)[:20], "cheap")
+    full = Counting(clean, "full")
+    conf = _conf(cascade="nn", rerank=True, rerank_keep=1, cascade_accept=False)
+    out = tmp_path / "rerank"
+    localize(s["records"], s["model"], s["features"], None, s["pairs"], conf, out, seed=0, match_fn=full, cascade=cheap)
+    log, summary = read_log(out / "log.jsonl"), json.loads((out / "summary.json").read_text())
+    for q, refs in retrieved.items():
+        r = log[q]
+        assert r.reranked[0] == best[q] and sorted(r.reranked) == sorted(refs), r
+        assert r.rerank_inliers == sorted(r.rerank_inliers, reverse=True) and r.rerank_inliers[0] >= 40
+        assert r.rerank_inliers[1:] == [0] * (len(refs) - 1)  # 20 noisy matches: too few to solve
+        assert r.matched == [best[q]] and r.matcher == "full" and r.cascade == "" and not r.fallback, r
+        assert full.calls[q] == 1 and cheap.calls[q] == len(refs)  # memoized: no second cheap pass
+    assert summary["num_rerank_pairs"] == sum(len(refs) for refs in retrieved.values())
+    # accepting the cheap pose: the cascade's pass runs in the re-ranked order on the same (memoized) matches
+    cheap.calls, full.calls = {}, {}
+    conf = _conf(cascade="nn", rerank=True, early_stop_inliers=40)
+    out = tmp_path / "rerank-accept"
+    localize(s["records"], s["model"], s["features"], None, s["pairs"], conf, out, seed=0, match_fn=full, cascade=cheap)
+    log = read_log(out / "log.jsonl")
+    for q, refs in retrieved.items():
+        assert log[q].cascade == "accepted" and log[q].cascade_matched == [best[q]], log[q]
+        assert full.calls.get(q, 0) == 0 and cheap.calls[q] == len(refs)
+
+
+def test_rerank_config_needs_the_cascade_and_enters_the_key_only_when_set():
+    with pytest.raises(ConfigError, match="localization.rerank: needs localization.cascade"):
+        build_pipeline_config("default", ["localization.rerank=true"])
+    with pytest.raises(ConfigError, match="localization.rerank_keep"):
+        build_pipeline_config("default", ["localization.cascade=nn", "localization.rerank_keep=-1"])
+    on = replace(pipeline_preset("default"), ["localization.cascade=nn"])
+    variants = [
+        replace(on, sets) for sets in ([], ["localization.rerank=true"], ["localization.rerank=true",
+        "localization.rerank_keep=5"], ["localization.cascade_accept=false"])
+    ]  # fmt: skip
+    keys = [_localization_key(c) for c in variants]
+    assert len({config_hash(k) for k in keys}) == 4
+    # at their defaults the later fields are not in the key: cascade folders made before them stay valid
+    assert not {"rerank", "rerank_keep", "cascade_accept"} & set(keys[0]["localization"])
+    assert keys[2]["localization"]["rerank_keep"] == 5 and "cascade_accept" not in keys[2]["localization"]
+
+
 def test_cascade_needs_its_matches_and_progressive(scene_queries, tmp_path):
     s = scene_queries
     with pytest.raises(ConfigError, match="localization.cascade: 'nn' needs progressive: true"):

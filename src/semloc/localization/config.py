@@ -14,13 +14,18 @@ CAMERA_MODES = ("fixed", "refine", "estimate")
 #: the fields of ``localization.cascade``: left out of cache keys while it is off, so the keys of
 #: folders made before it existed stay valid (:func:`key_fields`)
 CASCADE_FIELDS = ("cascade", "cascade_options", "cascade_min_inliers")
+#: fields added after folders were cached, with their defaults: left out of cache keys while they hold
+#: them (a folder made before they existed computed exactly that)
+LATER_DEFAULTS: dict[str, Any] = {"rerank": False, "rerank_keep": 0, "cascade_accept": True}
 
 
 def key_fields(loc: dict[str, Any]) -> dict[str, Any]:
-    """A localization config dict as it enters cache keys: without :data:`CASCADE_FIELDS` when the cascade is off."""
-    if loc.get("cascade"):
-        return dict(loc)
-    return {k: v for k, v in loc.items() if k not in CASCADE_FIELDS}
+    """A localization config dict as it enters cache keys: without :data:`CASCADE_FIELDS` when the cascade is
+    off, and without the :data:`LATER_DEFAULTS` fields that hold their defaults."""
+    drop = {k for k, v in LATER_DEFAULTS.items() if loc.get(k, v) == v}
+    if not loc.get("cascade"):  # the later fields act through the cascade's matcher too
+        drop.update(CASCADE_FIELDS, LATER_DEFAULTS)
+    return {k: v for k, v in loc.items() if k not in drop}
 
 
 @dataclass
@@ -93,6 +98,17 @@ class LocalizationConfig:
     cascade_min_inliers: int = field(
         0, help="cascade: the cheap matcher's pose also needs this many inliers (0 = the early-stop rule alone)"
     )
+    cascade_accept: bool = field(
+        True,
+        help="cascade: accept the cheap matcher's pose when it passes the rule; false = the cheap matcher only "
+        "re-ranks (with rerank) and the configured matcher always gives the pose",
+    )
+    rerank: bool = field(
+        False,
+        help="cascade: before matching, order the retrieved images by the PnP inliers of the cheap matcher's "
+        "matches to each image alone (ties keep the retrieval rank); the fallback is then the best-ranked image",
+    )
+    rerank_keep: int = field(0, help="rerank: match only the first this many re-ranked images (0 = all retrieved)")
 
     def __post_init__(self) -> None:
         check_number(self.ransac_max_error, "ransac_max_error", minimum=0, exclusive_minimum=True)
@@ -127,6 +143,11 @@ class LocalizationConfig:
             self.max_position_uncertainty_ratio, "max_position_uncertainty_ratio", minimum=0, exclusive_minimum=True
         )
         check_number(self.cascade_min_inliers, "cascade_min_inliers", minimum=0)
+        check_number(self.rerank_keep, "rerank_keep", minimum=0)
+        if self.rerank and not self.cascade:
+            raise FieldValueError(
+                "rerank", "needs localization.cascade: the cheap matcher (nn | sinkhorn) that re-ranks"
+            )
         if self.cascade and not self.progressive:
             raise FieldValueError("cascade", f"{self.cascade!r} needs progressive: true (it matches on demand)")
         if self.progressive_min_correspondences < 4:

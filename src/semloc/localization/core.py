@@ -16,7 +16,9 @@ on the same descriptors) runs that progressive pass first; its pose is accepted 
 the same early-stop rule (and ``cascade_min_inliers``) and the pose checks of :func:`_finish`, so it
 never rests on weaker evidence than the configured matcher's would. Otherwise the configured
 matcher's progressive pass runs from scratch, exactly as without the cascade (``cascade`` in the
-result: ``accepted`` or ``escalated``).
+result: ``accepted`` or ``escalated``). With ``conf.rerank`` the cheap matcher first orders the
+retrieved images by the PnP inliers of its matches to each image alone (a cheap geometric check of
+the retrieval, :func:`_rerank`), and both passes go in that order.
 
 Every RANSAC is seeded with :func:`query_seed` (from the seed and the query's name, so a query's
 pose does not depend on which other queries are localized). Nothing here reads or writes a file,
@@ -85,6 +87,10 @@ class QueryResult:
     cascade: str = ""
     cascade_matched: list[str] = field(default_factory=list)  # references the cheap matcher matched
     cascade_stop_reason: str = ""  # the early-stop rule on the cheap matcher's matches
+    #: localization.rerank: the references in re-ranked order and the PnP inliers of the cheap
+    #: matcher's matches to each alone (empty without re-ranking)
+    reranked: list[str] = field(default_factory=list)
+    rerank_inliers: list[int] = field(default_factory=list)
     #: the matcher whose matches gave the pose (e.g. nn | lightglue; set by the orchestrator)
     matcher: str = ""
     #: where the camera came from (given | exif | default-fov), or refined | estimated when its focal
@@ -453,11 +459,18 @@ def _progressive(
     """Progressive localization (:func:`_progressive_pass`), after the cheap ``cascade`` pass when
     one is given: its pose is kept when it stopped early and :func:`_finish` accepts it; otherwise
     the configured matcher's pass runs from scratch (the same seed: the result is that of a run
-    without the cascade, but for the ``cascade*`` fields and the time)."""
+    without the cascade, but for the ``cascade*`` fields and the time). With ``conf.rerank`` the
+    cheap matcher first orders the references (:func:`_rerank`; the first ``rerank_keep`` kept) and
+    both passes go in that order; ``cascade_accept: false`` skips the cheap pass."""
     t0 = time.perf_counter()
     refs = [r for r in retrieved if r in model]
     cheap: _Pass | None = None
-    if cascade is not None:
+    ranked: tuple[list[str], list[int]] | None = None
+    if cascade is not None and conf.rerank:
+        cascade = _memoized(cascade)
+        ranked = _rerank(q, refs, model, cascade, conf)
+        refs = ranked[0][: conf.rerank_keep] if conf.rerank_keep else ranked[0]
+    if cascade is not None and conf.cascade_accept:
         cheap = _progressive_pass(q, refs, model, cascade, conf, conf.cascade_min_inliers)
         if cheap.stop == "early":
             located = _finish_pass(q, cheap, refs, retrieved, model, conf, t0)
@@ -465,6 +478,7 @@ def _progressive(
                 located.result.cascade = "accepted"
                 located.result.cascade_matched = list(cheap.matched)
                 located.result.cascade_stop_reason = cheap.stop_reason
+                _record_rerank(located.result, ranked)
                 return located
             cheap.stop_reason += f"; rejected: {located.result.reason}"
     located = _finish_pass(q, _progressive_pass(q, refs, model, match_fn, conf), refs, retrieved, model, conf, t0)
@@ -472,7 +486,40 @@ def _progressive(
         located.result.cascade = "escalated"
         located.result.cascade_matched = list(cheap.matched)
         located.result.cascade_stop_reason = cheap.stop_reason
+    _record_rerank(located.result, ranked)
     return located
+
+
+def _memoized(match_fn: MatchFn) -> MatchFn:
+    """``match_fn`` that matches each (query, reference) once (re-ranking, then the cascade's pass)."""
+    done: dict[tuple[str, str], np.ndarray] = {}
+
+    def match(query: str, reference: str) -> np.ndarray:
+        if (query, reference) not in done:
+            done[query, reference] = np.asarray(match_fn(query, reference)).reshape(-1, 2)
+        return done[query, reference]
+
+    return match
+
+
+def _rerank(
+    q: _Query, refs: Sequence[str], model: ReferenceModel, match_fn: MatchFn, conf: LocalizationConfig
+) -> tuple[list[str], list[int]]:
+    """``refs`` ordered by the inliers of a PnP-RANSAC on ``match_fn``'s matches to each reference alone
+    (a cheap geometric check of the retrieval; fewer than ``progressive_min_correspondences``
+    correspondences count as 0), most first, ties in retrieval order; and those inlier counts."""
+    inliers = []
+    for ref in refs:
+        corr = correspondences_from_matches(q.name, [(ref, np.asarray(match_fn(q.name, ref)).reshape(-1, 2))], model)
+        est = _solve(q, corr, model, conf) if len(corr) >= conf.progressive_min_correspondences else None
+        inliers.append(est.num_inliers if est is not None else 0)
+    order = sorted(range(len(refs)), key=lambda i: (-inliers[i], i))
+    return [refs[i] for i in order], [inliers[i] for i in order]
+
+
+def _record_rerank(result: QueryResult, ranked: tuple[list[str], list[int]] | None) -> None:
+    if ranked is not None:
+        result.reranked, result.rerank_inliers = list(ranked[0]), [int(n) for n in ranked[1]]
 
 
 def _finish_pass(

@@ -132,6 +132,8 @@ class LocalizationResult:
     #: (it did not: the map's matcher ran); "" = no cascade. cascade_matched: what the cheap one matched
     cascade: str = ""
     cascade_matched: list[str] = field(default_factory=list)
+    #: localization.rerank: the retrieved images in the order the cheap matcher's PnP inliers gave
+    reranked: list[str] = field(default_factory=list)
     timings: dict[str, float] = field(default_factory=dict)
     reason: str = ""
     inliers: list[list[float]] = field(default_factory=list)
@@ -271,6 +273,7 @@ def _fill(result: LocalizationResult, located: LocalizedQuery, feats: Features) 
     result.position_uncertainty_ratio = res.position_uncertainty_ratio
     result.matched = list(res.matched)
     result.matcher, result.cascade, result.cascade_matched = res.matcher, res.cascade, list(res.cascade_matched)
+    result.reranked = list(res.reranked)
     result.seed = res.seed
     result.num_matches = res.num_matches
     result.num_correspondences = res.num_correspondences

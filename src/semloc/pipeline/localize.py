@@ -435,6 +435,8 @@ def _cascade_summary(results: list[QueryResult], conf: LocalizationConfig) -> di
         "num_cascade_pairs": sum(len(r.cascade_matched) for r in results),
         # pairs the configured matcher matched (an accepted query needed none)
         "num_matcher_pairs": sum(len(r.matched) for r in results if r.cascade != "accepted"),
+        # localization.rerank: pairs the cheap matcher matched to re-rank (each once; the cascade's pass reuses them)
+        "num_rerank_pairs": sum(len(r.reranked) for r in results),
     }
 
 

@@ -184,6 +184,11 @@ RECORD_SCHEMA: dict[str, Any] = {
             "description": "localization.cascade: the cheap matcher's pose accepted, or escalated to the map's matcher",
         },
         "cascade_matched": {"type": "array", "items": {"type": "string"}},
+        "reranked": {
+            "type": "array",
+            "items": {"type": "string"},
+            "description": "localization.rerank: the retrieved images in the cheap matcher's PnP-inlier order",
+        },
         "timings": {"type": "object", "additionalProperties": _NUM},
         "reason": {"type": "string"},
         "inliers": {"type": "array", "items": {"type": "array", "items": _NUM}},
