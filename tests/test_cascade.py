@@ -168,10 +168,12 @@ def test_rerank_config_needs_the_cascade_and_enters_the_key_only_when_set():
         build_pipeline_config("default", ["localization.rerank=true"])
     with pytest.raises(ConfigError, match="localization.rerank_keep"):
         build_pipeline_config("default", ["localization.cascade=nn", "localization.rerank_keep=-1"])
+    with pytest.raises(ConfigError, match="localization.cascade_accept: false needs rerank"):
+        build_pipeline_config("default", ["localization.cascade=nn", "localization.cascade_accept=false"])
     on = replace(pipeline_preset("default"), ["localization.cascade=nn"])
     variants = [
         replace(on, sets) for sets in ([], ["localization.rerank=true"], ["localization.rerank=true",
-        "localization.rerank_keep=5"], ["localization.cascade_accept=false"])
+        "localization.rerank_keep=5"], ["localization.rerank=true", "localization.cascade_accept=false"])
     ]  # fmt: skip
     keys = [_localization_key(c) for c in variants]
     assert len({config_hash(k) for k in keys}) == 4

@@ -144,6 +144,8 @@ class LocalizationConfig:
         )
         check_number(self.cascade_min_inliers, "cascade_min_inliers", minimum=0)
         check_number(self.rerank_keep, "rerank_keep", minimum=0)
+        if not self.cascade_accept and not self.rerank:
+            raise FieldValueError("cascade_accept", "false needs rerank: true (the cheap matcher would do nothing)")
         if self.rerank and not self.cascade:
             raise FieldValueError(
                 "rerank", "needs localization.cascade: the cheap matcher (nn | sinkhorn) that re-ranks"
