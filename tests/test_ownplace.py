@@ -972,3 +972,36 @@ def test_build_cache_is_shared_across_subsets_and_dropped_when_a_photo_changes(t
     assert "extracted 1 images" in caplog.text  # the changed one; NAMES[1] reused
     assert sorted(list_entries(third.outputs["features"])) == NAMES[:2]
     assert not np.array_equal(read_features(third.outputs["features"], NAMES[0]).keypoints, kp0)
+
+
+@pytest.mark.slow  # the shared SIFT map takes ~15 s to build (~60 s on a loaded machine)
+def test_localize_normalizes_a_dark_photo_on_request(fast_map, tmp_path):
+    """``normalize``: ``auto`` leaves a daylight photo exactly as it is and raises the contrast of an
+    under-exposed copy (the record says so), from Map.localize and from ``semloc localize``."""
+    from semloc.errors import SemlocError
+    from semloc.map import Map
+
+    src = Image.open(LUND_IMAGES / "DSC_0005.JPG")
+    photo = np.asarray(src.convert("RGB")).astype(np.float32)
+    dark = tmp_path / "dark.png"  # about 10x under-exposed, 8 bits, the EXIF kept
+    Image.fromarray(np.round(photo * 0.1).astype(np.uint8)).save(dark, exif=src.getexif())
+    m = Map.load(fast_map)
+    plain = m.localize(LUND_IMAGES / "DSC_0005.JPG", name="DSC_0005.JPG")
+    auto = m.localize(LUND_IMAGES / "DSC_0005.JPG", name="DSC_0005.JPG", normalize="auto")
+    assert plain.success and plain.normalized == "" and auto.normalized == ""
+    assert auto.qvec == plain.qvec and auto.tvec == plain.tvec and auto.num_inliers == plain.num_inliers
+    as_is = m.localize(dark, name="DSC_0005.JPG", normalize="none")
+    lifted = m.localize(dark, name="DSC_0005.JPG", normalize="auto")
+    assert as_is.normalized == "" and lifted.normalized == "clahe"
+    # SIFT finds nothing in the dark copy as it is; normalized, it gives the daylight pose
+    # (measured: 2038 keypoints, 823 inliers, 1.4 cm and 0.004 deg from the daylight photo's pose)
+    assert not as_is.success and as_is.reason == "no keypoints detected in the photo"
+    assert lifted.success and lifted.num_keypoints > 1500 and lifted.num_inliers > 400
+    dt, dr = pose_error(lifted.pose, plain.pose)
+    assert dt < 0.1 and dr < 0.5, (dt, dr)
+    with pytest.raises(SemlocError, match="normalize: 'histeq' is not one of none, clahe, gamma, auto"):
+        m.localize(dark, normalize="histeq")
+    out = tmp_path / "res.jsonl"
+    assert cli("localize", "--map", fast_map, dark, "--normalize", "auto", "--output", out) == 0
+    (rec,) = read_results(out)
+    assert rec["normalized"] == "clahe" and rec["success"]  # named dark.png: its own RANSAC seed

@@ -285,3 +285,29 @@ def test_demo_rejects_a_bad_filtering_variant_before_any_work(tmp_path, caplog):
     )
     assert "--compare-filtering: variant 'query-erase'" in caplog.text
     assert not (tmp_path / "d").exists()
+
+
+def test_normalization_changes_the_query_features_only(tiny_pipeline_run, tmp_path):
+    """``normalize.method: clahe`` (side query): a features stage of its own key whose reference
+    entries are the unnormalized run's, bit for bit, and whose query entries differ."""
+    import numpy as np
+
+    from semloc.features.extract import read_features
+    from semloc.pipeline.run import run_stages
+    from semloc.pipeline.stages import STAGES
+
+    conf, dataset = replace(tiny_pipeline_run["conf"], ["normalize.method=clahe"]), tiny_pipeline_run["dataset"]
+    stages = plan_stages(conf, dataset, tmp_path, [s for s in STAGES if s.name == "features"])
+    base = tiny_pipeline_run["result"].stages["features"]
+    assert stages["features"].hash != base.hash
+    run_stages(stages, dataset, conf, tmp_path)
+    new, old = stages["features"].outputs["features"], base.outputs["features"]
+    for rec in dataset.references:
+        a, b = read_features(new, rec.name), read_features(old, rec.name)
+        assert np.array_equal(a.keypoints, b.keypoints) and np.array_equal(a.descriptors, b.descriptors), rec.name
+    changed = [
+        q.name
+        for q in dataset.queries
+        if not np.array_equal(read_features(new, q.name).keypoints, read_features(old, q.name).keypoints)
+    ]
+    assert len(changed) == len(dataset.queries)

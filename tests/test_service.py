@@ -259,6 +259,16 @@ def test_localize_draws_the_result_with_semloc_viz_on_request(server, api_record
     assert set(rec) == set(api_record)
 
 
+def test_localize_normalizes_the_photo_on_request(server, api_record, hold_out_intrinsics):
+    """The ``normalize`` form field: auto leaves a daylight photo as it is (the same record), clahe
+    raises its contrast and says so."""
+    auto = server.post("/localize", **_upload(PHOTO, intrinsics=hold_out_intrinsics, normalize="auto")).json()
+    assert auto["normalized"] == "" and auto["qvec"] == api_record["qvec"]
+    assert auto["num_inliers"] == api_record["num_inliers"]
+    clahe = server.post("/localize", **_upload(PHOTO, intrinsics=hold_out_intrinsics, normalize="clahe")).json()
+    assert clahe["normalized"] == "clahe" and clahe["success"], clahe.get("reason")
+
+
 # -- the other endpoints --------------------------------------------------------------------------
 
 
@@ -308,6 +318,8 @@ def test_docs_and_page_are_served_without_a_cdn(server):
     assert new <= set(record) and "estimated" in record["camera_source"]["enum"]
     form = post["requestBody"]["content"]["multipart/form-data"]["schema"]["properties"]
     assert form["camera"]["enum"] == ["fixed", "refine", "estimate"]
+    assert form["normalize"]["enum"] == ["none", "clahe", "gamma", "auto"] and "normalized" in record
+    assert 'id="normalize"' in page.text
 
 
 # -- bad input ------------------------------------------------------------------------------------
@@ -341,6 +353,7 @@ def _one_pixel_png() -> bytes:
         ("empty-file", 422, ["empty"]),
         ("bad-camera-mode", 422, ["camera", "estimate"]),
         ("bad-picture", 422, ["picture", "maybe"]),
+        ("bad-normalize", 422, ["normalize", "histeq", "auto"]),
     ],
 )
 def test_bad_upload_gets_a_one_line_4xx_and_the_service_keeps_answering(server, case, status, words):
@@ -371,6 +384,8 @@ def test_bad_upload_gets_a_one_line_4xx_and_the_service_keeps_answering(server, 
         res = server.post("/localize", content=photo, headers={"content-type": "image/jpeg"})
     elif case == "bad-camera-mode":
         res = server.post("/localize", **_upload(PHOTO, camera="guess"))
+    elif case == "bad-normalize":
+        res = server.post("/localize", **_upload(PHOTO, normalize="histeq"))
     elif case == "bad-picture":
         res = server.post("/localize", **_upload(PHOTO, picture="maybe"))
     elif case == "bad-intrinsics-json":

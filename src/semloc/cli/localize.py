@@ -40,6 +40,13 @@ def register(sub: argparse._SubParsersAction) -> None:
         "length and a radial term with the pose), estimate (as refine; without EXIF the focal length is "
         "estimated, starting from the default field of view); default: the map's localization.camera_mode",
     )
+    p.add_argument(
+        "--normalize",
+        choices=["none", "clahe", "gamma", "auto"],
+        help="what is done to each photo before extraction: none, clahe (local contrast), gamma (brighten), auto "
+        "(clahe on dark or low-contrast photos only); default: the map's normalize.method (none); the record's "
+        "normalized field says what was done",
+    )
     p.add_argument("--output", type=Path, required=True, help="results file")
     p.add_argument(
         "--format",
@@ -137,7 +144,9 @@ def localize_command(args: argparse.Namespace) -> int:
     m.people_filter = people_filter(args)
     records, lines, results = [], [], []
     for photo, name in zip(args.photos, names, strict=True):
-        res = m.localize(photo, intrinsics=intrinsics.get(name), name=name, camera_mode=args.camera)
+        res = m.localize(
+            photo, intrinsics=intrinsics.get(name), name=name, camera_mode=args.camera, normalize=args.normalize
+        )
         records.append(res.to_json())
         results.append(res)
         if res.success and res.pose is not None:

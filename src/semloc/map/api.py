@@ -32,6 +32,8 @@ from semloc.datasets.common import CAMERA_MODEL_PARAMS
 from semloc.errors import SemlocError
 from semloc.features.base import build_extractor
 from semloc.features.extract import features_info
+from semloc.features.normalize import METHODS as NORMALIZE_METHODS
+from semloc.features.normalize import NormalizeConfig, normalized
 from semloc.geometry import Camera, Pose
 from semloc.io.exif import ExifInfo, decode_image, default_camera, exif_camera, read_exif
 from semloc.io.features import Features, FeaturesFile, as_stored, features_producer, features_to_arrays
@@ -134,6 +136,8 @@ class LocalizationResult:
     cascade_matched: list[str] = field(default_factory=list)
     #: localization.rerank: the retrieved images in the order the cheap matcher's PnP inliers gave
     reranked: list[str] = field(default_factory=list)
+    #: normalize: what was done to the photo before extraction (clahe | gamma; "" = nothing)
+    normalized: str = ""
     timings: dict[str, float] = field(default_factory=dict)
     reason: str = ""
     inliers: list[list[float]] = field(default_factory=list)
@@ -442,19 +446,33 @@ class Map:
             raise SemlocError(f"camera_mode: {camera_mode!r} is not one of {', '.join(CAMERA_MODES)}")
         return dataclasses.replace(self.loc_conf, camera_mode=camera_mode)
 
+    def normalize_config(self, normalize: str | NormalizeConfig | None = None) -> NormalizeConfig:
+        """The map's photo normalization, with another method (none | clahe | gamma | auto) or config if given."""
+        if normalize is None:
+            return self.conf.normalize
+        if isinstance(normalize, NormalizeConfig):
+            return normalize
+        if normalize not in NORMALIZE_METHODS:
+            raise SemlocError(f"normalize: {normalize!r} is not one of {', '.join(NORMALIZE_METHODS)}")
+        return dataclasses.replace(self.conf.normalize, method=normalize)
+
     def localize(
         self,
         image: Any,
         intrinsics: dict[str, Any] | Camera | None = None,
         name: str | None = None,
         camera_mode: str | None = None,
+        normalize: str | NormalizeConfig | None = None,
     ) -> LocalizationResult:
         """Localize one photo (path, encoded bytes or H×W×3 RGB array) against the map, in memory.
         ``camera_mode`` (fixed | refine | estimate; default the map's ``localization.camera_mode``):
         what is estimated of a camera that was not given (see :class:`LocalizationConfig`).
+        ``normalize`` (none | clahe | gamma | auto, or a whole config; default the map's
+        ``normalize``): what is done to the photo before extraction (:mod:`semloc.features.normalize`).
         Thread-safe: several photos may be localized at once."""
         clock = _Clock()
         loc_conf = self.localization_config(camera_mode)
+        norm_conf = self.normalize_config(normalize)
         arr, exif, default_name = _load_image(image)
         h, w = arr.shape[:2]
         name = name or default_name
@@ -478,7 +496,9 @@ class Map:
             image_size=[int(w), int(h)],
             map=str(self.manifest.get("content_hash", "")),
         )
-        feats = as_stored(self.extractor(arr), self.conf.features.as_half)
+        seen, method = normalized(arr, norm_conf)
+        result.normalized = "" if method == "none" else method
+        feats = as_stored(self.extractor(seen), self.conf.features.as_half)
         result.num_keypoints = len(feats)
         if self.people_filter is not None:
             feats, result.num_dropped_people = _drop_people(self.people_filter, arr, feats)

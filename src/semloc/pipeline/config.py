@@ -7,6 +7,7 @@ from dataclasses import dataclass
 from semloc.config import ConfigError, FieldValueError, field, from_dict
 from semloc.evaluation.evaluate import EvaluationConfig
 from semloc.features.base import EXTRACTORS, ExtractorConfig
+from semloc.features.normalize import NormalizeConfig
 from semloc.localization.config import LocalizationConfig
 from semloc.matching.base import MATCHERS, MatcherConfig
 from semloc.pairs.config import PairsConfig
@@ -37,6 +38,9 @@ class PipelineConfig:
     """Every stage of ``semloc run``; see docs/pipeline.md for the stage layout on disk."""
 
     features: ExtractorConfig = field(ExtractorConfig(), help="local features of references and queries")
+    normalize: NormalizeConfig = field(
+        NormalizeConfig(), help="photo normalization before extraction (query photos by default); off by default"
+    )
     matching: MatcherConfig = field(MatcherConfig(), help="pairwise matcher")
     reference_pairs: PairsConfig = field(PairsConfig(), help="which reference images are matched for the model")
     mapping: MappingConfig = field(MappingConfig(), help="reference model")

@@ -152,7 +152,10 @@ def run_pipeline(
     table = STAGES if table is None else tuple(table)
     stages = plan_stages(conf, dataset, output_dir, table)
     # where work units run changes no result: the executor is in neither the stage keys nor the run's
+    # identity; normalization switched off is not in it either (run folders keep their earlier names)
     identity = {k: v for k, v in to_dict(conf).items() if k != "executor"}
+    if not conf.normalize.enabled:
+        identity.pop("normalize", None)
     run_dir = output_dir / "runs" / config_hash({"config": identity, "stages": {n: s.hash for n, s in stages.items()}})
     save_yaml(conf, run_dir / "config.yaml")
     run_stages(stages, dataset, conf, output_dir)

@@ -43,6 +43,7 @@ from semloc.datasets.base import ImageRecord, LocalizationDataset
 from semloc.errors import SemlocError
 from semloc.features.base import extractor_key
 from semloc.features.extract import extract
+from semloc.features.normalize import NormalizeImages
 from semloc.io.atomic import atomic_write_text
 from semloc.io.h5 import H5Store, StoreError, check_store, read_attrs, read_entry
 from semloc.io.identity import file_stamp as stamp_of
@@ -373,7 +374,10 @@ def _features_config(conf: PipelineConfig) -> dict[str, Any]:
     sem = conf.semantics
     masking = {"groups": list(sem.mask_groups), "side": sem.mask_side} if _masking(conf) else None
     # the extractor's one key (used config + weights stamp + precision): the features file's producer too
-    return {"features": extractor_key(conf.features), "masking": masking}
+    key: dict[str, Any] = {"features": extractor_key(conf.features), "masking": masking}
+    if conf.normalize.enabled:  # off: the key features stages had before normalization existed
+        key["normalize"] = to_dict(conf.normalize)
+    return key
 
 
 def _matching_config(conf: PipelineConfig) -> dict[str, Any]:
@@ -492,9 +496,12 @@ def _features(run: StageRun) -> dict[str, Path]:
     sem, ds = run.conf.semantics, run.dataset
     names, output = _all_names(ds), run.dir / "features.h5"
     _seed_features(run, names, output)
-    transform = None
+    transform: Any = None
     if "masks" in run.inputs:
         transform = MaskImages(run.input("masks"), sem.mask_groups, _side_names(ds, sem.mask_side))
+    norm = run.conf.normalize
+    if norm.enabled:  # normalized first, then masked
+        transform = NormalizeImages(norm, _side_names(ds, norm.side), then=transform)
     try:
         path = extract(
             ds.image_dir, run.conf.features, output, names=names, image_transform=transform, executor=run.executor

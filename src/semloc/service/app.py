@@ -45,6 +45,7 @@ from starlette.concurrency import run_in_threadpool
 
 from semloc import __version__
 from semloc.errors import SemlocError
+from semloc.features.normalize import METHODS as NORMALIZE_METHODS
 from semloc.localization.config import CAMERA_MODES
 from semloc.service.overview import map_overview
 from semloc.service.upload import IMAGE_FIELD, UploadError, check_image, discard, read_multipart
@@ -136,6 +137,18 @@ def parse_camera_mode(text: str | None) -> str | None:
     return value
 
 
+def parse_normalize(text: str | None) -> str | None:
+    """The optional ``normalize`` form field: none | clahe | gamma | auto (None when absent: the map's)."""
+    if text is None or not text.strip():
+        return None
+    value = text.strip().lower()
+    if value not in NORMALIZE_METHODS:
+        raise UploadError(
+            422, f"form field 'normalize': {text.strip()[:40]!r} is not one of {', '.join(NORMALIZE_METHODS)}"
+        )
+    return value
+
+
 _NUM = {"type": "number"}
 _OPT_NUM = {"type": ["number", "null"]}
 _OPT_VEC = {"type": ["array", "null"], "items": _NUM}
@@ -184,6 +197,11 @@ RECORD_SCHEMA: dict[str, Any] = {
             "description": "localization.cascade: the cheap matcher's pose accepted, or escalated to the map's matcher",
         },
         "cascade_matched": {"type": "array", "items": {"type": "string"}},
+        "normalized": {
+            "type": "string",
+            "enum": ["", "clahe", "gamma"],
+            "description": "what was done to the photo before extraction (normalize); empty: nothing",
+        },
         "reranked": {
             "type": "array",
             "items": {"type": "string"},
@@ -386,6 +404,13 @@ LOCALIZE_OPENAPI: dict[str, Any] = {
                             "description": "1: add 'picture', the result drawn by semloc.viz.plot_localization "
                             "(the photo with its inlier keypoints beside the retrieved references) as a PNG data URL",
                         },
+                        "normalize": {
+                            "type": "string",
+                            "enum": list(NORMALIZE_METHODS),
+                            "description": "what is done to the photo before extraction: none, clahe (local "
+                            "contrast), gamma (brighten), auto (clahe on dark or low-contrast photos); default: the "
+                            "map's normalize.method; the record's 'normalized' says what was done",
+                        },
                     },
                 }
             }
@@ -438,11 +463,20 @@ def _add_localize_route(app: FastAPI) -> None:
                 intrinsics = intrinsics_field(upload.fields.get("intrinsics"))
                 mode = parse_camera_mode(upload.fields.get("camera")) or state.camera_mode
                 picture = picture_field(upload.fields.get("picture"))
+                normalize = parse_normalize(upload.fields.get("normalize"))
                 await run_in_threadpool(check_image, upload.image_path, name)
                 loop = asyncio.get_running_loop()
                 t_queued = time.perf_counter()
                 record, t_started = await loop.run_in_executor(
-                    state.executor, _localize_job, state, upload.image_path, intrinsics, name, mode, picture
+                    state.executor,
+                    _localize_job,
+                    state,
+                    upload.image_path,
+                    intrinsics,
+                    name,
+                    mode,
+                    picture,
+                    normalize,
                 )
             finally:
                 discard(upload)
@@ -548,6 +582,7 @@ def _localize_job(
     name: str,
     camera_mode: str | None = None,
     picture: bool = False,
+    normalize: str | None = None,
 ) -> tuple[dict, float]:
     """Runs in a worker thread: one localization (and its picture, drawn while the upload still
     exists); SemlocError (bad input) becomes a 422."""
@@ -556,7 +591,9 @@ def _localize_job(
         state.running += 1
     try:
         try:
-            result = state.map.localize(path, intrinsics=intrinsics, name=name, camera_mode=camera_mode)
+            result = state.map.localize(
+                path, intrinsics=intrinsics, name=name, camera_mode=camera_mode, normalize=normalize
+            )
         except UploadError:
             raise
         except SemlocError as err:

@@ -32,7 +32,7 @@ if TYPE_CHECKING:
 #: the multipart field that carries the photo
 IMAGE_FIELD = "image"
 #: the text fields read (others are skipped, counted against the body limit only)
-TEXT_FIELDS = ("intrinsics", "name", "camera", "picture")
+TEXT_FIELDS = ("intrinsics", "name", "camera", "picture", "normalize")
 #: the largest text form field (the intrinsics JSON)
 MAX_FIELD_BYTES = 64 * 1024
 #: room for the multipart boundaries and part headers on top of the image size limit

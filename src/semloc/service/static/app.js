@@ -265,6 +265,8 @@ async function localize(file) {
     if (intr) form.append("intrinsics", intr);
     const mode = $("camera-mode").value;
     if (mode) form.append("camera", mode);
+    const normalize = $("normalize").value;
+    if (normalize) form.append("normalize", normalize);
     form.append("picture", "1");
     const t0 = performance.now();
     const res = await fetch("/localize", { method: "POST", body: form });
