@@ -19,6 +19,7 @@ there. ``Map.localize`` is deterministic (RANSAC seeded by the query's name), so
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import logging
 import time
@@ -26,6 +27,7 @@ from collections import Counter, defaultdict
 from pathlib import Path
 
 import numpy as np
+import yaml
 
 from semloc.cli import main as semloc
 from semloc.datasets import load_dataset
@@ -83,6 +85,14 @@ def main() -> int:
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--no-reuse", action="store_true", help="auto: localize every photo again")
     ap.add_argument("--limit", type=int, default=0, help="only the first N queries (a quick look)")
+    ap.add_argument(
+        "--loc",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="localization setting over the map's for these runs, e.g. covisibility_clustering=true; the records "
+        "go to OUTPUT/<method>+<KEY=VALUE...>.jsonl",
+    )
     args = ap.parse_args()
     logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     apply_thread_policy(args.threads)
@@ -92,6 +102,11 @@ def main() -> int:
     sets = [a for kv in args.overrides for a in ("--set", kv)]
     map_dir = build_map(ds, args.benchmark, out, args.preset, sets)
     m = Map.load(map_dir)
+    tag = ""
+    if args.loc:  # Map.localize reads the map's localization config: replaced here for the whole run
+        changes = {k: yaml.safe_load(v) for k, v in (kv.split("=", 1) for kv in args.loc)}
+        m.loc_conf = dataclasses.replace(m.loc_conf, **changes)
+        tag = "+" + ",".join(args.loc)
     queries = sorted(ds.queries, key=lambda q: q.name)
     if args.limit:
         queries = queries[: args.limit]
@@ -128,7 +143,7 @@ def main() -> int:
     computed: dict[str, list[float]] = defaultdict(list)
     norm_ms: dict[str, list[float]] = defaultdict(list)
     for method in methods:
-        path = out / f"{method}.jsonl"
+        path = out / f"{method}{tag}.jsonl"
         have = read_records(path)
         conf = m.normalize_config(method)
         t_method = time.perf_counter()
