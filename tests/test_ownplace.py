@@ -1005,3 +1005,58 @@ def test_localize_normalizes_a_dark_photo_on_request(fast_map, tmp_path):
     assert cli("localize", "--map", fast_map, dark, "--normalize", "auto", "--output", out) == 0
     (rec,) = read_results(out)
     assert rec["normalized"] == "clahe" and rec["success"]  # named dark.png: its own RANSAC seed
+
+
+@pytest.mark.slow  # the SIFT map (~15 s) and an XFeat map of the same fold
+def test_fused_map_localizes_with_both_families_in_one_pnp(fast_map, lund_cache, tmp_path):
+    """``FusedMap`` (``semloc localize --fuse``): a SIFT map and an XFeat + LighterGlue map of the same
+    eleven photos and poses localize the twelfth from both families' correspondences in one PnP, as
+    accurately as either alone; a map of other references is refused in one line."""
+    from semloc.map import FusedMap, Map, MapError
+
+    held = "DSC_0005.JPG"
+    model = write_fold_model(tmp_path / "model", exclude=held)
+    sets = ["retrieval.num_loc=4", "retrieval.num_clusters=32", "mapping.num_threads=1"]
+    args = ["--images", LUND_IMAGES, "--colmap", model, "--cache", lund_cache]
+    sets_args = [a for kv in sets for a in ("--set", kv)]
+    assert cli("map", "build", *args, "--output", tmp_path / "xfeat", "--preset", "realtime", *sets_args) == 0
+    sift, xfeat = Map.load(fast_map), Map.load(tmp_path / "xfeat")
+    fused = FusedMap([sift, xfeat])
+    assert fused.families == ["sift", "xfeat"]
+    res = fused.localize(LUND_IMAGES / held)
+    alone = [m.localize(LUND_IMAGES / held) for m in (sift, xfeat)]
+    assert res.success and all(a.success for a in alone), res.reason
+    assert set(res.fused) == {"sift", "xfeat"} and min(res.fused.values()) >= 30, res.fused
+    assert sum(res.fused.values()) == res.num_inliers and res.matcher == f"{sift.matcher.name}+lighterglue"
+    assert res.retrieved == alone[0].retrieved and res.num_keypoints == sum(a.num_keypoints for a in alone)
+    truth = gt_poses()[held]
+    dt, dr = pose_error(res.pose, truth)
+    assert dt < 0.05 * median_spacing(gt_poses()) and dr < 0.2, (dt, dr)
+    assert 0 < len(res.inliers) <= res.num_inliers  # the inlier keypoints of both families, each once
+    # the CLI: --fuse, the record's fused field
+    out = tmp_path / "res.jsonl"
+    assert cli("localize", "--map", fast_map, "--fuse", tmp_path / "xfeat", LUND_IMAGES / held, "--output", out) == 0
+    (rec,) = read_results(out)
+    assert rec["success"] and rec["fused"] == res.fused and rec["qvec"] == res.qvec
+    # the service: semloc serve --fuse, a real uvicorn; the record over HTTP is the CLI's
+    from test_service import _upload, start_server
+
+    srv = start_server(fast_map, tmp_path / "srv", "--fuse", str(tmp_path / "xfeat"))
+    try:
+        got = srv.post("/localize", **_upload(LUND_IMAGES / held))
+        assert got.status_code == 200, got.text
+        over_http = got.json()  # one torch thread in the server: the same families, the same pose within noise
+        assert over_http["success"] and set(over_http["fused"]) == {"sift", "xfeat"}
+        dt, dr = pose_error(Pose.from_qt(over_http["qvec"], over_http["tvec"]), truth)
+        assert dt < 0.05 * median_spacing(gt_poses()) and dr < 0.2, (dt, dr)
+        assert srv.get("/map/topdown.png").status_code == 200
+    finally:
+        assert srv.stop() == 0, srv.log_text()[-3000:]
+    # a map of another fold (DSC_0006 left out instead) is not the same references
+    other = write_fold_model(tmp_path / "model6", exclude="DSC_0006.JPG")
+    o_args = ["--images", LUND_IMAGES, "--colmap", other, "--cache", lund_cache, "--output", tmp_path / "other"]
+    assert cli("map", "build", *o_args, *SET_FAST) == 0
+    with pytest.raises(MapError, match=r"other: not the reference images of .* \(2 differ, e\.g\. DSC_0005\.JPG\)"):
+        FusedMap.load([fast_map, tmp_path / "other"])
+    with pytest.raises(MapError, match="needs two maps or more"):
+        FusedMap([sift])

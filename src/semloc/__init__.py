@@ -48,6 +48,7 @@ _LAZY = {
     "localize_query": ("semloc.localization.core", "localize_query"),
     "ReferenceModel": ("semloc.localization.model", "ReferenceModel"),
     "Map": ("semloc.map.api", "Map"),
+    "FusedMap": ("semloc.map.api", "FusedMap"),
     # pipeline steps on files
     "extract": ("semloc.features.extract", "extract"),
     "read_features": ("semloc.features.extract", "read_features"),

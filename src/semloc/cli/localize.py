@@ -26,6 +26,16 @@ def register(sub: argparse._SubParsersAction) -> None:
         ),
     )
     p.add_argument("--map", type=Path, required=True, help="map folder")
+    p.add_argument(
+        "--fuse",
+        type=Path,
+        action="append",
+        default=[],
+        metavar="MAP",
+        help="also a map of the same references and poses built with other features (e.g. --set "
+        "features.preset=sift): each photo is extracted and matched with both, all correspondences in one PnP "
+        "(retrieval and settings from --map; the record's fused says the inliers per family); repeatable",
+    )
     p.add_argument("photos", type=Path, nargs="+", metavar="PHOTO", help="photos to localize")
     p.add_argument(
         "--intrinsics",
@@ -130,7 +140,7 @@ def localize_command(args: argparse.Namespace) -> int:
     from semloc.errors import SemlocError
     from semloc.io.atomic import atomic_write_text
     from semloc.io.poses import format_pose_line
-    from semloc.map import Map
+    from semloc.map import FusedMap, Map
 
     log = logging.getLogger("semloc.localize")
     for photo in args.photos:
@@ -140,7 +150,11 @@ def localize_command(args: argparse.Namespace) -> int:
     if len(set(names)) != len(names):
         raise SemlocError("two photos share a name; results are keyed by name (use --relative-to)")
     intrinsics = _intrinsics(args.intrinsics, names)
-    m = Map.load(args.map, device=args.device)
+    m: Map | FusedMap = (
+        FusedMap.load([args.map, *args.fuse], device=args.device)
+        if args.fuse
+        else Map.load(args.map, device=args.device)
+    )
     m.people_filter = people_filter(args)
     records, lines, results = [], [], []
     for photo, name in zip(args.photos, names, strict=True):
@@ -153,6 +167,8 @@ def localize_command(args: argparse.Namespace) -> int:
             lines.append(format_pose_line(res.name, res.pose))
             sigma = f" ± {res.position_uncertainty:.3g}" if res.position_uncertainty is not None else ""
             dropped = f", {res.num_dropped_people} keypoints on people dropped" if m.people_filter is not None else ""
+            if res.fused:
+                dropped += " (" + ", ".join(f"{k} {v}" for k, v in res.fused.items()) + ")"
             print(
                 f"{res.name}: localized, {res.num_inliers} inliers{dropped}, centre {[round(c, 3) for c in res.center or []]}"
                 f"{sigma}, {res.camera_source} focal {res.focal_length or 0:.1f} px, "

@@ -42,7 +42,7 @@ from semloc.io.features import Features
 from semloc.io.inliers import QueryInliers
 from semloc.localization.confidence import pose_confidence
 from semloc.localization.config import LocalizationConfig
-from semloc.localization.model import NO_POINT, ReferenceModel
+from semloc.localization.model import NO_POINT, PointModel
 from semloc.localization.ransac import CameraFit, PoseEstimate, estimate_pose, weighted_ransac
 from semloc.localization.uncertainty import PoseUncertainty, pose_uncertainty
 
@@ -143,7 +143,7 @@ def as_match_fn(matches: PairMatches | MatchFn) -> MatchFn:
 
 
 def correspondences_from_matches(
-    query: str, matches_by_ref: Sequence[tuple[str, np.ndarray]], model: ReferenceModel
+    query: str, matches_by_ref: Sequence[tuple[str, np.ndarray]], model: PointModel
 ) -> Correspondences:
     """2D–3D correspondences from (reference, matches) lists; ``reference`` indexes that list and
     a (keypoint, 3D point) pair seen through several references is kept once (first reference)."""
@@ -174,7 +174,7 @@ def correspondences_from_matches(
 
 
 def gather_correspondences(
-    query: str, references: Sequence[str], model: ReferenceModel, matches: PairMatches | MatchFn
+    query: str, references: Sequence[str], model: PointModel, matches: PairMatches | MatchFn
 ) -> Correspondences:
     """Query keypoint → 3D point pairs through the matches to each reference image (a pair seen
     through several references is kept once)."""
@@ -182,7 +182,7 @@ def gather_correspondences(
     return correspondences_from_matches(query, [(ref, match_fn(query, ref)) for ref in references], model)
 
 
-def covisibility_clusters(references: Sequence[str], model: ReferenceModel) -> list[list[str]]:
+def covisibility_clusters(references: Sequence[str], model: PointModel) -> list[list[str]]:
     """Connected components of the references through shared 3D points, largest first (ties: by
     the rank of their best retrieved image)."""
     sets = [set(model.point_ids(r)[model.point_ids(r) != NO_POINT].tolist()) for r in references]
@@ -252,7 +252,7 @@ def camera_fit(camera_source: str, conf: LocalizationConfig) -> tuple[CameraFit,
     return CameraFit(True, True, True, conf.radial_min_inliers), "estimated"
 
 
-def _solve(q: _Query, corr: Correspondences, model: ReferenceModel, conf: LocalizationConfig) -> PoseEstimate | None:
+def _solve(q: _Query, corr: Correspondences, model: PointModel, conf: LocalizationConfig) -> PoseEstimate | None:
     if len(corr) == 0:
         return None
     if corr.keypoint.max() >= len(q.keypoints):
@@ -269,7 +269,7 @@ def _solve(q: _Query, corr: Correspondences, model: ReferenceModel, conf: Locali
     return estimate_pose(p2d, p3d, q.camera, conf, q.seed, fit=q.fit)
 
 
-def _uncertainty(q: _Query, est: PoseEstimate, corr: Correspondences, model: ReferenceModel) -> PoseUncertainty:
+def _uncertainty(q: _Query, est: PoseEstimate, corr: Correspondences, model: PointModel) -> PoseUncertainty:
     mask = est.inlier_mask
     p2d = q.keypoints[corr.keypoint[mask]] + COLMAP_PIXEL_OFFSET
     camera = est.camera if est.camera is not None else q.camera
@@ -330,7 +330,7 @@ def _finish(
     best: _Best | None,
     refs: list[str],
     retrieved: Sequence[str],
-    model: ReferenceModel,
+    model: PointModel,
     conf: LocalizationConfig,
     t0: float,
 ) -> LocalizedQuery:
@@ -409,7 +409,7 @@ class _Pass:
 def _progressive_pass(
     q: _Query,
     refs: Sequence[str],
-    model: ReferenceModel,
+    model: PointModel,
     match_fn: MatchFn,
     conf: LocalizationConfig,
     min_inliers: int = 0,
@@ -451,7 +451,7 @@ def _progressive_pass(
 def _progressive(
     q: _Query,
     retrieved: Sequence[str],
-    model: ReferenceModel,
+    model: PointModel,
     match_fn: MatchFn,
     conf: LocalizationConfig,
     cascade: MatchFn | None = None,
@@ -503,7 +503,7 @@ def _memoized(match_fn: MatchFn) -> MatchFn:
 
 
 def _rerank(
-    q: _Query, refs: Sequence[str], model: ReferenceModel, match_fn: MatchFn, conf: LocalizationConfig
+    q: _Query, refs: Sequence[str], model: PointModel, match_fn: MatchFn, conf: LocalizationConfig
 ) -> tuple[list[str], list[int]]:
     """``refs`` ordered by the inliers of a PnP-RANSAC on ``match_fn``'s matches to each reference alone
     (a cheap geometric check of the retrieval; fewer than ``progressive_min_correspondences``
@@ -527,7 +527,7 @@ def _finish_pass(
     done: _Pass,
     refs: list[str],
     retrieved: Sequence[str],
-    model: ReferenceModel,
+    model: PointModel,
     conf: LocalizationConfig,
     t0: float,
 ) -> LocalizedQuery:
@@ -539,7 +539,7 @@ def _finish_pass(
 
 
 def _all_at_once(
-    q: _Query, retrieved: Sequence[str], model: ReferenceModel, match_fn: MatchFn, conf: LocalizationConfig
+    q: _Query, retrieved: Sequence[str], model: PointModel, match_fn: MatchFn, conf: LocalizationConfig
 ) -> LocalizedQuery:
     """Every retrieved reference (per covisibility cluster when enabled; the cluster with the most
     inliers wins)."""
@@ -564,7 +564,7 @@ def localize_query(
     keypoints: Features | np.ndarray,
     camera: Camera,
     matches: PairMatches | MatchFn,
-    model: ReferenceModel,
+    model: PointModel,
     conf: LocalizationConfig,
     *,
     name: str = "query",

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from functools import lru_cache
 from pathlib import Path
+from typing import Protocol
 
 import numpy as np
 
@@ -11,6 +12,20 @@ from semloc.geometry import Pose
 
 #: marker for a keypoint without a 3D point
 NO_POINT = -1
+
+
+class PointModel(Protocol):
+    """What localization reads of a model: which images it has, their poses, each image's keypoint →
+    3D point ids and the points' coordinates (:class:`ReferenceModel`, or several stacked by
+    :class:`semloc.localization.fusion.StackedModel`)."""
+
+    def __contains__(self, name: str) -> bool: ...
+
+    def pose(self, name: str) -> Pose: ...
+
+    def point_ids(self, name: str) -> np.ndarray: ...
+
+    def xyz(self, point_ids: np.ndarray) -> np.ndarray: ...
 
 
 class ReferenceModel:
@@ -43,6 +58,10 @@ class ReferenceModel:
             if p.has_point3D():
                 out[k] = p.point3D_id
         return out
+
+    def max_point_id(self) -> int:
+        """The largest 3D point id (-1 for a model without points)."""
+        return max(self.rec.points3D.keys(), default=-1)
 
     def xyz(self, point_ids: np.ndarray) -> np.ndarray:
         """World coordinates (N×3) of the given 3D point ids."""

@@ -40,6 +40,7 @@ from semloc.io.features import Features, FeaturesFile, as_stored, features_produ
 from semloc.io.images import ImageReadError, read_image
 from semloc.localization import LocalizationConfig, LocalizedQuery, localize_query, matches_as_pairs
 from semloc.localization.config import CAMERA_MODES
+from semloc.localization.fusion import Family, StackedModel, family_inliers, localize_fused, stacked_keypoints
 from semloc.localization.model import ReferenceModel
 from semloc.map.store import (
     CONFIG,
@@ -138,6 +139,9 @@ class LocalizationResult:
     reranked: list[str] = field(default_factory=list)
     #: normalize: what was done to the photo before extraction (clahe | gamma; "" = nothing)
     normalized: str = ""
+    #: feature fusion (:class:`FusedMap`): the accepted pose's RANSAC inliers per feature family,
+    #: e.g. {"aliked": 212, "sift": 57}; {} = one family
+    fused: dict[str, int] = field(default_factory=dict)
     timings: dict[str, float] = field(default_factory=dict)
     reason: str = ""
     inliers: list[list[float]] = field(default_factory=list)
@@ -243,6 +247,19 @@ def _drop_people(people: Any, image: np.ndarray, feats: Features) -> tuple[Featu
     return Features(arrays["keypoints"], arrays["scores"], arrays["descriptors"].T, feats.image_size), dropped
 
 
+@dataclass
+class _Photo:
+    """A photo being localized: the decoded image, its camera, the settings and the open record."""
+
+    image: np.ndarray
+    name: str
+    camera: Camera
+    source: str
+    conf: LocalizationConfig
+    result: LocalizationResult
+    clock: _Clock
+
+
 class _Clock:
     """Seconds per step of one localization (``timings``)."""
 
@@ -265,7 +282,7 @@ class _Clock:
         return {**self.timings, "total": round(time.perf_counter() - self.start, 4)}
 
 
-def _fill(result: LocalizationResult, located: LocalizedQuery, feats: Features) -> None:
+def _fill(result: LocalizationResult, located: LocalizedQuery, keypoints: np.ndarray) -> None:
     """Copy a localization's statistics, camera, uncertainty, pose and inlier keypoints into the record."""
     res, inliers = located
     result.camera_source = res.camera_source or result.camera_source
@@ -291,7 +308,7 @@ def _fill(result: LocalizationResult, located: LocalizedQuery, feats: Features) 
     result.qvec = [float(v) for v in pose.qvec]
     result.tvec = [float(v) for v in pose.t]
     result.center = [float(v) for v in pose.center]
-    pts = np.asarray(feats.keypoints, np.float64)[np.unique(inliers.keypoint)]
+    pts = np.asarray(keypoints, np.float64)[np.unique(inliers.keypoint)]
     result.inliers = [[round(float(x), 2), round(float(y), 2)] for x, y in pts]
 
 
@@ -470,9 +487,28 @@ class Map:
         ``normalize`` (none | clahe | gamma | auto, or a whole config; default the map's
         ``normalize``): what is done to the photo before extraction (:mod:`semloc.features.normalize`).
         Thread-safe: several photos may be localized at once."""
+        photo = self._begin(image, intrinsics, name, camera_mode)
+        feats = self.photo_features(photo, self.normalize_config(normalize))
+        photo.clock.lap("features")
+        result = photo.result
+        if len(feats) == 0:
+            result.reason = "no keypoints detected in the photo"
+        else:
+            result.retrieved = self.retrieve(feats)
+            photo.clock.lap("retrieval")
+            located = self._match_and_localize(
+                query_key(photo.name), feats, (photo.camera, photo.source), result.retrieved, photo.clock, photo.conf
+            )
+            _fill(result, located, feats.keypoints)
+        result.timings = photo.clock.finish()
+        return result
+
+    def _begin(
+        self, image: Any, intrinsics: dict[str, Any] | Camera | None, name: str | None, camera_mode: str | None
+    ) -> _Photo:
+        """Decode a photo, choose its camera and open its record (the first steps of a localization)."""
         clock = _Clock()
         loc_conf = self.localization_config(camera_mode)
-        norm_conf = self.normalize_config(normalize)
         arr, exif, default_name = _load_image(image)
         h, w = arr.shape[:2]
         name = name or default_name
@@ -496,24 +532,19 @@ class Map:
             image_size=[int(w), int(h)],
             map=str(self.manifest.get("content_hash", "")),
         )
-        seen, method = normalized(arr, norm_conf)
-        result.normalized = "" if method == "none" else method
+        return _Photo(arr, name, camera, source, loc_conf, result, clock)
+
+    def photo_features(self, photo: _Photo, norm_conf: NormalizeConfig) -> Features:
+        """A photo's features with the map's extractor, after its normalization and without the
+        keypoints on people (``people_filter``); counted in its record."""
+        seen, method = normalized(photo.image, norm_conf)
+        photo.result.normalized = "" if method == "none" else method
         feats = as_stored(self.extractor(seen), self.conf.features.as_half)
-        result.num_keypoints = len(feats)
+        photo.result.num_keypoints += len(feats)
         if self.people_filter is not None:
-            feats, result.num_dropped_people = _drop_people(self.people_filter, arr, feats)
-        clock.lap("features")
-        if len(feats) == 0:
-            result.reason = "no keypoints detected in the photo"
-        else:
-            result.retrieved = self.retrieve(feats)
-            clock.lap("retrieval")
-            located = self._match_and_localize(
-                query_key(name), feats, (camera, source), result.retrieved, clock, loc_conf
-            )
-            _fill(result, located, feats)
-        result.timings = clock.finish()
-        return result
+            feats, dropped = _drop_people(self.people_filter, photo.image, feats)
+            photo.result.num_dropped_people += dropped
+        return feats
 
     def retrieve(self, feats: Features) -> list[str]:
         """The map images most similar to a photo's features, best first (``retrieval.num_loc``)."""
@@ -578,3 +609,154 @@ class Map:
     def info(self) -> dict[str, Any]:
         """The manifest plus what is checked at load time (for ``semloc map info``)."""
         return {**self.manifest, "path": str(self.path), "config": to_dict(self.conf)}
+
+
+#: reference poses of fused maps agree within this (camera centres, map units; rotations, radians)
+FUSED_POSE_TOLERANCE = 1e-6
+
+
+class FusedMap:
+    """Maps of the same reference images and poses, each built with its own features (e.g. one with
+    the default ALIKED + LightGlue and one with ``--set features.preset=sift``), localizing a photo
+    with every family's 2D–3D correspondences in one PnP-RANSAC (:mod:`semloc.localization.fusion`).
+
+        fused = FusedMap.load(["maps/door", "maps/door-sift"])
+        res = fused.localize("night.jpg")         # res.fused: inliers per feature family
+
+    The first map leads: its retrieval ranks the references, its localization and normalization
+    settings apply (``localization.cascade`` only when every map has a cheap matcher) and its camera
+    rules; every map extracts the photo with its own model and matches the retrieved images with its
+    own matcher. Thread-safe like :class:`Map`.
+    """
+
+    def __init__(self, maps: list[Map]):
+        if len(maps) < 2:
+            raise MapError("FusedMap: needs two maps or more (a single map localizes with Map.localize)")
+        lead = maps[0]
+        for other in maps[1:]:
+            if other.reference_names != lead.reference_names:
+                missing = sorted(set(lead.reference_names) ^ set(other.reference_names))
+                raise MapError(
+                    f"{other.path}: not the reference images of {lead.path} ({len(missing)} differ, e.g. {missing[0]}); "
+                    "fused maps are built from the same images and poses"
+                )
+            for name in lead.reference_names:
+                a, b = lead.model.pose(name), other.model.pose(name)
+                if (
+                    np.abs(a.center - b.center).max() > FUSED_POSE_TOLERANCE * max(1.0, np.abs(a.center).max())
+                    or np.abs(a.R - b.R).max() > FUSED_POSE_TOLERANCE
+                ):
+                    raise MapError(
+                        f"{other.path}: reference {name} has another pose than in {lead.path}; "
+                        "fused maps need the same known poses (map build --poses or --colmap)"
+                    )
+        self.maps = maps
+        self.path = lead.path
+        self.manifest = lead.manifest
+        self.model = StackedModel([m.model for m in maps])
+        labels = [m.conf.features.model for m in maps]
+        self.families = [label if labels.count(label) == 1 else f"{label}-{i}" for i, label in enumerate(labels)]
+
+    # -- what the service and the pictures read: the lead map's ------------------------------------
+
+    @property
+    def reference_names(self) -> list[str]:
+        return self.maps[0].reference_names
+
+    def reference_cameras(self) -> list[tuple[str, np.ndarray, np.ndarray]]:
+        return self.maps[0].reference_cameras()
+
+    def points_xyz(self) -> np.ndarray:
+        """The 3D points of every family's model."""
+        return np.concatenate([m.points_xyz() for m in self.maps])
+
+    def thumbnail(self, name: str) -> Path | None:
+        return self.maps[0].thumbnail(name)
+
+    def verify(self) -> bool:
+        return all(m.verify() for m in self.maps)
+
+    def info(self) -> dict[str, Any]:
+        return {**self.maps[0].info(), "fused": [m.info() for m in self.maps[1:]]}
+
+    @property
+    def people_filter(self) -> Any:
+        """The person filter of every map (``--filter people``): set once, used by each family."""
+        return self.maps[0].people_filter
+
+    @people_filter.setter
+    def people_filter(self, people: Any) -> None:
+        for m in self.maps:
+            m.people_filter = people
+
+    @classmethod
+    def load(cls, paths: list[str | Path], device: str | None = None) -> FusedMap:
+        """Open every map (:meth:`Map.load`) and check that they share their reference images and poses."""
+        return cls([Map.load(p, device) for p in paths])
+
+    def localize(
+        self,
+        image: Any,
+        intrinsics: dict[str, Any] | Camera | None = None,
+        name: str | None = None,
+        camera_mode: str | None = None,
+        normalize: str | NormalizeConfig | None = None,
+    ) -> LocalizationResult:
+        """Localize one photo with every map's features in one PnP (arguments as :meth:`Map.localize`)."""
+        lead = self.maps[0]
+        photo = lead._begin(image, intrinsics, name, camera_mode)
+        norm_conf = lead.normalize_config(normalize)
+        feats = [m.photo_features(photo, norm_conf) for m in self.maps]
+        photo.clock.lap("features")
+        result = photo.result
+        if len(feats[0]) == 0:
+            result.reason = f"no {self.families[0]} keypoints detected in the photo"
+            result.timings = photo.clock.finish()
+            return result
+        result.retrieved = lead.retrieve(feats[0])
+        photo.clock.lap("retrieval")
+        spent = [0.0]
+
+        def timed(m: Map, f: Features, cheap: bool) -> Any:
+            def match_fn(query: str, reference: str) -> np.ndarray:
+                t0 = time.perf_counter()
+                try:
+                    return m.match(f, reference, cheap=cheap)
+                finally:
+                    spent[0] += time.perf_counter() - t0
+
+            return match_fn
+
+        conf = photo.conf
+        with_cascade = all(m.cascade_matcher is not None for m in self.maps)
+        if conf.cascade and not with_cascade:
+            conf = dataclasses.replace(conf, cascade="", rerank=False)
+        families = [
+            Family(
+                label,
+                f,
+                timed(m, f, False),
+                m.model,
+                cascade=timed(m, f, True) if conf.cascade else None,
+            )
+            for label, m, f in zip(self.families, self.maps, feats, strict=True)
+        ]
+        located = localize_fused(
+            families,
+            photo.camera,
+            conf,
+            name=query_key(photo.name),
+            retrieved=result.retrieved,
+            seed=lead.conf.seed,
+            camera_source=photo.source,
+            model=self.model,
+        )
+        photo.clock.lap("pose", excluding=("matching", spent[0]))
+        cheap = located.result.cascade == "accepted"
+        located.result.matcher = "+".join(
+            (m.cascade_matcher.name if cheap and m.cascade_matcher is not None else m.matcher.name) for m in self.maps
+        )
+        _fill(result, located, stacked_keypoints(families))
+        result.fused = family_inliers(located, families) if result.success else {}
+        result.timings = photo.clock.finish()
+        return result

@@ -202,6 +202,11 @@ RECORD_SCHEMA: dict[str, Any] = {
             "enum": ["", "clahe", "gamma"],
             "description": "what was done to the photo before extraction (normalize); empty: nothing",
         },
+        "fused": {
+            "type": "object",
+            "additionalProperties": {"type": "integer"},
+            "description": "feature fusion (semloc localize --fuse): the pose's RANSAC inliers per feature family",
+        },
         "reranked": {
             "type": "array",
             "items": {"type": "string"},
