@@ -170,6 +170,8 @@ def main() -> int:
         lf = localize_fused(families, q.camera, conf, retrieved=retrieved, model=stack, **common)
         rec_f = record(q.name, lf, t_fa + t_fb + t_ma + t_mb + time.perf_counter() - t0, family_inliers(lf, families))
         for v, rec in zip(variants, (rec_a, rec_b, rec_f), strict=True):
+            if q.name in have[v]:  # the lead's record of an earlier run with another second family
+                continue
             have[v][q.name] = rec
             handles[v].write(json.dumps(rec) + "\n")
             handles[v].flush()

@@ -1052,6 +1052,17 @@ def test_fused_map_localizes_with_both_families_in_one_pnp(fast_map, lund_cache,
         assert srv.get("/map/topdown.png").status_code == 200
     finally:
         assert srv.stop() == 0, srv.log_text()[-3000:]
+    # a 10x under-exposed copy: SIFT finds no keypoint in it, XFeat (leading) localizes it alone
+    src = Image.open(LUND_IMAGES / held)
+    dark = tmp_path / "dark.png"
+    Image.fromarray(np.round(np.asarray(src.convert("RGB"), np.float32) * 0.1).astype(np.uint8)).save(
+        dark, exif=src.getexif()
+    )
+    assert sift.localize(dark).reason == "no keypoints detected in the photo"
+    in_the_dark = FusedMap([xfeat, sift]).localize(dark, name=held)
+    assert in_the_dark.matcher == "lighterglue" and in_the_dark.num_keypoints > 0
+    if in_the_dark.success:
+        assert in_the_dark.fused["sift"] == 0 and in_the_dark.fused["xfeat"] == in_the_dark.num_inliers
     # a map of another fold (DSC_0006 left out instead) is not the same references
     other = write_fold_model(tmp_path / "model6", exclude="DSC_0006.JPG")
     o_args = ["--images", LUND_IMAGES, "--colmap", other, "--cache", lund_cache, "--output", tmp_path / "other"]

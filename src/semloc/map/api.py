@@ -626,7 +626,8 @@ class FusedMap:
     The first map leads: its retrieval ranks the references, its localization and normalization
     settings apply (``localization.cascade`` only when every map has a cheap matcher) and its camera
     rules; every map extracts the photo with its own model and matches the retrieved images with its
-    own matcher. Thread-safe like :class:`Map`.
+    own matcher. A family that finds no keypoint in a photo (SIFT on a dark one) takes no part in its
+    pose (``fused`` gives it 0 inliers). Thread-safe like :class:`Map`.
     """
 
     def __init__(self, maps: list[Map]):
@@ -731,15 +732,17 @@ class FusedMap:
         with_cascade = all(m.cascade_matcher is not None for m in self.maps)
         if conf.cascade and not with_cascade:
             conf = dataclasses.replace(conf, cascade="", rerank=False)
+        # a family without keypoints in this photo (SIFT on a dark one) takes no part: the others localize it
+        used = [i for i, f in enumerate(feats) if len(f)]
         families = [
             Family(
-                label,
-                f,
-                timed(m, f, False),
-                m.model,
-                cascade=timed(m, f, True) if conf.cascade else None,
+                self.families[i],
+                feats[i],
+                timed(self.maps[i], feats[i], False),
+                self.maps[i].model,
+                cascade=timed(self.maps[i], feats[i], True) if conf.cascade else None,
             )
-            for label, m, f in zip(self.families, self.maps, feats, strict=True)
+            for i in used
         ]
         located = localize_fused(
             families,
@@ -749,14 +752,16 @@ class FusedMap:
             retrieved=result.retrieved,
             seed=lead.conf.seed,
             camera_source=photo.source,
-            model=self.model,
+            model=self.model if len(used) == len(self.maps) else None,
         )
         photo.clock.lap("pose", excluding=("matching", spent[0]))
         cheap = located.result.cascade == "accepted"
         located.result.matcher = "+".join(
-            (m.cascade_matcher.name if cheap and m.cascade_matcher is not None else m.matcher.name) for m in self.maps
+            (m.cascade_matcher.name if cheap and m.cascade_matcher is not None else m.matcher.name)
+            for m in (self.maps[i] for i in used)
         )
         _fill(result, located, stacked_keypoints(families))
-        result.fused = family_inliers(located, families) if result.success else {}
+        if result.success:
+            result.fused = {label: 0 for label in self.families} | family_inliers(located, families)
         result.timings = photo.clock.finish()
         return result
