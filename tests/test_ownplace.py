@@ -1071,3 +1071,13 @@ def test_fused_map_localizes_with_both_families_in_one_pnp(fast_map, lund_cache,
         FusedMap.load([fast_map, tmp_path / "other"])
     with pytest.raises(MapError, match="needs two maps or more"):
         FusedMap([sift])
+    # the same photos with one reference moved by 0.3 map units: not the same poses
+    shifted = write_fold_model(tmp_path / "shifted", exclude=held)
+    lines = (shifted / "images.txt").read_text().splitlines()
+    first = lines[0].split()
+    first[5] = repr(float(first[5]) + 0.3)
+    (shifted / "images.txt").write_text("\n".join([" ".join(first), *lines[1:]]) + "\n")
+    s_args = ["--images", LUND_IMAGES, "--colmap", shifted, "--cache", lund_cache, "--output", tmp_path / "moved"]
+    assert cli("map", "build", *s_args, *SET_FAST) == 0
+    with pytest.raises(MapError, match=rf"moved: reference {first[-1]} has another pose than in .*fast-map"):
+        FusedMap.load([fast_map, tmp_path / "moved"])
