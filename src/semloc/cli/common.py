@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import argparse
 from collections.abc import Callable
-from typing import TypeVar
+from pathlib import Path
+from typing import Any, TypeVar
 
 from semloc.config import config_help, load_config
 
@@ -83,6 +84,27 @@ class PluginHelpParser(argparse.ArgumentParser):
     def format_help(self) -> str:
         text = super().format_help()
         return text if self.plugin_help is None else text.rstrip("\n") + "\n\n" + self.plugin_help() + "\n"
+
+
+def add_fuse_arg(parser: argparse.ArgumentParser) -> None:
+    """``--fuse MAP`` (repeatable): more maps of the same references and poses, another feature family each."""
+    parser.add_argument(
+        "--fuse",
+        type=Path,
+        action="append",
+        default=[],
+        metavar="MAP",
+        help="also a map of the same references and poses built with other features (e.g. --set "
+        "features.preset=sift): each photo is extracted and matched with both, all correspondences in one PnP "
+        "(retrieval and settings from --map; the record's fused says the inliers per family); repeatable",
+    )
+
+
+def load_map(path: Path, fuse: list[Path], device: str | None = None) -> Any:
+    """The map at ``path`` (:class:`semloc.map.Map`), or with ``fuse`` maps a :class:`semloc.map.FusedMap`."""
+    from semloc.map import FusedMap, Map
+
+    return FusedMap.load([path, *fuse], device=device) if fuse else Map.load(path, device=device)
 
 
 def add_people_args(parser: argparse.ArgumentParser, side: str) -> None:

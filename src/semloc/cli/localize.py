@@ -7,7 +7,7 @@ import json
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from semloc.cli.common import add_people_args, people_filter
+from semloc.cli.common import add_fuse_arg, add_people_args, load_map, people_filter
 
 if TYPE_CHECKING:
     from semloc.geometry import Camera
@@ -26,16 +26,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         ),
     )
     p.add_argument("--map", type=Path, required=True, help="map folder")
-    p.add_argument(
-        "--fuse",
-        type=Path,
-        action="append",
-        default=[],
-        metavar="MAP",
-        help="also a map of the same references and poses built with other features (e.g. --set "
-        "features.preset=sift): each photo is extracted and matched with both, all correspondences in one PnP "
-        "(retrieval and settings from --map; the record's fused says the inliers per family); repeatable",
-    )
+    add_fuse_arg(p)
     p.add_argument("photos", type=Path, nargs="+", metavar="PHOTO", help="photos to localize")
     p.add_argument(
         "--intrinsics",
@@ -140,7 +131,6 @@ def localize_command(args: argparse.Namespace) -> int:
     from semloc.errors import SemlocError
     from semloc.io.atomic import atomic_write_text
     from semloc.io.poses import format_pose_line
-    from semloc.map import FusedMap, Map
 
     log = logging.getLogger("semloc.localize")
     for photo in args.photos:
@@ -150,11 +140,7 @@ def localize_command(args: argparse.Namespace) -> int:
     if len(set(names)) != len(names):
         raise SemlocError("two photos share a name; results are keyed by name (use --relative-to)")
     intrinsics = _intrinsics(args.intrinsics, names)
-    m: Map | FusedMap = (
-        FusedMap.load([args.map, *args.fuse], device=args.device)
-        if args.fuse
-        else Map.load(args.map, device=args.device)
-    )
+    m = load_map(args.map, args.fuse, device=args.device)
     m.people_filter = people_filter(args)
     records, lines, results = [], [], []
     for photo, name in zip(args.photos, names, strict=True):

@@ -9,7 +9,7 @@ import time
 from pathlib import Path
 from types import FrameType
 
-from semloc.cli.common import add_people_args, people_filter
+from semloc.cli.common import add_fuse_arg, add_people_args, load_map, people_filter
 from semloc.errors import SemlocError
 
 logger = logging.getLogger(__name__)
@@ -26,15 +26,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         ),
     )
     p.add_argument("--map", dest="map_path", type=Path, required=True, help="map folder")
-    p.add_argument(
-        "--fuse",
-        type=Path,
-        action="append",
-        default=[],
-        metavar="MAP",
-        help="also a map of the same references and poses built with other features: every photo is matched "
-        "with both, all correspondences in one PnP (see semloc localize --fuse); repeatable",
-    )
+    add_fuse_arg(p)
     p.add_argument("--host", default="127.0.0.1", help="address to listen on (default 127.0.0.1: this machine only)")
     p.add_argument("--port", type=int, default=8000, help="port (default 8000)")
     p.add_argument("--max-upload-mb", type=float, default=25.0, help="largest accepted photo in MiB (default 25)")
@@ -69,10 +61,8 @@ def run(args: argparse.Namespace) -> int:
         raise SemlocError(f"--port must be 0-65535 (got {args.port})")
     # load the map here so that a bad map is one clear error line (exit 2), not a start-up traceback;
     # the app's lifespan then takes this loaded map instead of loading it again
-    from semloc.map import FusedMap, Map
-
     t0 = time.perf_counter()
-    the_map = FusedMap.load([args.map_path, *args.fuse]) if args.fuse else Map.load(args.map_path)
+    the_map = load_map(args.map_path, args.fuse)
     the_map.people_filter = people_filter(args)
     logger.info("map %s and its models loaded in %.1f s", args.map_path, time.perf_counter() - t0)
     app = create_app(

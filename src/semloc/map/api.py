@@ -38,7 +38,7 @@ from semloc.geometry import Camera, Pose
 from semloc.io.exif import ExifInfo, decode_image, default_camera, exif_camera, read_exif
 from semloc.io.features import Features, FeaturesFile, as_stored, features_producer, features_to_arrays
 from semloc.io.images import ImageReadError, read_image
-from semloc.localization import LocalizationConfig, LocalizedQuery, localize_query, matches_as_pairs
+from semloc.localization import LocalizationConfig, LocalizedQuery, MatchFn, localize_query, matches_as_pairs
 from semloc.localization.config import CAMERA_MODES
 from semloc.localization.fusion import Family, StackedModel, family_inliers, localize_fused, stacked_keypoints
 from semloc.localization.model import ReferenceModel
@@ -245,6 +245,20 @@ def _drop_people(people: Any, image: np.ndarray, feats: Features) -> tuple[Featu
     """A photo's features without the keypoints inside its person boxes (``--filter people``)."""
     arrays, dropped = people(image, features_to_arrays(feats, as_half=False))
     return Features(arrays["keypoints"], arrays["scores"], arrays["descriptors"].T, feats.image_size), dropped
+
+
+def _timed_match(the_map: Map, feats: Features, cheap: bool, spent: list[float]) -> MatchFn:
+    """``the_map.match`` of a photo's ``feats`` (the cheap matcher if ``cheap``) as a match function;
+    the seconds it takes are added to ``spent[0]`` (lapped as ``matching``)."""
+
+    def match_fn(query: str, reference: str) -> np.ndarray:
+        t0 = time.perf_counter()
+        try:
+            return the_map.match(feats, reference, cheap=cheap)
+        finally:
+            spent[0] += time.perf_counter() - t0
+
+    return match_fn
 
 
 @dataclass
@@ -582,15 +596,8 @@ class Map:
         spent = [0.0]
         camera, source = camera_and_source
 
-        def timed(cheap: bool) -> Any:
-            def match_fn(query: str, reference: str) -> np.ndarray:
-                t0 = time.perf_counter()
-                try:
-                    return self.match(feats, reference, cheap=cheap)
-                finally:
-                    spent[0] += time.perf_counter() - t0
-
-            return match_fn
+        def timed(cheap: bool) -> MatchFn:
+            return _timed_match(self, feats, cheap, spent)
 
         common: dict[str, Any] = {"name": key, "seed": self.conf.seed, "camera_source": source}
         if loc_conf.progressive:
@@ -717,17 +724,6 @@ class FusedMap:
         result.retrieved = lead.retrieve(feats[0])
         photo.clock.lap("retrieval")
         spent = [0.0]
-
-        def timed(m: Map, f: Features, cheap: bool) -> Any:
-            def match_fn(query: str, reference: str) -> np.ndarray:
-                t0 = time.perf_counter()
-                try:
-                    return m.match(f, reference, cheap=cheap)
-                finally:
-                    spent[0] += time.perf_counter() - t0
-
-            return match_fn
-
         conf = photo.conf
         with_cascade = all(m.cascade_matcher is not None for m in self.maps)
         if conf.cascade and not with_cascade:
@@ -738,9 +734,9 @@ class FusedMap:
             Family(
                 self.families[i],
                 feats[i],
-                timed(self.maps[i], feats[i], False),
+                _timed_match(self.maps[i], feats[i], False, spent),
                 self.maps[i].model,
-                cascade=timed(self.maps[i], feats[i], True) if conf.cascade else None,
+                cascade=_timed_match(self.maps[i], feats[i], True, spent) if conf.cascade else None,
             )
             for i in used
         ]
