@@ -14,6 +14,14 @@ of ``semloc diagnose``, the inliers per family and the cost per query:
     semloc synth --preset small --seed 1 --output small1
     python benchmarks/fusion.py --benchmark small1 --output outputs/fusion-small1
 
+``--lead-set KEY=VALUE`` changes the lead map (e.g. its retrieval: a checkpoint of ``semloc train
+netvlad``), ``--cache-from`` reuses an earlier OUTPUT's map stages (only what the change touches is
+recomputed):
+
+    python benchmarks/fusion.py --benchmark small1 --output outputs/fusion-small1-trained \
+        --cache-from outputs/fusion-small1 --lead-set retrieval.method=checkpoint \
+        --lead-set retrieval.checkpoint=netvlad.pth
+
 Records go to OUTPUT/<variant>.jsonl and are resumed from there (a query is done when every
 variant has its record); the lead family's keypoints, retrieval and matches of each query are kept in
 OUTPUT/lead/queries, so a second run with ``--second disk`` into the same OUTPUT reuses them (and the
@@ -113,6 +121,19 @@ def main() -> int:
         help=f"the second feature family: {', '.join(sorted(SECOND))} (a map of its own), or aliked@SIZE: the lead "
         "family on the query resized to SIZE px (longest side, up or down) matched to the lead map (multi-scale)",
     )
+    ap.add_argument(
+        "--lead-set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override of the lead map's config (repeatable), e.g. retrieval.method=checkpoint: the second "
+        "family follows the lead's retrieval",
+    )
+    ap.add_argument(
+        "--cache-from",
+        type=Path,
+        help="an earlier OUTPUT whose maps' stage caches to reuse (features, reference matches, model)",
+    )
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--limit", type=int, default=0, help="only the first N queries (a quick look)")
     args = ap.parse_args()
@@ -121,7 +142,12 @@ def main() -> int:
     ds = load_dataset(args.benchmark)
     out = args.output
     out.mkdir(parents=True, exist_ok=True)
-    lead = Map.load(build_map(ds, args.benchmark, out / "lead", args.preset, []))
+
+    def cache(family: str) -> Path | None:
+        return args.cache_from / family / "cache" if args.cache_from else None
+
+    lead_sets = [a for kv in args.lead_set for a in ("--set", kv)]
+    lead = Map.load(build_map(ds, args.benchmark, out / "lead", args.preset, lead_sets, cache("lead")))
     names = [lead.conf.features.model, args.second]
     if args.second.startswith(f"{lead.conf.features.model}@"):  # multi-scale: the lead map, another query size
         size = int(args.second.split("@", 1)[1])
@@ -129,7 +155,9 @@ def main() -> int:
         extract_second = build_extractor(dataclasses.replace(lead.conf.features, resize_max=size, resize_force=True))
     elif args.second in SECOND:
         second_sets = [a for kv in SECOND[args.second] for a in ("--set", kv)]
-        second = Map.load(build_map(ds, args.benchmark, out / args.second, args.preset, second_sets))
+        second = Map.load(
+            build_map(ds, args.benchmark, out / args.second, args.preset, second_sets, cache(args.second))
+        )
         extract_second = second.extractor
     else:
         raise SystemExit(f"--second {args.second}: not one of {', '.join(SECOND)} or {lead.conf.features.model}@SIZE")

@@ -44,7 +44,9 @@ from semloc.runtime.threads import apply_thread_policy
 CLASSES = ("localized", "good_retrieved", "retrieval_missed", "no_good_reference")
 
 
-def build_map(ds, bench: Path, out: Path, preset: str, sets: list[str]) -> Path:
+def build_map(ds, bench: Path, out: Path, preset: str, sets: list[str], cache: Path | None = None) -> Path:
+    """The map of the benchmark's references in OUT/map (built once), its stage cache in ``cache``
+    (default OUT/cache; another output's cache reuses the stages whose settings are unchanged)."""
     map_dir = out / "map"
     if (map_dir / "manifest.json").exists():
         return map_dir
@@ -58,7 +60,7 @@ def build_map(ds, bench: Path, out: Path, preset: str, sets: list[str]) -> Path:
         )
     )
     cmd = ["map", "build", "--images", str(ds.image_dir), "--poses", str(refs), "--cameras", str(cams)]
-    cmd += ["--output", str(map_dir), "--preset", preset, "--cache", str(out / "cache"), *sets]
+    cmd += ["--output", str(map_dir), "--preset", preset, "--cache", str(cache or out / "cache"), *sets]
     if semloc(cmd) != 0:
         raise SystemExit(f"semloc map build failed for {bench}")
     return map_dir

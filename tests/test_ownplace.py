@@ -14,6 +14,7 @@ import io
 import json
 import logging
 import math
+import os
 import shutil
 import subprocess
 import sys
@@ -1081,3 +1082,49 @@ def test_fused_map_localizes_with_both_families_in_one_pnp(fast_map, lund_cache,
     assert cli("map", "build", *s_args, *SET_FAST) == 0
     with pytest.raises(MapError, match=rf"moved: reference {first[-1]} has another pose than in .*fast-map"):
         FusedMap.load([fast_map, tmp_path / "moved"])
+
+
+@pytest.mark.slow  # a SIFT map of 11 Lund photos, its stages shared with fast_map (~10 s)
+def test_map_keeps_its_retrieval_checkpoint(lund_cache, tmp_path):
+    """A map built with ``retrieval.method=checkpoint`` keeps a copy of the checkpoint named by its hash
+    and describes new photos with it: replacing the original file or moving the map changes nothing;
+    a tampered copy, or in a map from before copies were kept a changed original, is refused in one line."""
+    import shutil
+
+    import torch
+
+    from semloc.map import Map, MapError, MapSource, build_map
+    from semloc.retrieval.checkpoint import save_checkpoint
+    from semloc.retrieval.netvlad import NetVLAD
+
+    def layer(seed: int) -> NetVLAD:
+        g = torch.Generator().manual_seed(seed)
+        centroids = torch.nn.functional.normalize(torch.randn(8, 128, generator=g), dim=1).numpy()
+        return NetVLAD.from_vocabulary(centroids, 30.0)
+
+    ckpt = tmp_path / "netvlad.pth"
+    save_checkpoint(ckpt, layer(0), "netvlad", num_clusters=8, dim=128)
+    model = write_fold_model(tmp_path / "model", exclude="DSC_0005.JPG")
+    sets = [*FAST, "retrieval.method=checkpoint", f"retrieval.checkpoint={ckpt}", "retrieval.num_loc=3"]
+    build_map(LUND_IMAGES, MapSource("colmap", model=model), tmp_path / "map", overrides=sets, cache_dir=lund_cache)
+    meta = json.loads((tmp_path / "map" / "global" / "retrieval.json").read_text())
+    kept = tmp_path / "map" / "global" / meta["checkpoint_file"]
+    assert kept.read_bytes() == ckpt.read_bytes() and meta["checkpoint_file"].startswith("checkpoint-")
+    photo = read_image(LUND_IMAGES / "DSC_0005.JPG")
+    first = Map.load(tmp_path / "map").localize(photo, name="DSC_0005.JPG")
+    assert first.success and len(first.retrieved) == 3
+    save_checkpoint(ckpt, layer(1), "netvlad", num_clusters=8, dim=128)  # the original file changes
+    shutil.move(tmp_path / "map", tmp_path / "moved")
+    again = Map.load(tmp_path / "moved")
+    assert again.conf.retrieval.checkpoint == str(tmp_path / "moved" / "global" / meta["checkpoint_file"])
+    assert again.localize(photo, name="DSC_0005.JPG").retrieved == first.retrieved
+    moved_copy = tmp_path / "moved" / "global" / meta["checkpoint_file"]
+    moved_copy.write_bytes(ckpt.read_bytes())
+    with pytest.raises(MapError, match=r"checkpoint-.*differs from the one the map was built with"):
+        Map.load(tmp_path / "moved")
+    # a map written before maps kept a copy names the file it was built with: a changed file is refused
+    legacy = {k: v for k, v in meta.items() if k not in ("checkpoint_file", "checkpoint_sha256")}
+    (tmp_path / "moved" / "global" / "retrieval.json").write_text(json.dumps(legacy))
+    os.utime(ckpt, (meta["checkpoint"]["mtime"] + 5, meta["checkpoint"]["mtime"] + 5))
+    with pytest.raises(MapError, match=r"retrieval checkpoint .*netvlad.pth changed since the map was built"):
+        Map.load(tmp_path / "moved")

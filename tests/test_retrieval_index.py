@@ -212,3 +212,39 @@ def test_faiss_retrieval_gives_the_numpy_pairs_on_the_tiny_benchmark(tiny_pipeli
     expected = top_k(queries, refs, conf.retrieval.num_loc, query_names, ref_names)
     assert read_pairs(pairs_path) == expected
     assert len(expected) == len(query_names) * min(conf.retrieval.num_loc, len(ref_names))
+
+
+@pytest.mark.slow
+def test_semloc_train_netvlad_then_retrieve_with_the_checkpoint(tiny_pipeline_run, tmp_path, capsys, caplog):
+    """``semloc train netvlad`` on a rendered city (references and queries of every condition, known
+    poses) lowers the triplet loss and writes a checkpoint that ``semloc retrieve`` uses; training
+    data without a usable anchor and a missing setting are one line each."""
+    from semloc.cli import main
+
+    result, root = tiny_pipeline_run["result"], tiny_pipeline_run["root"]
+    features = result.output("features", "features")
+    ckpt = tmp_path / "netvlad.pth"
+    args = ["train", "netvlad", "--set", f"dataset={root}", "--set", f"features={features}"]
+    train = ["--set", "train.num_clusters=8", "--set", "train.iterations=30", "--set", "train.learning_rate=3e-3"]
+    assert main([*args, "--set", f"output={ckpt}", *train]) == 0
+    report = json.loads(ckpt.with_name("netvlad.pth.json").read_text())
+    dataset = tiny_pipeline_run["dataset"]
+    assert report["images"] == len(dataset.references) + len(dataset.queries)
+    assert report["anchors"] > 0 and len(report["loss"]) == 30
+    assert report["loss_all_after"] < report["loss_all_before"]
+    # the tiny city's references alone are over 5 m apart: no anchor has a positive, said in one line
+    assert main([*args, "--set", f"output={tmp_path / 'refs.pth'}", "--set", "queries=false", *train]) == 2
+    assert "no image has both a positive" in caplog.text and not (tmp_path / "refs.pth").exists()
+    capsys.readouterr()
+    out = tmp_path / "retrieval"
+    code = main(
+        ["retrieve", "--features", str(features), "--output", str(out), "--dataset", str(root)]
+        + ["--set", "method=checkpoint", "--set", f"checkpoint={ckpt}", "--set", "num_loc=3"]
+    )
+    assert code == 0
+    printed = capsys.readouterr().out
+    assert "retrieval recall" in printed
+    pairs = read_pairs(next(out.glob("pairs-query-checkpoint3.txt")))
+    assert len(pairs) == 3 * len(dataset.queries)
+    assert main(["train", "netvlad", "--set", f"features={features}"]) == 2
+    assert "needs --set dataset=FOLDER" in caplog.text

@@ -5,6 +5,7 @@
     semloc train export-pseudo --set weights=runs/mp/magicpoint_best.pth --set output=runs/pseudo.h5
     semloc train superpoint --set pseudo_labels=runs/pseudo.h5 --set init=runs/mp/checkpoint.pt
     semloc train evaluate --set models.magicpoint=runs/mp/magicpoint_best.pth
+    semloc train netvlad --set dataset=city --set features=city.h5 --set output=netvlad.pth
 
 Every stage resumes from its output (checkpoints, HDF5 store) when rerun with the same config.
 """
@@ -18,6 +19,7 @@ from pathlib import Path
 
 from semloc.cli.common import add_config_args, build_config, config_help
 from semloc.config import field
+from semloc.retrieval.config import NetVLADTrainConfig
 from semloc.training.shapes import ShapesConfig
 
 logger = logging.getLogger(__name__)
@@ -59,6 +61,34 @@ def _preview(conf: PreviewConfig) -> Path:
     return out
 
 
+@dataclass
+class NetVLADStageConfig:
+    """Config of ``semloc train netvlad``: a global descriptor for ``retrieval.method: checkpoint``."""
+
+    dataset: str = field("", help="dataset folder whose images have known poses (the training city)")
+    features: str = field("", help="local features file of the dataset's images (.h5, semloc extract)")
+    queries: bool = field(
+        True, help="train on the queries' ground-truth poses too (every condition), not only references"
+    )
+    output: str = field("netvlad.pth", help="checkpoint to write; a .json report goes beside it")
+    train: NetVLADTrainConfig = field(NetVLADTrainConfig(), help="training settings")
+
+
+def _netvlad(conf: NetVLADStageConfig) -> Path:
+    from semloc.config import ConfigError
+    from semloc.datasets import load_dataset
+    from semloc.retrieval.train import train_netvlad
+
+    if not conf.dataset or not conf.features:
+        raise ConfigError("semloc train netvlad needs --set dataset=FOLDER and --set features=FILE.h5")
+    ds = load_dataset(conf.dataset)
+    images = ds.references + (ds.queries if conf.queries else [])
+    poses = {r.name: r.pose for r in images if r.pose is not None}
+    if not poses:
+        raise ConfigError(f"no image of dataset {conf.dataset} has a known pose: nothing to train on")
+    return train_netvlad(Path(conf.features), poses, conf.train, Path(conf.output))
+
+
 def _stage(name: str):
     """(config class, runner) of a stage, imported lazily (torch is slow to import)."""
     if name == "shapes-preview":
@@ -79,6 +109,8 @@ def _stage(name: str):
         from semloc.training.evaluate import DetectorEvaluationConfig, run_evaluation
 
         return DetectorEvaluationConfig, run_evaluation
+    if name == "netvlad":
+        return NetVLADStageConfig, _netvlad
     raise KeyError(name)
 
 
@@ -88,13 +120,14 @@ STAGES = {
     "export-pseudo": "homographic adaptation: pseudo-label points for real images (HDF5, resumable)",
     "superpoint": "train SuperPoint on pseudo labels and homography pairs (resumable)",
     "evaluate": "detector evaluation: Synthetic Shapes mAP, repeatability, dynamic share",
+    "netvlad": "train a NetVLAD global descriptor on images with known poses (retrieval.method: checkpoint)",
 }
 
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "train",
-        help="train and evaluate semloc's own SuperPoint",
+        help="train and evaluate semloc's own SuperPoint, or a NetVLAD retrieval descriptor",
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )

@@ -13,6 +13,7 @@ run inference only, the reference features are read through one locked, cached r
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import logging
 import math
@@ -362,6 +363,8 @@ class Map:
         self.features_path = path / FEATURES
         self.global_dir = path / GLOBAL_DIR
         self.retrieval_meta = json.loads((self.global_dir / RETRIEVAL_META).read_text())
+        if conf.retrieval.method == "checkpoint":
+            conf.retrieval = dataclasses.replace(conf.retrieval, checkpoint=str(self._retrieval_checkpoint()))
         self.model = ReferenceModel(path / MODEL_DIR)
         self.reference_names = sorted(self.model.ids)
         self.reference_descriptors = read_global_descriptors(
@@ -400,6 +403,29 @@ class Map:
                 matcher.check(stored)
                 matcher.load()  # now, once: not by the first of several concurrent localizations
         self.reference_features = ReferenceFeatures(self.features_path)
+
+    def _retrieval_checkpoint(self) -> Path:
+        """The global-descriptor checkpoint new photos are described with: the map's own copy (checked
+        against its hash), or, in maps built before maps kept one, the file the build used, refused when
+        its size or time differs from what the references were described with."""
+        name = self.retrieval_meta.get("checkpoint_file")
+        if name:
+            kept = self.global_dir / str(name)
+            if not kept.is_file():
+                raise MapError(f"{self.path}: incomplete map, {GLOBAL_DIR}/{name} is missing")
+            if hashlib.sha256(kept.read_bytes()).hexdigest() != self.retrieval_meta.get("checkpoint_sha256"):
+                raise MapError(f"{kept}: the retrieval checkpoint differs from the one the map was built with")
+            return kept
+        built = self.retrieval_meta.get("checkpoint") or {}
+        source = Path(str(built.get("path") or self.conf.retrieval.checkpoint))
+        if not source.is_file():
+            raise MapError(f"{self.path}: the map's retrieval checkpoint {source} is not found (rebuild the map)")
+        now = [source.stat().st_size, int(source.stat().st_mtime)]
+        if now != [built.get("size"), built.get("mtime")]:
+            raise MapError(
+                f"{self.path}: the retrieval checkpoint {source} changed since the map was built (rebuild the map)"
+            )
+        return source
 
     @classmethod
     def load(cls, path: str | Path, device: str | None = None) -> Map:

@@ -13,6 +13,7 @@ an interrupted build never leaves a half-written map (nor destroys the old one w
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import logging
 import os
@@ -138,8 +139,25 @@ def _retrieval_index(run: StageRun) -> dict[str, Path]:
     meta = json.loads(metas[0].read_text())
     # the (empty) pairs file of a reference-only retrieval run is of no use in a map
     (out / meta["pairs"]).unlink(missing_ok=True)
-    metas[0].rename(out / RETRIEVAL_META)
+    if run.conf.retrieval.method == "checkpoint":
+        meta.update(_keep_checkpoint(Path(run.conf.retrieval.checkpoint), out))
+    atomic_write_text(out / RETRIEVAL_META, json.dumps(meta, indent=1, sort_keys=True) + "\n")
+    metas[0].unlink()
     return {"global": out, "meta": out / RETRIEVAL_META}
+
+
+def _keep_checkpoint(path: Path, out: Path) -> dict[str, str]:
+    """A copy of the retrieval checkpoint the references were described with, in the map's ``global/``
+    under a name with its content hash: the map describes new photos with this copy, whatever later
+    happens to the file it was built from (and the map folder can move)."""
+    data = path.read_bytes()
+    digest = hashlib.sha256(data).hexdigest()
+    name = f"checkpoint-{digest[:16]}{path.suffix}"
+    if not (out / name).exists():
+        tmp = out / f".{name}.tmp"
+        tmp.write_bytes(data)
+        os.replace(tmp, out / name)
+    return {"checkpoint_file": name, "checkpoint_sha256": digest}
 
 
 #: the map's retrieval-index stage (the query side of ``semloc run`` retrieves at localization time)

@@ -87,3 +87,21 @@ class RetrievalConfig:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
         if self.method == "checkpoint" and not self.checkpoint:
             raise ValueError("method 'checkpoint' needs checkpoint=<path>")
+
+
+@dataclass
+class NetVLADTrainConfig:
+    """How :func:`semloc.retrieval.train.train_netvlad` fits a NetVLAD layer (``semloc train netvlad``)."""
+
+    num_clusters: int = field(64, help="vocabulary size K")
+    iterations: int = field(300, help="optimisation steps")
+    batch_size: int = field(8, help="triplets (anchors) per step")
+    learning_rate: float = field(1e-3, help="Adam learning rate")
+    margin: float = field(0.1, help="triplet margin on squared descriptor distances")
+    positive_m: float = field(5.0, help="a positive is within this many metres ...")
+    positive_deg: float = field(30.0, help="... and this many degrees of the anchor")
+    negative_m: float = field(25.0, help="a negative is farther than this many metres")
+    num_negatives: int = field(4, help="negatives sampled per triplet; the hardest is used")
+    max_descriptors_per_image: int = field(1024, help="best-scored local descriptors used per image")
+    max_kmeans_descriptors: int = field(100000, help="descriptors sampled for the initial vocabulary")
+    seed: int = field(0, help="seed of the vocabulary, the triplet sampling and torch")

@@ -12,39 +12,22 @@ from __future__ import annotations
 
 import json
 import logging
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
 from tqdm import tqdm
 
-from semloc.config import field, to_dict
+from semloc.config import to_dict
 from semloc.geometry import Pose, pose_error
 from semloc.io.atomic import atomic_write_text
 from semloc.retrieval.checkpoint import save_checkpoint
-from semloc.retrieval.config import RetrievalConfig
+from semloc.retrieval.config import NetVLADTrainConfig, RetrievalConfig
 from semloc.retrieval.netvlad import NetVLAD
 from semloc.retrieval.retrieve import LocalDescriptors, RetrievalError, sample_descriptors, single_torch_thread
 from semloc.retrieval.vlad import kmeans, soft_assignment_alpha
 
 logger = logging.getLogger(__name__)
-
-
-@dataclass
-class NetVLADTrainConfig:
-    num_clusters: int = field(64, help="vocabulary size K")
-    iterations: int = field(300, help="optimisation steps")
-    batch_size: int = field(8, help="triplets (anchors) per step")
-    learning_rate: float = field(1e-3, help="Adam learning rate")
-    margin: float = field(0.1, help="triplet margin on squared descriptor distances")
-    positive_m: float = field(5.0, help="a positive is within this many metres ...")
-    positive_deg: float = field(30.0, help="... and this many degrees of the anchor")
-    negative_m: float = field(25.0, help="a negative is farther than this many metres")
-    num_negatives: int = field(4, help="negatives sampled per triplet; the hardest is used")
-    max_descriptors_per_image: int = field(1024, help="best-scored local descriptors used per image")
-    max_kmeans_descriptors: int = field(100000, help="descriptors sampled for the initial vocabulary")
-    seed: int = field(0, help="seed of the vocabulary, the triplet sampling and torch")
 
 
 def _neighbours(names: list[str], poses: dict[str, Pose], conf: NetVLADTrainConfig) -> tuple[list, list]:
