@@ -57,6 +57,12 @@ from semloc.runtime.threads import apply_thread_policy
 #: the issue's hard conditions: these, and every walk (the map was driven)
 HARD = ("night", "fog", "winter")
 
+
+def is_hard(rec) -> bool:
+    """One of the issue's hard queries (a dataset record: ``condition``, ``sequence``)."""
+    return rec.condition in HARD or rec.sequence.endswith("_walk")
+
+
 SECOND = {
     "sift": ["features.preset=sift", "matching.preset=nn-ratio"],
     "disk": ["features.preset=disk", "features.max_keypoints=1024", "matching.preset=lightglue-disk"],
@@ -232,7 +238,7 @@ def main() -> int:
     print(f"\n{args.benchmark}: queries localized at (0.5 m, 5°), {len(queries)} queries\n")
     head = [f"{c} /{sum(1 for q in queries if q.condition == c)}" for c in conds]
     head += [f"{s} /{sum(1 for q in queries if q.sequence == s)}" for s in seqs]
-    hard = {q.name for q in queries if q.condition in HARD or "_walk" in q.sequence}
+    hard = {q.name for q in queries if is_hard(q)}
     head.append(f"hard /{len(hard)}")
     print("| features | " + " | ".join(head) + f" | all /{len(queries)} | recall (0.25 m, 2° / 0.5 m, 5° / 5 m, 10°) |")
     print("|---|" + "---:|" * (len(head) + 1) + "---|")

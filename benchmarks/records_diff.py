@@ -16,10 +16,9 @@ import argparse
 import json
 from pathlib import Path
 
+from fusion import is_hard
 from semloc.datasets import load_dataset
 from semloc.geometry import Pose, pose_error
-
-HARD = ("night", "fog", "winter")
 
 
 def localized(path: Path, gt: dict[str, Pose], d_m: float, deg: float) -> set[str]:
@@ -51,7 +50,7 @@ def main() -> None:
         groups.setdefault(q.condition, set()).add(q.name)
     for q in ds.queries:
         groups.setdefault(q.sequence, set()).add(q.name)
-    groups["hard"] = {q.name for q in ds.queries if q.condition in HARD or q.sequence.endswith("walk")}
+    groups["hard"] = {q.name for q in ds.queries if is_hard(q)}
     groups["all"] = set(gt)
     sides = {
         label: localized(p, gt, args.d, args.theta) for label, p in (("before", args.before), ("after", args.after))

@@ -26,17 +26,13 @@ import argparse
 import logging
 from pathlib import Path
 
+from fusion import is_hard
 from semloc.datasets import load_dataset
+from semloc.io.pairs import read_pairs
 from semloc.retrieval.config import RetrievalConfig
-from semloc.retrieval.recall import ranked_references, retrieval_recall
+from semloc.retrieval.recall import retrieval_recall
 from semloc.retrieval.retrieve import retrieve
 from semloc.runtime.threads import apply_thread_policy
-
-HARD = ("night", "fog", "winter")
-
-
-def is_hard(rec) -> bool:
-    return rec.condition in HARD or rec.sequence.endswith("walk")
 
 
 def methods(checkpoint: Path, num_loc: int) -> dict[str, RetrievalConfig]:
@@ -78,8 +74,7 @@ def main() -> None:
         for name, conf in methods(args.checkpoint, max(ks)).items():
             out = args.output / Path(root).name / name
             pairs = retrieve(Path(features), list(refs), [q.name for q in ds.queries], conf, out, images=ds.image_dir)
-            ranked = ranked_references(pairs)
-            flat = [(q, r) for q, rs in ranked.items() for r in rs]
+            flat = read_pairs(pairs)  # once for every subset
             for label, recs in subsets.items():
                 rec = retrieval_recall(flat, {q.name: q.pose for q in recs}, refs, args.d, args.theta, ks)
                 n = rec["num_queries"]

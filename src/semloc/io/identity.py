@@ -12,6 +12,7 @@ interrupted stage runs alike.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import logging
 import shutil
@@ -24,6 +25,11 @@ from semloc.io.atomic import atomic_write_text
 logger = logging.getLogger(__name__)
 
 IDENTITY_FILE = "inputs.json"
+
+
+def file_sha256(path: str | Path) -> str:
+    """The SHA-256 of a file's bytes (hex): a content identity for files small enough to read at once."""
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
 
 
 def file_stamp(path: str | Path | None) -> Any:

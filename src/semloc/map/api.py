@@ -13,7 +13,6 @@ run inference only, the reference features are read through one locked, cached r
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import json
 import logging
 import math
@@ -38,6 +37,7 @@ from semloc.features.normalize import NormalizeConfig, normalized
 from semloc.geometry import Camera, Pose
 from semloc.io.exif import ExifInfo, decode_image, default_camera, exif_camera, read_exif
 from semloc.io.features import Features, FeaturesFile, as_stored, features_producer, features_to_arrays
+from semloc.io.identity import file_sha256
 from semloc.io.images import ImageReadError, read_image
 from semloc.localization import LocalizationConfig, LocalizedQuery, MatchFn, localize_query, matches_as_pairs
 from semloc.localization.config import CAMERA_MODES
@@ -413,15 +413,15 @@ class Map:
             kept = self.global_dir / str(name)
             if not kept.is_file():
                 raise MapError(f"{self.path}: incomplete map, {GLOBAL_DIR}/{name} is missing")
-            if hashlib.sha256(kept.read_bytes()).hexdigest() != self.retrieval_meta.get("checkpoint_sha256"):
+            if file_sha256(kept) != self.retrieval_meta.get("checkpoint_sha256"):
                 raise MapError(f"{kept}: the retrieval checkpoint differs from the one the map was built with")
             return kept
         built = self.retrieval_meta.get("checkpoint") or {}
         source = Path(str(built.get("path") or self.conf.retrieval.checkpoint))
         if not source.is_file():
             raise MapError(f"{self.path}: the map's retrieval checkpoint {source} is not found (rebuild the map)")
-        now = [source.stat().st_size, int(source.stat().st_mtime)]
-        if now != [built.get("size"), built.get("mtime")]:
+        st = source.stat()
+        if [st.st_size, int(st.st_mtime)] != [built.get("size"), built.get("mtime")]:
             raise MapError(
                 f"{self.path}: the retrieval checkpoint {source} changed since the map was built (rebuild the map)"
             )

@@ -13,7 +13,6 @@ an interrupted build never leaves a half-written map (nor destroys the old one w
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import json
 import logging
 import os
@@ -32,8 +31,8 @@ from semloc.datasets.colmap import load_colmap
 from semloc.datasets.images import load_images
 from semloc.features.base import extractor_key
 from semloc.geometry import Pose
-from semloc.io.atomic import atomic_write_text
-from semloc.io.identity import file_stamp
+from semloc.io.atomic import atomic_write_bytes, atomic_write_text
+from semloc.io.identity import file_sha256, file_stamp
 from semloc.io.poses import write_submission
 from semloc.map.store import (
     CONFIG,
@@ -150,13 +149,10 @@ def _keep_checkpoint(path: Path, out: Path) -> dict[str, str]:
     """A copy of the retrieval checkpoint the references were described with, in the map's ``global/``
     under a name with its content hash: the map describes new photos with this copy, whatever later
     happens to the file it was built from (and the map folder can move)."""
-    data = path.read_bytes()
-    digest = hashlib.sha256(data).hexdigest()
+    digest = file_sha256(path)
     name = f"checkpoint-{digest[:16]}{path.suffix}"
     if not (out / name).exists():
-        tmp = out / f".{name}.tmp"
-        tmp.write_bytes(data)
-        os.replace(tmp, out / name)
+        atomic_write_bytes(out / name, path.read_bytes())
     return {"checkpoint_file": name, "checkpoint_sha256": digest}
 
 
