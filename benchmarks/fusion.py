@@ -22,6 +22,9 @@ recomputed):
         --cache-from outputs/fusion-small1 --lead-set retrieval.method=checkpoint \
         --lead-set retrieval.checkpoint=netvlad.pth
 
+``--second none`` localizes with the lead map alone (one variant; e.g. a reference-pairs change
+judged against an earlier OUTPUT's lead records with ``records_diff.py``).
+
 Records go to OUTPUT/<variant>.jsonl and are resumed from there (a query is done when every
 variant has its record); the lead family's keypoints, retrieval and matches of each query are kept in
 OUTPUT/lead/queries, so a second run with ``--second disk`` into the same OUTPUT reuses them (and the
@@ -125,7 +128,8 @@ def main() -> int:
         "--second",
         default="sift",
         help=f"the second feature family: {', '.join(sorted(SECOND))} (a map of its own), or aliked@SIZE: the lead "
-        "family on the query resized to SIZE px (longest side, up or down) matched to the lead map (multi-scale)",
+        "family on the query resized to SIZE px (longest side, up or down) matched to the lead map (multi-scale), "
+        "or none: the lead map alone (e.g. to judge a --lead-set change)",
     )
     ap.add_argument(
         "--lead-set",
@@ -155,7 +159,10 @@ def main() -> int:
     lead_sets = [a for kv in args.lead_set for a in ("--set", kv)]
     lead = Map.load(build_map(ds, args.benchmark, out / "lead", args.preset, lead_sets, cache("lead")))
     names = [lead.conf.features.model, args.second]
-    if args.second.startswith(f"{lead.conf.features.model}@"):  # multi-scale: the lead map, another query size
+    second: Map | None = None
+    if args.second == "none":
+        extract_second = None
+    elif args.second.startswith(f"{lead.conf.features.model}@"):  # multi-scale: the lead map, another query size
         size = int(args.second.split("@", 1)[1])
         second = lead
         extract_second = build_extractor(dataclasses.replace(lead.conf.features, resize_max=size, resize_force=True))
@@ -166,14 +173,16 @@ def main() -> int:
         )
         extract_second = second.extractor
     else:
-        raise SystemExit(f"--second {args.second}: not one of {', '.join(SECOND)} or {lead.conf.features.model}@SIZE")
-    stack = StackedModel([lead.model, second.model])
+        raise SystemExit(
+            f"--second {args.second}: not one of {', '.join(SECOND)}, none or {lead.conf.features.model}@SIZE"
+        )
+    stack = StackedModel([lead.model, second.model]) if second is not None else None
     conf = lead.loc_conf
     if conf.progressive or conf.cascade:
         raise SystemExit(
             f"{args.preset}: this benchmark matches every retrieved image (progressive: false, no cascade)"
         )
-    variants = [names[0], names[1], "+".join(names)]
+    variants = [names[0], names[1], "+".join(names)] if second is not None else [names[0]]
     have = {v: read_records(out / f"{v}.jsonl") for v in variants}
     queries = sorted(ds.queries, key=lambda q: q.name)
     if args.limit:
@@ -186,24 +195,15 @@ def main() -> int:
         image = read_image(Path(ds.image_dir) / q.name)
         key = query_key(q.name)
         fa, retrieved, ma, t_fa, t_ma = lead_query(lead, image, key, out / "lead" / "queries")
-        t0 = time.perf_counter()
-        fb = as_stored(extract_second(image), second.conf.features.as_half)
-        t_fb = time.perf_counter() - t0
-        t0 = time.perf_counter()
-        mb = {r: second.match(fb, r) for r in retrieved}
-        t_mb = time.perf_counter() - t0
         common = {"name": key, "seed": lead.conf.seed}
         t0 = time.perf_counter()
         la = localize_query(fa, q.camera, ma, lead.model, conf, **common)
         rec_a = record(q.name, la, t_fa + t_ma + time.perf_counter() - t0)
-        t0 = time.perf_counter()
-        lb = localize_query(fb, q.camera, mb, second.model, conf, retrieved=retrieved, **common)
-        rec_b = record(q.name, lb, t_fb + t_mb + time.perf_counter() - t0)
-        families = [Family(names[0], fa, ma, lead.model), Family(names[1], fb, mb, second.model)]
-        t0 = time.perf_counter()
-        lf = localize_fused(families, q.camera, conf, retrieved=retrieved, model=stack, **common)
-        rec_f = record(q.name, lf, t_fa + t_fb + t_ma + t_mb + time.perf_counter() - t0, family_inliers(lf, families))
-        for v, rec in zip(variants, (rec_a, rec_b, rec_f), strict=True):
+        recs = [rec_a]
+        if second is not None and extract_second is not None and stack is not None:
+            lead_side = (fa, ma, t_fa, t_ma)
+            recs += second_records(q, image, retrieved, lead_side, names, (lead, second), extract_second, stack)
+        for v, rec in zip(variants, recs, strict=True):
             if q.name in have[v]:  # the lead's record of an earlier run with another second family
                 continue
             have[v][q.name] = rec
@@ -212,7 +212,34 @@ def main() -> int:
     for fh in handles.values():
         fh.close()
     logging.warning("%d queries, %.0f s", len(queries), time.perf_counter() - t_all)
+    return report(args, ds, queries, names, variants, have)
 
+
+def second_records(q, image, retrieved, lead_side, names, maps: tuple[Map, Map], extract_second, stack) -> list[dict]:
+    """The second family alone and both fused, for one query (the lead's keypoints, matches and times given)."""
+    fa, ma, t_fa, t_ma = lead_side
+    lead, second = maps
+    conf = lead.loc_conf
+    key = query_key(q.name)
+    t0 = time.perf_counter()
+    fb = as_stored(extract_second(image), second.conf.features.as_half)
+    t_fb = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    mb = {r: second.match(fb, r) for r in retrieved}
+    t_mb = time.perf_counter() - t0
+    common = {"name": key, "seed": lead.conf.seed}
+    t0 = time.perf_counter()
+    lb = localize_query(fb, q.camera, mb, second.model, conf, retrieved=retrieved, **common)
+    rec_b = record(q.name, lb, t_fb + t_mb + time.perf_counter() - t0)
+    families = [Family(names[0], fa, ma, lead.model), Family(names[1], fb, mb, second.model)]
+    t0 = time.perf_counter()
+    lf = localize_fused(families, q.camera, conf, retrieved=retrieved, model=stack, **common)
+    rec_f = record(q.name, lf, t_fa + t_fb + t_ma + t_mb + time.perf_counter() - t0, family_inliers(lf, families))
+    return [rec_b, rec_f]
+
+
+def report(args, ds, queries, names: list[str], variants: list[str], have: dict[str, dict]) -> int:
+    """The tables: localized per condition and sequence, failure classes and cost, won / lost."""
     names_q = {q.name for q in queries}
     gt = {q.name: q.pose for q in queries}
     conditions = {q.name: q.condition for q in queries}
@@ -259,7 +286,7 @@ def main() -> int:
             + f"; {np.mean(r['seconds']):.2f} s/query (extraction + matching + PnP), median inliers "
             f"{np.median(r['inliers']) if r['inliers'] else 0:.0f}"
         )
-    fused = rows[variants[2]]["fused"]
+    fused = rows[variants[2]]["fused"] if len(variants) > 2 else []
     if fused:
         share = np.array([f[names[1]] / max(sum(f.values()), 1) for f in fused])
         print(

@@ -138,6 +138,37 @@ def test_seeded_ransac_is_bit_identical(model, tmp_path, weighted):
         assert dt < 0.05 and dr < 0.5, (name, dt, dr)
 
 
+def test_weighted_trials_survive_a_best_hypothesis_of_almost_no_weight():
+    """The crowded city's query-weight runs died here (ZeroDivisionError): a first best hypothesis
+    with one inlier of weight 0.1 among ~5000 correspondences gives an all-inlier probability near
+    1e-19, and log(1 - p) was 0.0."""
+    from semloc.localization.ransac import _num_trials
+
+    assert _num_trials(2e-5, 0.9999, 100, 10000) == 10000
+    assert _num_trials(1e-80, 0.9999, 100, 10000) == 10000  # p underflows to 0
+    assert _num_trials(0.5, 0.9999, 100, 10000) == 143  # ceil(log(1e-4) / log(1 - 0.5**4))
+    assert _num_trials(0.999, 0.9999, 100, 10000) == 100
+
+
+def test_weighted_ransac_on_nearly_pure_outliers_ends(model):
+    """Thousands of random 2D-3D pairs with a few true ones of low weight: no exception, and a pose
+    (if any) is only reported with at least the sample size of inliers."""
+    from semloc.localization.ransac import SAMPLE_SIZE, weighted_ransac
+
+    rng = np.random.default_rng(0)
+    pose = _query_pose(0.0)
+    camera = Camera.pinhole(500.0, 500.0, 320.0, 240.0, 640, 480)
+    uv, depth = project(camera, pose, model["points"])
+    good = np.flatnonzero(depth > 0)[:3]
+    n = 5000
+    p2d = np.concatenate([uv[good], rng.uniform(0, 640, (n, 2))]) + 0.5
+    p3d = np.concatenate([model["points"][good], rng.normal(0, 5, (n, 3))])
+    weights = np.concatenate([np.full(len(good), 0.1), np.ones(n)])
+    conf = LocalizationConfig(weighted=True, ransac_max_trials=2000)
+    est = weighted_ransac(p2d, p3d, weights, camera.to_pycolmap(), conf, seed=3)
+    assert est is None or est.num_inliers >= SAMPLE_SIZE
+
+
 def test_localization_resumes_from_log(model, tmp_path):
     queries = {f"q/{i}.png": (_query_pose(0.2 * i), None, None) for i in range(2)}
     recs, feats, matches, pairs = write_query(model, tmp_path, queries)

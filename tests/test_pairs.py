@@ -68,3 +68,60 @@ def test_covisibility_pairs_from_a_model(tmp_path):
     names = sorted(r.name for r in scene["records"])
     assert len(pairs) == 2 * len(names)
     assert {a for a, _ in pairs} == set(names)
+
+
+def _crossing() -> list[ImageRecord]:
+    """Two routes through one place: a/ drives along x facing +y, b/ along y facing +x, 90° apart."""
+    a = [ImageRecord(f"a/{i}.png", CAM, _yaw_pose([2.0 * i, 0, 0], 0)) for i in range(4)]
+    b = [ImageRecord(f"b/{i}.png", CAM, _yaw_pose([-6, 10 + 2.0 * i, 0], -90)) for i in range(4)]
+    return a + b
+
+
+def test_cross_route_pairs_join_the_routes_the_nearest_cameras_never_pair(tmp_path):
+    from semloc.pairs.generate import frustum_overlap
+
+    refs = _crossing()
+    plain = read_pairs(make_pairs(refs, PairsConfig(num_pairs=2), tmp_path / "plain.txt"))
+    assert all(a[0] == b[0] for a, b in plain)  # the 30° limit keeps each route to itself
+    conf = PairsConfig(num_pairs=2, cross_route=2, min_overlap=0.3)
+    pairs = read_pairs(make_pairs(refs, conf, tmp_path / "cross.txt"))
+    assert pairs[: len(plain)] == plain  # the nearest-camera pairs first, unchanged
+    extra = pairs[len(plain) :]
+    overlap = frustum_overlap(refs)
+    index = {r.name: i for i, r in enumerate(refs)}
+    assert extra and all(a[0] != b[0] for a, b in extra)  # only across the routes (90° apart)
+    assert all(overlap[index[a], index[b]] >= 0.3 for a, b in extra)
+    assert len({frozenset(p) for p in pairs}) == len({frozenset(p) for p in plain}) + len(extra)  # none twice
+    firsts = [a for a, _ in extra]
+    assert max(firsts.count(n) for n in set(firsts)) <= 2
+    # a/0 overlaps b/1 (0.38) and b/2 (0.36) most: its two, most overlapping first
+    assert [b for a, b in extra if a == "a/0.png"] == ["b/1.png", "b/2.png"]
+    none = PairsConfig(num_pairs=2, cross_route=2, min_overlap=0.9)
+    assert read_pairs(make_pairs(refs, none, tmp_path / "none.txt")) == plain
+
+
+@pytest.mark.parametrize(
+    "keys, message",
+    [
+        ({"cross_route": -1}, "cross_route must be >= 0"),
+        ({"cross_route": 2, "method": "frustum"}, "adds to the poses method"),
+        ({"cross_route": 2, "max_angle": 0}, "needs max_angle > 0"),
+    ],
+)
+def test_cross_route_settings_are_checked(keys, message):
+    with pytest.raises(ValueError, match=message):
+        PairsConfig(**keys)
+
+
+def test_cross_route_off_keeps_the_reference_pairs_key():
+    """Off (0), the stage key is the one reference pairs had before the option existed, so finished
+    maps and runs stay valid; on, it is part of the key."""
+    from semloc.config import load_config
+    from semloc.pipeline.config import PipelineConfig
+    from semloc.pipeline.stages import STAGES
+
+    spec = next(s for s in STAGES if s.name == "reference_pairs")
+    off = spec.config(load_config(PipelineConfig, {}))
+    on = spec.config(load_config(PipelineConfig, {}, ["reference_pairs.cross_route=3"]))
+    assert "cross_route" not in off and on["cross_route"] == 3
+    assert {k: v for k, v in on.items() if k != "cross_route"} == off

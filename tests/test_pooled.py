@@ -227,6 +227,21 @@ def test_cities_file_errors_name_the_key(data, message):
         load_config(CitiesConfig, data)
 
 
+def test_pooled_only_on_a_folder_without_runs_is_one_line_and_writes_nothing(tmp_path, capsys, caplog):
+    """``--pooled-only`` pointed at the wrong (empty) folder: exit 2, one line naming the folder, and
+    no folder or file created (it used to end in a ValueError traceback after writing cities.yaml)."""
+    from semloc.cli import main
+
+    cities = tmp_path / "cities.yaml"
+    cities.write_text("cities:\n  - {name: a, dataset: nowhere}\n")
+    out = tmp_path / "study"
+    assert main(["experiment", "cities", str(cities), "--output", str(out), "--pooled-only"]) == 2
+    errors = [r.getMessage() for r in caplog.records if r.levelname == "ERROR"]
+    assert len(errors) == 1 and "\n" not in errors[0]
+    assert str(out) in errors[0] and "no finished runs to pool" in errors[0]
+    assert not out.exists()
+
+
 def test_gallery_shows_the_query_with_its_dynamic_pixels_tinted(tmp_path):
     """A query the condition wins: its picture (person pixels, labelId 24, tinted magenta) and the
     position error with and without filtering."""

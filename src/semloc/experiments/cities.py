@@ -38,6 +38,7 @@ from typing import Any
 import yaml
 
 from semloc.config import ConfigError, deep_merge, load_config, read_yaml, replace, save_yaml, to_dict
+from semloc.errors import SemlocError
 from semloc.experiments.cities_config import CitiesConfig, CitySpec
 from semloc.experiments.compare_filtering import filtering_experiment, variant_settings
 from semloc.experiments.config import ConfigurationSpec, ExperimentConfig
@@ -370,9 +371,15 @@ def write_pooled_outputs(conf: CitiesConfig, out: Path) -> dict[str, Any]:
     records: dict[str, dict[str, dict[str, list[RunRecord]]]] = {}
     timings: dict[str, dict[str, Any]] = {}
     cities: dict[str, Any] = {}
+    found = {spec.name: city_records(conf, out / "cities" / spec.name) for spec in conf.cities}
+    if not any(runs for by_study in found.values() for labels in by_study.values() for runs in labels.values()):
+        raise SemlocError(
+            f"{out}: no finished runs to pool (no study of {', '.join(found)} has records under {out / 'cities'}); "
+            "run without --pooled-only first, or give the study's --output"
+        )
     for spec in conf.cities:
         city_dir = out / "cities" / spec.name
-        by_study = city_records(conf, city_dir)
+        by_study = found[spec.name]
         for study, labels in by_study.items():
             records.setdefault(study, {})[spec.name] = labels
         timings[spec.name] = {s: study_timings([r for rs in ls.values() for r in rs]) for s, ls in by_study.items()}
@@ -426,10 +433,10 @@ def run_cities(
         raise ConfigError(
             f"--cities: {', '.join(unknown)} not in the cities file ({', '.join(c.name for c in conf.cities)})"
         )
-    out.mkdir(parents=True, exist_ok=True)
-    save_yaml(conf, out / "cities.yaml")
     did = []
     if run:
+        out.mkdir(parents=True, exist_ok=True)
+        save_yaml(conf, out / "cities.yaml")
         for spec in conf.cities:
             if not only or spec.name in only:
                 did.append(run_city(conf, spec, conf_dir, out, progress, fail_fast))

@@ -186,7 +186,11 @@ def _num_trials(inlier_prob: float, confidence: float, lo: int, hi: int) -> int:
         return hi
     if p >= 1:
         return lo
-    return int(min(hi, max(lo, math.ceil(math.log(1 - confidence) / math.log(1 - p)))))
+    # log1p: for p below ~1e-16 (one inlier of little weight among thousands) log(1 - p) is 0.0
+    trials = math.log(1 - confidence) / math.log1p(-p)
+    if not math.isfinite(trials) or trials >= hi:
+        return hi
+    return int(max(lo, math.ceil(trials)))
 
 
 def weighted_ransac(

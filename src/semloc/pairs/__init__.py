@@ -2,6 +2,7 @@
 
 from semloc.pairs.config import PairsConfig
 from semloc.pairs.generate import (
+    cross_route_pairs,
     make_pairs,
     pairs_exhaustive,
     pairs_from_covisibility,
@@ -11,6 +12,7 @@ from semloc.pairs.generate import (
 
 __all__ = [
     "PairsConfig",
+    "cross_route_pairs",
     "make_pairs",
     "pairs_exhaustive",
     "pairs_from_covisibility",

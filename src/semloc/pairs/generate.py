@@ -72,19 +72,78 @@ def nearest_by_pose(
     return pairs
 
 
+def cross_route_pairs(
+    references: Sequence[ImageRecord],
+    taken: Sequence[tuple[str, str]],
+    per_image: int,
+    max_angle: float,
+    min_overlap: float = 0.3,
+    near: float = 1.0,
+    far: float = 40.0,
+) -> list[tuple[str, str]]:
+    """Pairs the nearest-camera rule never makes: each reference with up to ``per_image`` references
+    that face more than ``max_angle`` degrees away (a crossing street, the other direction, another
+    route) yet share at least ``min_overlap`` of its view frustum (:func:`frustum_overlap`'s measure,
+    between ``near`` and ``far`` metres), most overlapping first, ties by name. Only cameras within
+    ``2 * far`` of each other are compared (farther frustums cannot meet), so large maps stay cheap.
+    Pairs already in ``taken`` (either order) and pairs found from both sides are listed once."""
+    from scipy.spatial import cKDTree
+
+    refs = _posed(references, "reference")
+    names = [r.name for r in refs]
+    centres, axes = _centres_and_axes(refs)
+    cos_max = np.cos(np.radians(max_angle))
+    near_by = cKDTree(centres).query_ball_point(centres, 2 * far) if refs else []
+    samples: dict[int, np.ndarray] = {}
+
+    def share(i: int, j: int) -> float:
+        if i not in samples:
+            samples[i] = frustum_samples(refs[i], near, far)
+        return _seen_share(samples[i], refs[j])
+
+    seen = {frozenset(p) for p in taken}
+    pairs: list[tuple[str, str]] = []
+    for i in range(len(refs)):
+        cand = [j for j in near_by[i] if j != i and float(axes[i] @ axes[j]) < cos_max]
+        overlap = {j: 0.5 * (share(i, j) + share(j, i)) for j in cand}
+        order = sorted((j for j in cand if overlap[j] >= min_overlap), key=lambda j: (-overlap[j], names[j]))
+        added = 0
+        for j in order:
+            if added == per_image:
+                break
+            key = frozenset((names[i], names[j]))
+            if key in seen:
+                continue
+            seen.add(key)
+            pairs.append((names[i], names[j]))
+            added += 1
+    return pairs
+
+
 def pairs_from_poses(
     references: Sequence[ImageRecord],
     output: str | Path,
     num_pairs: int = 20,
     max_angle: float = 30.0,
     max_distance: float = 0.0,
+    cross_route: int = 0,
+    overlap: tuple[float, float, float] = (0.3, 1.0, 40.0),
 ) -> Path:
-    """Reference pairs: each reference with its ``num_pairs`` nearest references (angle-limited)."""
+    """Reference pairs: each reference with its ``num_pairs`` nearest references (angle-limited),
+    plus ``cross_route`` partners per image facing more than ``max_angle`` away
+    (:func:`cross_route_pairs` with ``overlap`` = min_overlap, near, far)."""
     pairs = nearest_by_pose(references, references, num_pairs, max_angle, max_distance)
+    extra = cross_route_pairs(references, pairs, cross_route, max_angle, *overlap) if cross_route else []
     logger.info(
-        "%d reference pairs from poses (%d images, k=%d, <=%.0f deg)", len(pairs), len(references), num_pairs, max_angle
+        "%d reference pairs from poses (%d images, k=%d, <=%.0f deg) + %d cross-route (up to %d per image)",
+        len(pairs),
+        len(references),
+        num_pairs,
+        max_angle,
+        len(extra),
+        cross_route,
     )
-    return write_pairs(output, pairs)
+    return write_pairs(output, pairs + extra)
 
 
 def query_pairs_from_poses(
@@ -115,6 +174,18 @@ def frustum_samples(record: ImageRecord, near: float, far: float, grid: tuple[in
     return (Xc - pose.t) @ pose.R  # camera → world: R^T (Xc - t)
 
 
+def _seen_share(samples: np.ndarray, record: ImageRecord) -> float:
+    """Share of the world points ``samples`` that ``record``'s camera sees (in its image, in front of it)."""
+    cam, K = record.camera, record.camera.K()
+    Xc = _pose(record).transform(samples)
+    z = Xc[:, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        uv = (Xc @ K.T)[:, :2] / z[:, None]
+    inside = (z > 0) & (uv[:, 0] >= -0.5) & (uv[:, 0] <= cam.width - 0.5)
+    inside &= (uv[:, 1] >= -0.5) & (uv[:, 1] <= cam.height - 0.5)
+    return float(inside.mean())
+
+
 def frustum_overlap(records: Sequence[ImageRecord], near: float = 1.0, far: float = 40.0) -> np.ndarray:
     """N×N symmetric overlap of view frustums: for (i, j) the mean of the share of i's frustum
     samples that j sees (in its image, in front of it) and the share of j's that i sees."""
@@ -122,17 +193,9 @@ def frustum_overlap(records: Sequence[ImageRecord], near: float = 1.0, far: floa
     samples = [frustum_samples(r, near, far) for r in records]
     seen = np.zeros((n, n))
     for j, rec in enumerate(records):
-        cam, pose, K = rec.camera, _pose(rec), rec.camera.K()
         for i in range(n):
-            if i == j:
-                continue
-            Xc = pose.transform(samples[i])
-            z = Xc[:, 2]
-            with np.errstate(divide="ignore", invalid="ignore"):
-                uv = (Xc @ K.T)[:, :2] / z[:, None]
-            inside = (z > 0) & (uv[:, 0] >= -0.5) & (uv[:, 0] <= cam.width - 0.5)
-            inside &= (uv[:, 1] >= -0.5) & (uv[:, 1] <= cam.height - 0.5)
-            seen[i, j] = float(inside.mean())
+            if i != j:
+                seen[i, j] = _seen_share(samples[i], rec)
     return 0.5 * (seen + seen.T)
 
 
@@ -219,7 +282,10 @@ def pairs_from_covisibility(model: str | Path, output: str | Path, num_pairs: in
 def make_pairs(references: Sequence[ImageRecord], conf: PairsConfig, output: str | Path) -> Path:
     """Reference pairs by ``conf.method``."""
     if conf.method == "poses":
-        return pairs_from_poses(references, output, conf.num_pairs, conf.max_angle, conf.max_distance)
+        overlap = (conf.min_overlap, conf.near, conf.far)
+        return pairs_from_poses(
+            references, output, conf.num_pairs, conf.max_angle, conf.max_distance, conf.cross_route, overlap
+        )
     if conf.method == "frustum":
         return pairs_from_frustums(references, output, conf.num_pairs, conf.min_overlap, conf.near, conf.far)
     if conf.method == "covisibility":

@@ -389,12 +389,19 @@ def _sfm(conf: PipelineConfig) -> bool:
     return conf.mapping.method == "sfm"
 
 
+def _pairs_key(conf: PipelineConfig) -> dict[str, Any]:
+    key = to_dict(conf.reference_pairs)
+    if not key["cross_route"]:  # off: the key reference pairs had before cross-route pairs existed
+        del key["cross_route"]
+    return key
+
+
 def _reference_pairs_config(conf: PipelineConfig) -> dict[str, Any]:
     if not _sfm(conf):  # the pairs follow from the known poses
-        return to_dict(conf.reference_pairs)
+        return _pairs_key(conf)
     # no poses: every pair up to SFM_EXHAUSTIVE_MAX photos, beyond it each photo's retrieved neighbours
     return {
-        "reference_pairs": to_dict(conf.reference_pairs),
+        "reference_pairs": _pairs_key(conf),
         "method": "sfm",
         "exhaustive_max": SFM_EXHAUSTIVE_MAX,
         "retrieval": to_dict(conf.retrieval),
