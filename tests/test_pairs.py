@@ -114,8 +114,8 @@ def test_cross_route_settings_are_checked(keys, message):
 
 
 def test_cross_route_off_keeps_the_reference_pairs_key():
-    """Off (0), the stage key is the one reference pairs had before the option existed, so finished
-    maps and runs stay valid; on, it is part of the key."""
+    """Off (0), the stage key and the run's identity are the ones from before the option existed, so
+    finished maps and runs stay valid; on, it is part of both."""
     from semloc.config import load_config
     from semloc.pipeline.config import PipelineConfig
     from semloc.pipeline.stages import STAGES
@@ -125,3 +125,13 @@ def test_cross_route_off_keeps_the_reference_pairs_key():
     on = spec.config(load_config(PipelineConfig, {}, ["reference_pairs.cross_route=3"]))
     assert "cross_route" not in off and on["cross_route"] == 3
     assert {k: v for k, v in on.items() if k != "cross_route"} == off
+    # the run folder's name too (runs/<hash of this and the stage keys>)
+    from semloc.pipeline.run import run_identity
+
+    assert "cross_route" not in run_identity(load_config(PipelineConfig, {}))["reference_pairs"]
+    assert (
+        run_identity(load_config(PipelineConfig, {}, ["reference_pairs.cross_route=3"]))["reference_pairs"][
+            "cross_route"
+        ]
+        == 3
+    )

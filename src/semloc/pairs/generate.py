@@ -135,13 +135,12 @@ def pairs_from_poses(
     pairs = nearest_by_pose(references, references, num_pairs, max_angle, max_distance)
     extra = cross_route_pairs(references, pairs, cross_route, max_angle, *overlap) if cross_route else []
     logger.info(
-        "%d reference pairs from poses (%d images, k=%d, <=%.0f deg) + %d cross-route (up to %d per image)",
+        "%d reference pairs from poses (%d images, k=%d, <=%.0f deg)%s",
         len(pairs),
         len(references),
         num_pairs,
         max_angle,
-        len(extra),
-        cross_route,
+        f" + {len(extra)} cross-route (up to {cross_route} per image)" if cross_route else "",
     )
     return write_pairs(output, pairs + extra)
 

@@ -136,6 +136,18 @@ def run_stages(stages: dict[str, Stage], dataset: LocalizationDataset, conf: Pip
         executor.close()
 
 
+def run_identity(conf: PipelineConfig) -> dict[str, Any]:
+    """The config part of a run folder's name. Where work units run changes no result, so the executor
+    is in neither the stage keys nor this; options added later and switched off are left out too, so
+    run folders keep the names they had before those options existed."""
+    identity = {k: v for k, v in to_dict(conf).items() if k != "executor"}
+    if not conf.normalize.enabled:
+        identity.pop("normalize", None)
+    if not conf.reference_pairs.cross_route:
+        identity["reference_pairs"].pop("cross_route", None)
+    return identity
+
+
 def run_pipeline(
     dataset: LocalizationDataset,
     conf: PipelineConfig,
@@ -151,11 +163,7 @@ def run_pipeline(
     output_dir = Path(output_dir)
     table = STAGES if table is None else tuple(table)
     stages = plan_stages(conf, dataset, output_dir, table)
-    # where work units run changes no result: the executor is in neither the stage keys nor the run's
-    # identity; normalization switched off is not in it either (run folders keep their earlier names)
-    identity = {k: v for k, v in to_dict(conf).items() if k != "executor"}
-    if not conf.normalize.enabled:
-        identity.pop("normalize", None)
+    identity = run_identity(conf)
     run_dir = output_dir / "runs" / config_hash({"config": identity, "stages": {n: s.hash for n, s in stages.items()}})
     save_yaml(conf, run_dir / "config.yaml")
     run_stages(stages, dataset, conf, output_dir)
