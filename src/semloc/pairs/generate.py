@@ -95,17 +95,24 @@ def cross_route_pairs(
     cos_max = np.cos(np.radians(max_angle))
     near_by = cKDTree(centres).query_ball_point(centres, 2 * far) if refs else []
     samples: dict[int, np.ndarray] = {}
+    overlaps: dict[tuple[int, int], float] = {}  # symmetric: each pair computed once, from either side
 
     def share(i: int, j: int) -> float:
         if i not in samples:
             samples[i] = frustum_samples(refs[i], near, far)
         return _seen_share(samples[i], refs[j])
 
+    def overlap_of(i: int, j: int) -> float:
+        key = (min(i, j), max(i, j))
+        if key not in overlaps:
+            overlaps[key] = 0.5 * (share(i, j) + share(j, i))
+        return overlaps[key]
+
     seen = {frozenset(p) for p in taken}
     pairs: list[tuple[str, str]] = []
     for i in range(len(refs)):
         cand = [j for j in near_by[i] if j != i and float(axes[i] @ axes[j]) < cos_max]
-        overlap = {j: 0.5 * (share(i, j) + share(j, i)) for j in cand}
+        overlap = {j: overlap_of(i, j) for j in cand}
         order = sorted((j for j in cand if overlap[j] >= min_overlap), key=lambda j: (-overlap[j], names[j]))
         added = 0
         for j in order:

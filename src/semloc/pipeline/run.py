@@ -20,7 +20,16 @@ from semloc.evaluation.metrics import Metrics
 from semloc.io.atomic import atomic_path, atomic_write_text
 from semloc.io.poses import read_submission
 from semloc.pipeline.config import PipelineConfig
-from semloc.pipeline.stages import STAGES, Stage, StageRun, StageSpec, StageTableError, plan_stages, run_stage
+from semloc.pipeline.stages import (
+    STAGES,
+    Stage,
+    StageRun,
+    StageSpec,
+    StageTableError,
+    pairs_key,
+    plan_stages,
+    run_stage,
+)
 from semloc.runtime.executor import Executor, build_executor
 
 logger = logging.getLogger(__name__)
@@ -143,8 +152,7 @@ def run_identity(conf: PipelineConfig) -> dict[str, Any]:
     identity = {k: v for k, v in to_dict(conf).items() if k != "executor"}
     if not conf.normalize.enabled:
         identity.pop("normalize", None)
-    if not conf.reference_pairs.cross_route:
-        identity["reference_pairs"].pop("cross_route", None)
+    identity["reference_pairs"] = pairs_key(conf)
     return identity
 
 

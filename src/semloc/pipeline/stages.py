@@ -389,7 +389,8 @@ def _sfm(conf: PipelineConfig) -> bool:
     return conf.mapping.method == "sfm"
 
 
-def _pairs_key(conf: PipelineConfig) -> dict[str, Any]:
+def pairs_key(conf: PipelineConfig) -> dict[str, Any]:
+    """The reference-pairs config as the stage key and the run's identity hold it."""
     key = to_dict(conf.reference_pairs)
     if not key["cross_route"]:  # off: the key reference pairs had before cross-route pairs existed
         del key["cross_route"]
@@ -398,10 +399,10 @@ def _pairs_key(conf: PipelineConfig) -> dict[str, Any]:
 
 def _reference_pairs_config(conf: PipelineConfig) -> dict[str, Any]:
     if not _sfm(conf):  # the pairs follow from the known poses
-        return _pairs_key(conf)
+        return pairs_key(conf)
     # no poses: every pair up to SFM_EXHAUSTIVE_MAX photos, beyond it each photo's retrieved neighbours
     return {
-        "reference_pairs": _pairs_key(conf),
+        "reference_pairs": pairs_key(conf),
         "method": "sfm",
         "exhaustive_max": SFM_EXHAUSTIVE_MAX,
         "retrieval": to_dict(conf.retrieval),
